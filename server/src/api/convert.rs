@@ -1,0 +1,142 @@
+//! Protobuf <-> session types, and the one mapping from [`ErrorKind`] to a gRPC code, an
+//! HTTP status and a WebSocket close code.
+
+use facestream_proto::v1 as pb;
+
+use crate::dsp::pcm::Encoding;
+use crate::error::{Error, ErrorKind};
+use crate::model::Model;
+use crate::session::{ClientMessage, FrameOut, Rig, ServerMessage, SessionConfig};
+
+pub fn grpc_code(kind: ErrorKind) -> tonic::Code {
+    match kind {
+        ErrorKind::InvalidArgument => tonic::Code::InvalidArgument,
+        ErrorKind::ResourceExhausted => tonic::Code::ResourceExhausted,
+        ErrorKind::Unauthenticated => tonic::Code::Unauthenticated,
+        ErrorKind::Unavailable => tonic::Code::Unavailable,
+        ErrorKind::Internal => tonic::Code::Internal,
+    }
+}
+
+pub fn http_status(kind: ErrorKind) -> axum::http::StatusCode {
+    use axum::http::StatusCode as S;
+    match kind {
+        ErrorKind::InvalidArgument => S::BAD_REQUEST,
+        ErrorKind::ResourceExhausted => S::TOO_MANY_REQUESTS,
+        ErrorKind::Unauthenticated => S::UNAUTHORIZED,
+        ErrorKind::Unavailable => S::SERVICE_UNAVAILABLE,
+        ErrorKind::Internal => S::INTERNAL_SERVER_ERROR,
+    }
+}
+
+/// WebSocket close codes: the private range 4000-4999, 4000 + the HTTP status.
+pub fn ws_close_code(kind: ErrorKind) -> u16 {
+    4000 + http_status(kind).as_u16()
+}
+
+/// The gRPC status name (`INVALID_ARGUMENT`, …), also used in WebSocket error messages.
+pub fn code_name(kind: ErrorKind) -> &'static str {
+    match kind {
+        ErrorKind::InvalidArgument => "INVALID_ARGUMENT",
+        ErrorKind::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        ErrorKind::Unauthenticated => "UNAUTHENTICATED",
+        ErrorKind::Unavailable => "UNAVAILABLE",
+        ErrorKind::Internal => "INTERNAL",
+    }
+}
+
+pub fn status(e: Error) -> tonic::Status {
+    tonic::Status::new(grpc_code(e.kind), e.message)
+}
+
+pub fn encoding(value: i32) -> Result<Option<Encoding>, Error> {
+    match pb::AudioEncoding::try_from(value) {
+        Ok(pb::AudioEncoding::Unspecified) => Ok(None),
+        Ok(pb::AudioEncoding::PcmS16le) => Ok(Some(Encoding::S16le)),
+        Ok(pb::AudioEncoding::PcmF32le) => Ok(Some(Encoding::F32le)),
+        Err(_) => Err(Error::invalid(format!(
+            "config.encoding {value} is not a known AudioEncoding"
+        ))),
+    }
+}
+
+pub fn rig(value: i32) -> Result<Rig, Error> {
+    match pb::OutputRig::try_from(value) {
+        Ok(pb::OutputRig::Unspecified | pb::OutputRig::Facewarehouse46) => Ok(Rig::FaceWarehouse46),
+        Ok(pb::OutputRig::Arkit52) => Ok(Rig::Arkit52),
+        Err(_) => Err(Error::invalid(format!(
+            "config.rig {value} is not a known OutputRig"
+        ))),
+    }
+}
+
+pub fn session_config(c: pb::SessionConfig) -> Result<SessionConfig, Error> {
+    Ok(SessionConfig {
+        sample_rate: c.sample_rate,
+        encoding: encoding(c.encoding)?,
+        channels: c.channels,
+        fps: c.fps,
+        model: c.model,
+        rig: rig(c.rig)?,
+        smoothing: c.smoothing,
+        client_label: c.client_label,
+    })
+}
+
+pub fn client_message(req: pb::AnimateRequest) -> Result<ClientMessage, Error> {
+    match req.kind {
+        Some(pb::animate_request::Kind::Config(c)) => Ok(ClientMessage::Config(session_config(c)?)),
+        Some(pb::animate_request::Kind::Audio(a)) => Ok(ClientMessage::Audio(a.pcm.into())),
+        Some(pb::animate_request::Kind::End(_)) => Ok(ClientMessage::End),
+        None => Err(Error::invalid(
+            "empty AnimateRequest: set one of config, audio, end",
+        )),
+    }
+}
+
+pub fn frame(f: &FrameOut, latency: f64) -> pb::Frame {
+    let [w, x, y, z] = f.rotation;
+    pb::Frame {
+        index: f.index,
+        timestamp: f.timestamp,
+        rotation: Some(pb::Quaternion { w, x, y, z }),
+        weights: f.weights.clone(),
+        latency,
+    }
+}
+
+/// Encodes one message; frames get their latency stamped (and recorded) now, as they
+/// leave.
+pub fn response(msg: &ServerMessage, transport: crate::session::Transport) -> pb::AnimateResponse {
+    use pb::animate_response::Kind;
+    let kind = match msg {
+        ServerMessage::Started(s) => Kind::Started(pb::SessionStarted {
+            session_id: s.session_id.clone(),
+            model: s.model.clone(),
+            channels: s.channels.to_vec(),
+            fps: s.fps,
+            look_ahead_ms: s.look_ahead_ms,
+            resampler_delay_ms: s.resampler_delay_ms,
+            sample_rate: s.sample_rate,
+        }),
+        ServerMessage::Frame(f) => Kind::Frame(frame(f, f.finish_latency(transport))),
+        ServerMessage::Ended(e) => Kind::Ended(pb::SessionEnded {
+            frames: e.frames,
+            audio_seconds: e.audio_seconds,
+        }),
+    };
+    pb::AnimateResponse { kind: Some(kind) }
+}
+
+pub fn model_info(m: &Model) -> pb::ModelInfo {
+    let description =
+        serde_json::json!({ "training": m.manifest.training, "evaluation": m.manifest.evaluation });
+    pb::ModelInfo {
+        name: m.name.clone(),
+        architecture: m.manifest.architecture.name().to_owned(),
+        channels: m.channels.to_vec(),
+        split: m.layout == crate::model::Layout::Split,
+        state_size: m.state_size as u32,
+        description: description.to_string(),
+    }
+}

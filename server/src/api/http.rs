@@ -1,0 +1,94 @@
+//! The HTTP side: the WebSocket endpoint, health and readiness, the model list and the
+//! Prometheus scrape.
+
+use std::sync::Arc;
+
+use axum::extract::{State, WebSocketUpgrade};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use metrics_exporter_prometheus::PrometheusHandle;
+use tokio_util::task::TaskTracker;
+
+use super::{convert, ws};
+use crate::error::Error;
+use crate::service::Service;
+
+#[derive(Clone)]
+struct AppState {
+    service: Arc<Service>,
+    metrics: PrometheusHandle,
+    tracker: TaskTracker,
+}
+
+pub fn router(service: Arc<Service>, metrics: PrometheusHandle, tracker: TaskTracker) -> Router {
+    Router::new()
+        .route("/v1/animate", get(animate))
+        .route("/v1/models", get(models))
+        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(scrape))
+        .with_state(AppState {
+            service,
+            metrics,
+            tracker,
+        })
+}
+
+impl IntoResponse for Error {
+    fn into_response(self) -> Response {
+        let body =
+            serde_json::json!({ "code": convert::code_name(self.kind), "message": self.message });
+        (convert::http_status(self.kind), Json(body)).into_response()
+    }
+}
+
+async fn animate(State(s): State<AppState>, upgrade: WebSocketUpgrade) -> Response {
+    if !s.service.is_ready() {
+        return Error::unavailable("the server is shutting down; connect to another instance")
+            .into_response();
+    }
+    // Leave room above the chunk limit so an oversized chunk gets the session's own
+    // clear error; far beyond it the socket layer refuses the message.
+    let max = s.service.limits.max_chunk_bytes + (64 << 10);
+    let service = Arc::clone(&s.service);
+    let tracker = s.tracker.clone();
+    upgrade
+        .max_message_size(max)
+        .max_frame_size(max)
+        .on_upgrade(move |socket| tracker.track_future(ws::serve_socket(socket, service, max)))
+}
+
+async fn readyz(State(s): State<AppState>) -> Response {
+    if s.service.is_ready() {
+        (StatusCode::OK, "ready\n").into_response()
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "draining\n").into_response()
+    }
+}
+
+async fn models(State(s): State<AppState>) -> Json<serde_json::Value> {
+    let models: Vec<serde_json::Value> = s
+        .service
+        .models()
+        .iter()
+        .map(|m| {
+            let info = convert::model_info(m);
+            serde_json::json!({
+                "name": info.name, "architecture": info.architecture, "channels": info.channels,
+                "split": info.split, "state_size": info.state_size,
+                "training": m.manifest.training, "evaluation": m.manifest.evaluation,
+            })
+        })
+        .collect();
+    Json(serde_json::json!({ "models": models, "default_model": s.service.default_model().name }))
+}
+
+async fn scrape(State(s): State<AppState>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        crate::metrics::render(&s.metrics),
+    )
+        .into_response()
+}

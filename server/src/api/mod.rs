@@ -1,0 +1,12 @@
+//! Transports, kept thin: decode the wire, call [`crate::session::drive`], encode what
+//! comes back, map errors. Only this module knows protobuf, tonic and axum.
+//!
+//! - [`grpc`]: `facestream.v1.FaceAnimation` (Animate, ListModels), health, reflection;
+//! - [`ws`]: the same session over WebSocket at `GET /v1/animate` (PROTOCOL.md);
+//! - [`http`]: the axum router: `/v1/animate`, `/healthz`, `/readyz`, `/v1/models`, `/metrics`;
+//! - [`convert`]: protobuf <-> session types, and the error mappings.
+
+pub mod convert;
+pub mod grpc;
+pub mod http;
+pub mod ws;

@@ -1,0 +1,212 @@
+//! WebSocket at `GET /v1/animate`: the Animate session with JSON text control messages
+//! and binary audio (PROTOCOL.md has the wire format byte by byte). Frames go back as
+//! JSON text, or as binary serialized `AnimateResponse`s when the config asks.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use axum::extract::ws::{CloseFrame, Message, WebSocket};
+use futures::{SinkExt, StreamExt};
+use prost::Message as _;
+use serde::Deserialize;
+use serde_json::json;
+use tokio::sync::mpsc;
+
+use super::convert;
+use crate::dsp::pcm::Encoding;
+use crate::error::Error;
+use crate::service::Service;
+use crate::session::{self, ClientMessage, Rig, ServerMessage, SessionConfig, Transport};
+
+/// Client text messages.
+#[derive(Debug, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+enum Control {
+    Config(JsonConfig),
+    End(JsonEnd),
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JsonEnd {}
+
+/// The fields of `SessionConfig` under their proto names; enums by name.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct JsonConfig {
+    sample_rate: u32,
+    encoding: Option<String>,
+    channels: u32,
+    fps: f64,
+    model: String,
+    rig: Option<String>,
+    smoothing: f32,
+    frame_encoding: Option<String>,
+    client_label: String,
+}
+
+/// Enum names are accepted as the proto spells them (`AUDIO_ENCODING_PCM_S16LE`) or
+/// without their prefix, in any case (`pcm_s16le`).
+fn enum_name<'a>(value: &'a str, prefix: &str) -> String {
+    let upper = value.to_ascii_uppercase();
+    upper
+        .strip_prefix(prefix)
+        .map(str::to_owned)
+        .unwrap_or(upper)
+}
+
+fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
+    let encoding = match c
+        .encoding
+        .as_deref()
+        .map(|v| enum_name(v, "AUDIO_ENCODING_"))
+    {
+        None => None,
+        Some(v) if v == "PCM_S16LE" || v == "S16LE" => Some(Encoding::S16le),
+        Some(v) if v == "PCM_F32LE" || v == "F32LE" => Some(Encoding::F32le),
+        Some(v) if v == "UNSPECIFIED" => None,
+        Some(v) => {
+            return Err(Error::invalid(format!(
+                "config.encoding {v:?} is not pcm_s16le or pcm_f32le"
+            )))
+        }
+    };
+    let rig = match c.rig.as_deref().map(|v| enum_name(v, "OUTPUT_RIG_")) {
+        None => Rig::FaceWarehouse46,
+        Some(v) if v == "FACEWAREHOUSE_46" || v == "UNSPECIFIED" => Rig::FaceWarehouse46,
+        Some(v) if v == "ARKIT_52" => Rig::Arkit52,
+        Some(v) => {
+            return Err(Error::invalid(format!(
+                "config.rig {v:?} is not facewarehouse_46 or arkit_52"
+            )))
+        }
+    };
+    let protobuf = match c
+        .frame_encoding
+        .as_deref()
+        .map(|v| enum_name(v, "FRAME_ENCODING_"))
+    {
+        None => false,
+        Some(v) if v == "JSON" || v == "UNSPECIFIED" => false,
+        Some(v) if v == "PROTOBUF" => true,
+        Some(v) => {
+            return Err(Error::invalid(format!(
+                "config.frame_encoding {v:?} is not json or protobuf"
+            )))
+        }
+    };
+    let config = SessionConfig {
+        sample_rate: c.sample_rate,
+        encoding,
+        channels: c.channels,
+        fps: c.fps,
+        model: c.model,
+        rig,
+        smoothing: c.smoothing,
+        client_label: c.client_label,
+    };
+    Ok((config, protobuf))
+}
+
+/// One incoming WebSocket message as a session message; `None` skips it (ping, pong).
+fn decode(msg: Message, protobuf: &AtomicBool) -> Option<Result<ClientMessage, Error>> {
+    match msg {
+        Message::Binary(pcm) => Some(Ok(ClientMessage::Audio(pcm))),
+        Message::Text(text) => Some(match serde_json::from_str::<Control>(text.as_str()) {
+            Ok(Control::Config(c)) => parse_config(c).map(|(config, pb)| {
+                protobuf.store(pb, Ordering::SeqCst);
+                ClientMessage::Config(config)
+            }),
+            Ok(Control::End(_)) => Ok(ClientMessage::End),
+            Err(e) => Err(Error::invalid(format!(
+                "bad control message ({e}); text messages are JSON with \"type\": \"config\" or \"end\""
+            ))),
+        }),
+        Message::Ping(_) | Message::Pong(_) => None,
+        Message::Close(_) => Some(Err(Error::invalid("__closed__"))),
+    }
+}
+
+pub fn frame_json(msg: &ServerMessage) -> serde_json::Value {
+    match msg {
+        ServerMessage::Started(s) => json!({
+            "type": "started", "session_id": s.session_id, "model": s.model, "channels": &*s.channels,
+            "fps": s.fps, "look_ahead_ms": s.look_ahead_ms, "resampler_delay_ms": s.resampler_delay_ms,
+            "sample_rate": s.sample_rate,
+        }),
+        ServerMessage::Frame(f) => {
+            let [w, x, y, z] = f.rotation;
+            json!({
+                "type": "frame", "index": f.index, "timestamp": f.timestamp,
+                "rotation": { "w": w, "x": x, "y": y, "z": z }, "weights": f.weights,
+                "latency": f.finish_latency(Transport::WebSocket),
+            })
+        }
+        ServerMessage::Ended(e) => {
+            json!({ "type": "ended", "frames": e.frames, "audio_seconds": e.audio_seconds })
+        }
+    }
+}
+
+/// Runs one WebSocket session to its end.
+pub async fn serve_socket(socket: WebSocket, service: Arc<Service>, max_message: usize) {
+    let (mut sink, stream) = socket.split();
+    let protobuf = Arc::new(AtomicBool::new(false));
+    let flag = Arc::clone(&protobuf);
+    let inbound = stream
+        .map(move |m| match m {
+            Ok(msg) => decode(msg, &flag),
+            Err(e) => {
+                let text = e.to_string();
+                // Anything but an oversized message means the connection is gone.
+                text.contains("too long").then(|| {
+                    Err(Error::invalid(format!(
+                        "message larger than {max_message} bytes: {text}"
+                    )))
+                })
+            }
+        })
+        .take_while(|m| std::future::ready(!matches!(m, Some(Err(e)) if e.message == "__closed__")))
+        .filter_map(std::future::ready);
+    let (tx, mut rx) = mpsc::channel(64);
+    let driver = session::drive(service, Transport::WebSocket, Box::pin(inbound), tx);
+    let writer = async move {
+        while let Some(msg) = rx.recv().await {
+            let sent = match msg {
+                Ok(m) if protobuf.load(Ordering::SeqCst) => {
+                    sink.send(Message::Binary(
+                        convert::response(&m, Transport::WebSocket)
+                            .encode_to_vec()
+                            .into(),
+                    ))
+                    .await
+                }
+                Ok(m) => {
+                    sink.send(Message::Text(frame_json(&m).to_string().into()))
+                        .await
+                }
+                Err(e) => {
+                    let body = json!({ "type": "error", "code": convert::code_name(e.kind), "message": e.message });
+                    let _ = sink.send(Message::Text(body.to_string().into())).await;
+                    let reason: String = e.message.chars().take(120).collect();
+                    let close = CloseFrame {
+                        code: convert::ws_close_code(e.kind),
+                        reason: reason.into(),
+                    };
+                    let _ = sink.send(Message::Close(Some(close))).await;
+                    return;
+                }
+            };
+            if sent.is_err() {
+                return;
+            }
+        }
+        let _ = sink
+            .send(Message::Close(Some(CloseFrame {
+                code: 1000,
+                reason: "session ended".into(),
+            })))
+            .await;
+    };
+    tokio::join!(driver, writer);
+}

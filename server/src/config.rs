@@ -1,0 +1,165 @@
+//! The server's one configuration struct. Every flag is also an environment variable
+//! (`FACESTREAM_…`), and its doc comment is its `--help` text.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// The repository's shipped models, found from the source tree this binary was built in.
+pub const DEFAULT_MODELS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
+
+/// Live speech to 3D face animation: a gRPC and WebSocket server.
+#[derive(Debug, Parser)]
+#[command(
+    name = "facestream-server",
+    version,
+    args_conflicts_with_subcommands = true
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    #[command(flatten)]
+    pub serve: ServeConfig,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve gRPC and HTTP/WebSocket (what runs with no subcommand).
+    Serve(ServeConfig),
+    /// Animate a WAV file offline through the same pipeline, to JSON or CSV.
+    Animate(AnimateArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeConfig {
+    /// Address for gRPC (facestream.v1, health, reflection). Port 0 picks a free port.
+    #[arg(long, env = "FACESTREAM_GRPC_ADDR", default_value = "0.0.0.0:50051")]
+    pub grpc_addr: SocketAddr,
+    /// Address for HTTP: WebSocket /v1/animate, /healthz, /readyz, /v1/models, /metrics.
+    #[arg(long, env = "FACESTREAM_HTTP_ADDR", default_value = "0.0.0.0:8080")]
+    pub http_addr: SocketAddr,
+    #[command(flatten)]
+    pub models: ModelConfig,
+    #[command(flatten)]
+    pub engine: EngineConfig,
+    #[command(flatten)]
+    pub limits: LimitsConfig,
+    #[command(flatten)]
+    pub log: LogConfig,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ModelConfig {
+    /// Model folders to serve: each a folder with manifest.json, or a folder of such
+    /// folders. Comma-separated.
+    #[arg(long, env = "FACESTREAM_MODELS", value_delimiter = ',', default_value = DEFAULT_MODELS_DIR)]
+    pub models: Vec<PathBuf>,
+    /// Model a session gets when its config names none (default: "default" if served,
+    /// else the first model found).
+    #[arg(long, env = "FACESTREAM_DEFAULT_MODEL")]
+    pub default_model: Option<String>,
+    /// Serve every model through its whole-window graph even when it can be split
+    /// (slower; for comparisons).
+    #[arg(long, env = "FACESTREAM_FORCE_WINDOW")]
+    pub force_window: bool,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct EngineConfig {
+    /// Inference threads; 0 means one per core.
+    #[arg(long, env = "FACESTREAM_WORKERS", default_value_t = 0)]
+    pub workers: usize,
+    /// Most frames in one batch.
+    #[arg(long, env = "FACESTREAM_MAX_BATCH", default_value_t = 64)]
+    pub max_batch: usize,
+    /// Longest a frame waits for companions to fill a batch, in microseconds. 0 runs what
+    /// is queued as soon as a worker is free (lowest latency; batches still form under load).
+    #[arg(long, env = "FACESTREAM_MAX_WAIT_US", default_value_t = 0)]
+    pub max_wait_us: u64,
+    /// Frames that may wait for a worker before new ones are refused as overload.
+    #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192)]
+    pub queue_capacity: usize,
+    /// Column counts that get a dedicated column-graph plan (comma-separated).
+    #[arg(
+        long,
+        env = "FACESTREAM_COLUMN_BUCKETS",
+        value_delimiter = ',',
+        default_value = "12,24,48,96,192,384"
+    )]
+    pub column_buckets: Vec<usize>,
+    /// Batch sizes that get a dedicated frame-graph plan (comma-separated).
+    #[arg(
+        long,
+        env = "FACESTREAM_FRAME_BUCKETS",
+        value_delimiter = ',',
+        default_value = "1,2,4,8,16,32,64"
+    )]
+    pub frame_buckets: Vec<usize>,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LimitsConfig {
+    /// Sessions open at once; one more is refused with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "FACESTREAM_MAX_SESSIONS", default_value_t = 1000)]
+    pub max_sessions: usize,
+    /// Largest audio chunk accepted, in bytes.
+    #[arg(long, env = "FACESTREAM_MAX_CHUNK_BYTES", default_value_t = 1 << 20)]
+    pub max_chunk_bytes: usize,
+    /// Seconds a new stream may take to send its config.
+    #[arg(long, env = "FACESTREAM_CONFIG_TIMEOUT_SECS", default_value_t = 10.0)]
+    pub config_timeout_secs: f64,
+    /// Seconds a session may go without a message before it is ended.
+    #[arg(long, env = "FACESTREAM_IDLE_TIMEOUT_SECS", default_value_t = 60.0)]
+    pub idle_timeout_secs: f64,
+    /// Seconds live sessions get to flush and end at shutdown.
+    #[arg(long, env = "FACESTREAM_SHUTDOWN_TIMEOUT_SECS", default_value_t = 10.0)]
+    pub shutdown_timeout_secs: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LogConfig {
+    /// Log line format.
+    #[arg(long, env = "FACESTREAM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    /// Log filter, in tracing's EnvFilter syntax (e.g. "info", "facestream_server=debug").
+    #[arg(long, env = "FACESTREAM_LOG", default_value = "info")]
+    pub log: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OutputFormat {
+    Json,
+    Csv,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct AnimateArgs {
+    /// WAV file to animate (any rate from 8 to 96 kHz, mono or multichannel, int or float).
+    pub input: PathBuf,
+    /// Where to write the frames; `-` is standard output.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Output format; by default taken from the output's extension (.json or .csv).
+    #[arg(long, value_enum)]
+    pub format: Option<OutputFormat>,
+    /// Video frames per second.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Model name (default: the default model).
+    #[arg(long, default_value = "")]
+    pub model: String,
+    /// Exponential smoothing of the weights, 0 to 0.95.
+    #[arg(long, default_value_t = 0.0)]
+    pub smoothing: f32,
+    #[command(flatten)]
+    pub models: ModelConfig,
+    #[command(flatten)]
+    pub engine: EngineConfig,
+}

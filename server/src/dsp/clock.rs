@@ -1,0 +1,56 @@
+//! Frame timing (SPEC section 2): frame `t` has timestamp `t / fps`, and its window ends
+//! at the hop-grid sample at or before `round(t * 44100 / fps)`. Its newest column is the
+//! one that ends there, so a frame can be made as soon as that sample has arrived.
+
+use super::{HOP, SAMPLE_RATE};
+
+/// Exclusive end, in 44.1 kHz samples, of frame `t`'s window.
+pub fn window_end(t: u64, fps: f64) -> u64 {
+    let centre = (t as f64 * f64::from(SAMPLE_RATE) / fps + 0.5).floor() as u64;
+    (centre / HOP as u64) * HOP as u64
+}
+
+/// Index of the newest column in frame `t`'s window (column `c` ends at sample `128 c`).
+pub fn newest_column(t: u64, fps: f64) -> i64 {
+    (window_end(t, fps) / HOP as u64) as i64
+}
+
+/// Frames owed for `input_samples` at `input_rate`: `ceil(D * fps)` with `D` the duration.
+///
+/// The small epsilon keeps exact products (1 s at 30 fps) from rounding up to one more
+/// frame through floating-point noise when fps is not an integer.
+pub fn frame_count(input_samples: u64, input_rate: u32, fps: f64) -> u64 {
+    let frames = input_samples as f64 * fps / f64::from(input_rate);
+    (frames - 1e-9).ceil().max(0.0) as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn window_ends_snap_down_to_the_hop_grid() {
+        assert_eq!(window_end(0, 30.0), 0);
+        // 44100 / 30 = 1470 -> 1408 (11 * 128)
+        assert_eq!(window_end(1, 30.0), 1408);
+        assert_eq!(window_end(30, 30.0), 44032);
+        for t in 0..2000 {
+            let exact = t as f64 * 44100.0 / 30.0;
+            let end = window_end(t, 30.0) as f64;
+            assert!(
+                end <= exact + 0.5 && exact - end < 128.5,
+                "frame {t}: {end} vs {exact}"
+            );
+        }
+    }
+
+    #[test]
+    fn frame_count_is_ceil_of_duration_times_fps() {
+        assert_eq!(frame_count(0, 16_000, 30.0), 0);
+        assert_eq!(frame_count(1, 16_000, 30.0), 1);
+        assert_eq!(frame_count(16_000, 16_000, 30.0), 30);
+        assert_eq!(frame_count(16_001, 16_000, 30.0), 31);
+        assert_eq!(frame_count(44_100, 44_100, 29.97), 30);
+        assert_eq!(frame_count(1001 * 44_100, 44_100, 30000.0 / 1001.0), 30_000);
+    }
+}

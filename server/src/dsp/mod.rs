@@ -1,0 +1,26 @@
+//! Signal processing: everything between the client's PCM bytes and the model's input
+//! columns. Synchronous and allocation-light; it never touches tokio or the network.
+//!
+//! - [`pcm`]: decode s16le / f32le, downmix interleaved channels, reject NaN and infinities;
+//! - [`resample`]: any rate from 8 to 96 kHz to the internal 44.1 kHz, delay compensated;
+//! - [`stft`]: the column STFT (256-sample Hann, hop 128) with the fixed-reference scaling;
+//! - [`clock`]: which frame needs which columns, and how many frames a stream is owed.
+//!
+//! The constants here are the ones SPEC section 2 fixes and every model manifest repeats;
+//! the model loader refuses a manifest that disagrees.
+
+pub mod clock;
+pub mod pcm;
+pub mod resample;
+pub mod stft;
+
+/// Internal signal rate: every session's audio is resampled to this.
+pub const SAMPLE_RATE: u32 = 44_100;
+/// Samples between consecutive spectrogram columns.
+pub const HOP: usize = 128;
+/// FFT length of one column.
+pub const FFT_SIZE: usize = 256;
+/// Frequency bins kept per column (the Nyquist bin is dropped).
+pub const BINS: usize = 128;
+/// Columns in one frame's window (about 96 ms).
+pub const WINDOW_COLUMNS: usize = 32;

@@ -1,0 +1,467 @@
+//! The inference engine: dedicated worker threads (never tokio's) that run the model on
+//! batches of frames from all sessions, and a cloneable [`EngineHandle`] that sessions
+//! submit their frames to.
+//!
+//! A session moves its [`Step`] (new columns, column ring, recurrent state, output
+//! buffers) into the engine and gets it back filled in: the engine holds no per-session
+//! state, so nothing needs resetting or locking per session, and a closed session's
+//! state is simply dropped. A worker takes a batch as [`policy::BatchPolicy`] decides,
+//! runs Conv1-5 once over every new column of the batch, assembles each session's window
+//! from its ring, runs the frame graph once for the whole batch, and replies.
+//!
+//! The queue is bounded: when it is full, [`EngineHandle::step`] fails with
+//! [`EngineError::Overloaded`] at once rather than waiting without bound.
+
+pub mod policy;
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use tokio::sync::oneshot;
+
+use crate::dsp::{BINS, WINDOW_COLUMNS};
+use crate::metrics as m;
+use crate::model::{Backend, Layout, Model, ModelError, ROTATION_PARAMS};
+pub use policy::{BatchPolicy, Decision};
+
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum EngineError {
+    #[error("the inference queue is full ({0} frames waiting); try again later")]
+    Overloaded(usize),
+    #[error("the engine is shutting down")]
+    ShuttingDown,
+    #[error("{0}")]
+    Inference(String),
+}
+
+/// The last 32 columns of one session, oldest first from `head`: spectrogram columns for
+/// a window model, Conv1-5 features for a split model.
+#[derive(Debug, Clone)]
+pub struct ColumnRing {
+    data: Vec<f32>,
+    width: usize,
+    head: usize,
+}
+
+impl ColumnRing {
+    /// A ring full of `silent`: what precedes a stream is silence.
+    pub fn new(silent: &[f32]) -> Self {
+        Self {
+            data: silent.repeat(WINDOW_COLUMNS),
+            width: silent.len(),
+            head: 0,
+        }
+    }
+
+    pub fn push(&mut self, column: &[f32]) {
+        let w = self.width;
+        self.data[self.head * w..(self.head + 1) * w].copy_from_slice(column);
+        self.head = (self.head + 1) % WINDOW_COLUMNS;
+    }
+
+    /// Writes the window as the graph reads it: `width x 32`, oldest column first.
+    pub fn write_window(&self, out: &mut [f32]) {
+        let w = self.width;
+        for j in 0..WINDOW_COLUMNS {
+            let col = &self.data[((self.head + j) % WINDOW_COLUMNS) * w..][..w];
+            for (ch, v) in col.iter().enumerate() {
+                out[ch * WINDOW_COLUMNS + j] = *v;
+            }
+        }
+    }
+}
+
+/// One frame's worth of work for one session, moved to the engine and back.
+#[derive(Debug)]
+pub struct Step {
+    /// Index of the model in the engine's list.
+    pub model: usize,
+    /// Spectrogram columns that became complete since the last frame, oldest first,
+    /// `BINS` floats each; at most 32 (older ones cannot reach the window).
+    pub new_columns: Vec<f32>,
+    pub ring: ColumnRing,
+    /// Recurrent state, replaced by the state after this frame.
+    pub state: Vec<f32>,
+    /// Out: the rotation's 3 free parameters.
+    pub rotation: [f32; ROTATION_PARAMS],
+    /// Out: expression weights in the model's channel order.
+    pub expression: Vec<f32>,
+}
+
+struct Job {
+    step: Step,
+    enqueued: Instant,
+    reply: oneshot::Sender<Result<Step, EngineError>>,
+}
+
+struct Queue {
+    jobs: VecDeque<Job>,
+    closed: bool,
+}
+
+struct Shared {
+    queue: Mutex<Queue>,
+    available: Condvar,
+    models: Vec<Arc<Model>>,
+    policy: BatchPolicy,
+    capacity: usize,
+}
+
+/// Engine settings.
+#[derive(Debug, Clone)]
+pub struct EngineOptions {
+    pub workers: usize,
+    pub policy: BatchPolicy,
+    /// Frames that may wait in the queue before new ones are refused.
+    pub queue_capacity: usize,
+}
+
+/// Owns the worker threads; dropping it without [`Engine::shutdown`] leaves them running
+/// until every handle is gone.
+pub struct Engine {
+    handle: EngineHandle,
+    workers: Vec<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("workers", &self.workers.len())
+            .finish()
+    }
+}
+
+/// What sessions hold: submit a step, await it.
+#[derive(Clone)]
+pub struct EngineHandle {
+    shared: Arc<Shared>,
+}
+
+impl std::fmt::Debug for EngineHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EngineHandle")
+            .field("models", &self.shared.models)
+            .finish()
+    }
+}
+
+impl Engine {
+    /// Starts the workers; each builds its own backends before taking work, and start-up
+    /// fails if any cannot.
+    pub fn start(models: Vec<Arc<Model>>, options: EngineOptions) -> Result<Self, ModelError> {
+        assert!(
+            options.workers > 0 && options.policy.max_batch > 0,
+            "engine options are validated by the config; this is a bug"
+        );
+        let shared = Arc::new(Shared {
+            queue: Mutex::new(Queue {
+                jobs: VecDeque::new(),
+                closed: false,
+            }),
+            available: Condvar::new(),
+            models,
+            policy: options.policy,
+            capacity: options.queue_capacity,
+        });
+        let mut workers: Vec<JoinHandle<()>> = Vec::new();
+        for i in 0..options.workers {
+            // tract states stay on the thread that made them: each worker builds its own
+            // backends and reports whether it could before taking work.
+            let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+            let shared_w = Arc::clone(&shared);
+            let worker = std::thread::Builder::new()
+                .name(format!("facestream-infer-{i}"))
+                .spawn(move || {
+                    let backends: Result<Vec<Box<dyn Backend>>, ModelError> = shared_w
+                        .models
+                        .iter()
+                        .map(|m| m.runtime.backend())
+                        .collect();
+                    match backends {
+                        Ok(b) => {
+                            let _ = ready_tx.send(Ok(()));
+                            Worker::new(shared_w, b).run();
+                        }
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                        }
+                    }
+                })
+                .expect("cannot spawn an inference thread");
+            let ready = ready_rx.recv().unwrap_or_else(|_| {
+                Err(ModelError::Inference(
+                    "an inference thread died while starting".into(),
+                ))
+            });
+            if let Err(e) = ready {
+                shared.queue.lock().expect("engine queue poisoned").closed = true;
+                shared.available.notify_all();
+                for w in workers {
+                    let _ = w.join();
+                }
+                let _ = worker.join();
+                return Err(e);
+            }
+            workers.push(worker);
+        }
+        Ok(Self {
+            handle: EngineHandle { shared },
+            workers,
+        })
+    }
+
+    pub fn handle(&self) -> EngineHandle {
+        self.handle.clone()
+    }
+
+    /// Runs what is queued, then stops the workers and waits for them.
+    pub fn shutdown(self) {
+        self.handle
+            .shared
+            .queue
+            .lock()
+            .expect("engine queue poisoned")
+            .closed = true;
+        self.handle.shared.available.notify_all();
+        for w in self.workers {
+            let _ = w.join();
+        }
+    }
+}
+
+impl EngineHandle {
+    pub fn models(&self) -> &[Arc<Model>] {
+        &self.shared.models
+    }
+
+    /// A fresh step for a session of model `model`: silent ring, zero state.
+    pub fn new_step(&self, model: usize) -> Step {
+        let m = &self.shared.models[model];
+        Step {
+            model,
+            new_columns: Vec::with_capacity(WINDOW_COLUMNS * BINS),
+            ring: ColumnRing::new(&m.silent_column),
+            state: vec![0.0; m.state_size],
+            rotation: [0.0; ROTATION_PARAMS],
+            expression: vec![0.0; m.expression_channels()],
+        }
+    }
+
+    /// Queues one frame and waits for it to be computed.
+    pub async fn step(&self, step: Step) -> Result<Step, EngineError> {
+        debug_assert!(
+            step.new_columns.len() % BINS == 0 && step.new_columns.len() <= WINDOW_COLUMNS * BINS
+        );
+        let (reply, rx) = oneshot::channel();
+        {
+            let mut q = self.shared.queue.lock().expect("engine queue poisoned");
+            if q.closed {
+                return Err(EngineError::ShuttingDown);
+            }
+            if q.jobs.len() >= self.shared.capacity {
+                return Err(EngineError::Overloaded(q.jobs.len()));
+            }
+            q.jobs.push_back(Job {
+                step,
+                enqueued: Instant::now(),
+                reply,
+            });
+            ::metrics::gauge!(m::QUEUE_DEPTH).set(q.jobs.len() as f64);
+        }
+        self.shared.available.notify_one();
+        rx.await.map_err(|_| EngineError::ShuttingDown)?
+    }
+}
+
+/// Reused buffers of one worker, so the hot path does not allocate per frame.
+#[derive(Default)]
+struct Scratch {
+    columns: Vec<f32>,
+    features: Vec<f32>,
+    windows: Vec<f32>,
+    state: Vec<f32>,
+    rotation: Vec<f32>,
+    expression: Vec<f32>,
+}
+
+struct Worker {
+    shared: Arc<Shared>,
+    backends: Vec<Box<dyn Backend>>,
+    scratch: Scratch,
+}
+
+impl Worker {
+    fn new(shared: Arc<Shared>, backends: Vec<Box<dyn Backend>>) -> Self {
+        Self {
+            shared,
+            backends,
+            scratch: Scratch::default(),
+        }
+    }
+
+    fn run(mut self) {
+        while let Some(batch) = self.next_batch() {
+            self.execute(batch);
+        }
+    }
+
+    /// Blocks until the policy says run, then takes that many jobs of the head job's model.
+    fn next_batch(&self) -> Option<Vec<Job>> {
+        let mut q = self.shared.queue.lock().expect("engine queue poisoned");
+        loop {
+            let Some(head) = q.jobs.front() else {
+                if q.closed {
+                    return None;
+                }
+                q = self
+                    .shared
+                    .available
+                    .wait(q)
+                    .expect("engine queue poisoned");
+                continue;
+            };
+            let model = head.step.model;
+            let wait = head.enqueued.elapsed();
+            let same = q.jobs.iter().filter(|j| j.step.model == model).count();
+            let decision = if q.closed {
+                Decision::Run(same.min(self.shared.policy.max_batch))
+            } else {
+                self.shared.policy.decide(same, wait)
+            };
+            match decision {
+                Decision::Run(n) => {
+                    let mut batch = Vec::with_capacity(n);
+                    let mut rest = VecDeque::with_capacity(q.jobs.len());
+                    for job in q.jobs.drain(..) {
+                        if batch.len() < n && job.step.model == model {
+                            batch.push(job);
+                        } else {
+                            rest.push_back(job);
+                        }
+                    }
+                    q.jobs = rest;
+                    ::metrics::gauge!(m::QUEUE_DEPTH).set(q.jobs.len() as f64);
+                    if !q.jobs.is_empty() {
+                        // Another worker may take the rest while this one computes.
+                        self.shared.available.notify_one();
+                    }
+                    return Some(batch);
+                }
+                Decision::Wait(d) => {
+                    q = self
+                        .shared
+                        .available
+                        .wait_timeout(q, d)
+                        .expect("engine queue poisoned")
+                        .0
+                }
+                Decision::Idle => unreachable!("the queue is not empty"),
+            }
+        }
+    }
+
+    fn execute(&mut self, mut jobs: Vec<Job>) {
+        let model_ix = jobs[0].step.model;
+        let model = Arc::clone(&self.shared.models[model_ix]);
+        let now = Instant::now();
+        for job in &jobs {
+            ::metrics::histogram!(m::QUEUE_WAIT_SECONDS)
+                .record(now.duration_since(job.enqueued).as_secs_f64());
+        }
+        ::metrics::histogram!(m::BATCH_SIZE, "model" => model.name.clone())
+            .record(jobs.len() as f64);
+        match self.compute(&model, model_ix, &mut jobs) {
+            Ok(()) => {
+                for job in jobs {
+                    let _ = job.reply.send(Ok(job.step));
+                }
+            }
+            Err(e) => {
+                tracing::error!(model = %model.name, error = %e, "inference failed");
+                ::metrics::counter!(m::ERRORS_TOTAL, "kind" => "inference").increment(1);
+                for job in jobs {
+                    let _ = job.reply.send(Err(EngineError::Inference(e.to_string())));
+                }
+            }
+        }
+    }
+
+    fn compute(
+        &mut self,
+        model: &Model,
+        model_ix: usize,
+        jobs: &mut [Job],
+    ) -> Result<(), ModelError> {
+        let backend = &mut self.backends[model_ix];
+        let s = &mut self.scratch;
+        let b = jobs.len();
+        let width = model.layout.column_width();
+        if model.layout == Layout::Split {
+            s.columns.clear();
+            for job in jobs.iter() {
+                s.columns.extend_from_slice(&job.step.new_columns);
+            }
+            let k = s.columns.len() / BINS;
+            if k > 0 {
+                s.features.resize(k * width, 0.0);
+                let t = Instant::now();
+                backend.columns(&s.columns, k, &mut s.features)?;
+                ::metrics::histogram!(m::INFERENCE_SECONDS, "stage" => "column")
+                    .record(t.elapsed().as_secs_f64());
+                ::metrics::histogram!(m::COLUMN_BATCH_SIZE).record(k as f64);
+            }
+            let mut offset = 0;
+            for job in jobs.iter_mut() {
+                let n = job.step.new_columns.len() / BINS;
+                for c in 0..n {
+                    job.step
+                        .ring
+                        .push(&s.features[(offset + c) * width..(offset + c + 1) * width]);
+                }
+                offset += n;
+            }
+        } else {
+            for job in jobs.iter_mut() {
+                let step = &mut job.step;
+                for col in step.new_columns.chunks_exact(BINS) {
+                    step.ring.push(col);
+                }
+            }
+        }
+        let w = width * WINDOW_COLUMNS;
+        let st = model.state_size;
+        let e = model.expression_channels();
+        s.windows.resize(b * w, 0.0);
+        s.state.resize(b * st, 0.0);
+        s.rotation.resize(b * ROTATION_PARAMS, 0.0);
+        s.expression.resize(b * e, 0.0);
+        for (i, job) in jobs.iter().enumerate() {
+            job.step
+                .ring
+                .write_window(&mut s.windows[i * w..(i + 1) * w]);
+            s.state[i * st..(i + 1) * st].copy_from_slice(&job.step.state);
+        }
+        let t = Instant::now();
+        backend.frames(
+            &s.windows,
+            &mut s.state,
+            b,
+            &mut s.rotation,
+            &mut s.expression,
+        )?;
+        ::metrics::histogram!(m::INFERENCE_SECONDS, "stage" => "frame")
+            .record(t.elapsed().as_secs_f64());
+        for (i, job) in jobs.iter_mut().enumerate() {
+            let step = &mut job.step;
+            step.new_columns.clear();
+            step.state.copy_from_slice(&s.state[i * st..(i + 1) * st]);
+            step.rotation
+                .copy_from_slice(&s.rotation[i * ROTATION_PARAMS..(i + 1) * ROTATION_PARAMS]);
+            step.expression
+                .copy_from_slice(&s.expression[i * e..(i + 1) * e]);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,70 @@
+//! One error type for everything a client can be told. Its [`ErrorKind`] maps to a gRPC
+//! code, an HTTP status and a WebSocket close code (in `api`), so both transports report
+//! the same failure the same way.
+
+/// What kind of failure, as the client should act on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ErrorKind {
+    /// The client sent something wrong; retrying the same thing will fail again.
+    InvalidArgument,
+    /// The server is full; retry later or elsewhere.
+    ResourceExhausted,
+    /// Credentials missing or wrong.
+    Unauthenticated,
+    /// The server is draining; retry elsewhere.
+    Unavailable,
+    /// A bug or a failed model run.
+    Internal,
+}
+
+impl ErrorKind {
+    /// Label for `facestream_errors_total{kind}` and logs.
+    pub fn label(self) -> &'static str {
+        match self {
+            ErrorKind::InvalidArgument => "invalid_argument",
+            ErrorKind::ResourceExhausted => "resource_exhausted",
+            ErrorKind::Unauthenticated => "unauthenticated",
+            ErrorKind::Unavailable => "unavailable",
+            ErrorKind::Internal => "internal",
+        }
+    }
+}
+
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{message}")]
+pub struct Error {
+    pub kind: ErrorKind,
+    pub message: String,
+}
+
+impl Error {
+    pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
+        Self {
+            kind,
+            message: message.into(),
+        }
+    }
+    pub fn invalid(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::InvalidArgument, message)
+    }
+    pub fn exhausted(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::ResourceExhausted, message)
+    }
+    pub fn unavailable(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::Unavailable, message)
+    }
+    pub fn internal(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::Internal, message)
+    }
+}
+
+impl From<crate::engine::EngineError> for Error {
+    fn from(e: crate::engine::EngineError) -> Self {
+        use crate::engine::EngineError as E;
+        match e {
+            E::Overloaded(_) => Error::exhausted(e.to_string()),
+            E::ShuttingDown => Error::unavailable(e.to_string()),
+            E::Inference(_) => Error::internal(e.to_string()),
+        }
+    }
+}

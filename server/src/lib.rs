@@ -1,0 +1,288 @@
+//! facestream: live speech in, 3D face animation out.
+//!
+//! A tour, top to bottom (dependencies point down only):
+//!
+//! - [`api`]: the transports. gRPC (`facestream.v1`, health, reflection) and HTTP
+//!   (WebSocket `/v1/animate`, `/healthz`, `/readyz`, `/v1/models`, `/metrics`). Thin:
+//!   decode, call the session driver, encode, map errors.
+//! - [`session`]: one client's session and the driver both transports share: config
+//!   validation, the audio clock, frame readiness, end-of-audio flushing.
+//! - [`engine`]: inference worker threads, the batching policy, the queue handle.
+//! - [`model`]: manifests, model folders, the `Backend` trait and its tract implementation.
+//! - [`dsp`]: PCM decoding, resampling, the column STFT, frame timing.
+//!
+//! [`Server::build`] loads the models and starts the engine; [`Server::run`] serves bound
+//! listeners until a shutdown future completes, so tests bind port 0 and stop it at will.
+
+pub mod animate;
+pub mod api;
+pub mod config;
+pub mod dsp;
+pub mod engine;
+pub mod error;
+pub mod metrics;
+pub mod model;
+pub mod service;
+pub mod session;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tokio_util::task::TaskTracker;
+
+use crate::config::{EngineConfig, LimitsConfig, ModelConfig, ServeConfig};
+use crate::engine::{BatchPolicy, Engine, EngineOptions};
+use crate::model::{Model, PlanOptions};
+use crate::service::{Limits, Service};
+
+/// Loads every model folder the config names, in order, failing on the first bad one.
+pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Result<Vec<Arc<Model>>> {
+    let options = PlanOptions {
+        column_buckets: engine.column_buckets.clone(),
+        frame_buckets: engine.frame_buckets.clone(),
+        force_window: config.force_window,
+    };
+    anyhow::ensure!(
+        !options.column_buckets.is_empty() && !options.column_buckets.contains(&0),
+        "--column-buckets needs sizes > 0"
+    );
+    anyhow::ensure!(
+        !options.frame_buckets.is_empty() && !options.frame_buckets.contains(&0),
+        "--frame-buckets needs sizes > 0"
+    );
+    let mut models = Vec::new();
+    for path in &config.models {
+        for folder in model::discover(path)? {
+            let t = Instant::now();
+            let m = Model::load(&folder, &options)?;
+            tracing::info!(model = %m.name, folder = %folder.display(), layout = ?m.layout,
+                architecture = m.manifest.architecture.name(), ms = t.elapsed().as_millis() as u64, "model loaded");
+            anyhow::ensure!(
+                !models.iter().any(|o: &Arc<Model>| o.name == m.name),
+                "two model folders are both named {:?} (the second is {})",
+                m.name,
+                folder.display()
+            );
+            models.push(Arc::new(m));
+        }
+    }
+    Ok(models)
+}
+
+/// Which model is the default: the named one, else "default", else the first.
+pub fn default_model_index(models: &[Arc<Model>], name: Option<&str>) -> anyhow::Result<usize> {
+    match name {
+        Some(n) => models.iter().position(|m| m.name == n).with_context(|| {
+            format!(
+                "--default-model {n:?} is not among the loaded models ({})",
+                models
+                    .iter()
+                    .map(|m| m.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        }),
+        None => Ok(models.iter().position(|m| m.name == "default").unwrap_or(0)),
+    }
+}
+
+pub fn engine_options(e: &EngineConfig) -> anyhow::Result<EngineOptions> {
+    anyhow::ensure!(e.max_batch > 0, "--max-batch must be at least 1");
+    anyhow::ensure!(e.queue_capacity > 0, "--queue-capacity must be at least 1");
+    let workers = if e.workers == 0 {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    } else {
+        e.workers
+    };
+    Ok(EngineOptions {
+        workers,
+        policy: BatchPolicy {
+            max_batch: e.max_batch,
+            max_wait: Duration::from_micros(e.max_wait_us),
+        },
+        queue_capacity: e.queue_capacity,
+    })
+}
+
+fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        v.is_finite() && v > 0.0,
+        "--{name} must be a positive number of seconds, not {v}"
+    );
+    Ok(Duration::from_secs_f64(v))
+}
+
+pub fn limits(l: &LimitsConfig) -> anyhow::Result<Limits> {
+    anyhow::ensure!(l.max_sessions > 0, "--max-sessions must be at least 1");
+    anyhow::ensure!(
+        l.max_chunk_bytes >= 8,
+        "--max-chunk-bytes must be at least 8"
+    );
+    Ok(Limits {
+        max_sessions: l.max_sessions,
+        max_chunk_bytes: l.max_chunk_bytes,
+        config_timeout: seconds("config-timeout-secs", l.config_timeout_secs)?,
+        idle_timeout: seconds("idle-timeout-secs", l.idle_timeout_secs)?,
+    })
+}
+
+/// A built server: models loaded, engine running, not yet listening.
+pub struct Server {
+    service: Arc<Service>,
+    engine: Engine,
+    metrics: metrics_exporter_prometheus::PrometheusHandle,
+    shutdown_timeout: Duration,
+}
+
+impl std::fmt::Debug for Server {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Server")
+            .field("service", &self.service)
+            .finish()
+    }
+}
+
+impl Server {
+    pub fn build(config: &ServeConfig) -> anyhow::Result<Self> {
+        let metrics = crate::metrics::install();
+        let models = load_models(&config.models, &config.engine)?;
+        let default = default_model_index(&models, config.models.default_model.as_deref())?;
+        let engine = Engine::start(models, engine_options(&config.engine)?)?;
+        let service = Service::new(engine.handle(), default, limits(&config.limits)?);
+        Ok(Self {
+            service,
+            engine,
+            metrics,
+            shutdown_timeout: seconds(
+                "shutdown-timeout-secs",
+                config.limits.shutdown_timeout_secs,
+            )?,
+        })
+    }
+
+    pub fn service(&self) -> &Arc<Service> {
+        &self.service
+    }
+
+    /// Serves until `shutdown` completes, then drains in order: readiness goes false and
+    /// new sessions are refused, live sessions flush and end, their tasks are awaited
+    /// under the shutdown timeout, and the engine stops.
+    pub async fn run(
+        self,
+        grpc: TcpListener,
+        http: TcpListener,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        use facestream_proto::v1::face_animation_server::FaceAnimationServer;
+
+        let tracker = TaskTracker::new();
+        let service = Arc::clone(&self.service);
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health
+            .set_serving::<FaceAnimationServer<api::grpc::GrpcApi>>()
+            .await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(facestream_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .context("building the reflection service")?;
+        let reflection_alpha = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(facestream_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1alpha()
+            .context("building the reflection service")?;
+        let max_message = self.service.limits.max_chunk_bytes + (64 << 10);
+        let animation = FaceAnimationServer::new(api::grpc::GrpcApi::new(
+            Arc::clone(&service),
+            tracker.clone(),
+        ))
+        .max_decoding_message_size(max_message);
+
+        let drain = service.draining().clone();
+        let drain_trigger = {
+            let service = Arc::clone(&service);
+            let health = health.clone();
+            async move {
+                shutdown.await;
+                tracing::info!("shutdown requested: draining");
+                health
+                    .set_not_serving::<FaceAnimationServer<api::grpc::GrpcApi>>()
+                    .await;
+                service.start_drain();
+            }
+        };
+        tokio::spawn(drain_trigger);
+
+        let grpc_server = tonic::transport::Server::builder()
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(reflection_alpha)
+            .add_service(animation)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), {
+                let drain = drain.clone();
+                async move { drain.cancelled().await }
+            });
+        let app = api::http::router(Arc::clone(&service), self.metrics.clone(), tracker.clone());
+        let http_server = axum::serve(http, app).with_graceful_shutdown({
+            let drain = drain.clone();
+            async move { drain.cancelled().await }
+        });
+        let grace = self.shutdown_timeout;
+        let (g, h) = tokio::join!(
+            bounded(async move { grpc_server.await }, drain.clone(), grace),
+            bounded(async move { http_server.await }, drain.clone(), grace),
+        );
+        tracker.close();
+        if tokio::time::timeout(Duration::from_secs(1), tracker.wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!(
+                remaining = tracker.len(),
+                "sessions still open after the shutdown timeout"
+            );
+        }
+        self.engine.shutdown();
+        match g {
+            Some(r) => r.context("gRPC server")?,
+            None => tracing::warn!("gRPC connections still open after the shutdown timeout"),
+        }
+        match h {
+            Some(r) => r.context("HTTP server")?,
+            None => tracing::warn!("HTTP connections still open after the shutdown timeout"),
+        }
+        tracing::info!("stopped");
+        Ok(())
+    }
+}
+
+/// Runs `fut` to completion, or until `grace` after the drain began, whichever is first.
+async fn bounded<F: Future>(
+    fut: F,
+    drain: tokio_util::sync::CancellationToken,
+    grace: Duration,
+) -> Option<F::Output> {
+    tokio::select! {
+        r = fut => Some(r),
+        _ = async { drain.cancelled().await; tokio::time::sleep(grace).await } => None,
+    }
+}
+
+/// Binds both listeners and logs each address actually bound, one line per listener.
+pub async fn bind(config: &ServeConfig) -> anyhow::Result<(TcpListener, TcpListener)> {
+    let grpc = TcpListener::bind(config.grpc_addr)
+        .await
+        .with_context(|| format!("binding gRPC to {}", config.grpc_addr))?;
+    let http = TcpListener::bind(config.http_addr)
+        .await
+        .with_context(|| format!("binding HTTP to {}", config.http_addr))?;
+    tracing::info!("grpc listening on {}", grpc.local_addr()?);
+    tracing::info!("http listening on {}", http.local_addr()?);
+    Ok((grpc, http))
+}

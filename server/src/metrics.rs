@@ -1,0 +1,102 @@
+//! Every metric's name, description and buckets, in one place (SPEC section 5). Names are
+//! `facestream_<name>_<unit>`; labels come from small fixed sets (transport, model, kind,
+//! stage, outcome), never a session id.
+
+use std::collections::BTreeMap;
+use std::sync::{Mutex, OnceLock};
+
+use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+
+pub const FRAME_LATENCY_SECONDS: &str = "facestream_frame_latency_seconds";
+pub const INFERENCE_SECONDS: &str = "facestream_inference_seconds";
+pub const QUEUE_WAIT_SECONDS: &str = "facestream_queue_wait_seconds";
+pub const BATCH_SIZE: &str = "facestream_batch_size";
+pub const COLUMN_BATCH_SIZE: &str = "facestream_column_batch_size";
+pub const QUEUE_DEPTH: &str = "facestream_queue_depth";
+pub const ACTIVE_SESSIONS: &str = "facestream_active_sessions";
+pub const SESSIONS_TOTAL: &str = "facestream_sessions_total";
+pub const FRAMES_TOTAL: &str = "facestream_frames_total";
+pub const AUDIO_SECONDS_TOTAL: &str = "facestream_audio_seconds_total";
+pub const ERRORS_TOTAL: &str = "facestream_errors_total";
+
+const LATENCY_BUCKETS: &[f64] = &[
+    0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0,
+];
+const BATCH_BUCKETS: &[f64] = &[
+    1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0,
+];
+
+static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+
+/// The process-wide recorder, installed and described on first use. Every server in
+/// the process (tests start several) shares it, as a scrape of one process would.
+pub fn install() -> PrometheusHandle {
+    HANDLE
+        .get_or_init(|| {
+            let handle = PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
+                .and_then(|b| {
+                    b.set_buckets_for_metric(Matcher::Suffix("batch_size".into()), BATCH_BUCKETS)
+                })
+                .expect("bucket lists are non-empty constants")
+                .install_recorder()
+                .expect("no other metrics recorder is installed in this process");
+            describe();
+            handle
+        })
+        .clone()
+}
+
+fn describe() {
+    describe_histogram!(
+        FRAME_LATENCY_SECONDS,
+        Unit::Seconds,
+        "From the arrival of the audio that completed a frame's window to the frame leaving on the wire"
+    );
+    describe_histogram!(
+        INFERENCE_SECONDS,
+        Unit::Seconds,
+        "Time of one batched model run, by stage (column, frame)"
+    );
+    describe_histogram!(
+        QUEUE_WAIT_SECONDS,
+        Unit::Seconds,
+        "Time a frame waited in the engine queue before its batch ran"
+    );
+    describe_histogram!(BATCH_SIZE, "Frames per frame-graph batch");
+    describe_histogram!(COLUMN_BATCH_SIZE, "Columns per column-graph batch");
+    describe_gauge!(QUEUE_DEPTH, "Frames waiting in the engine queue");
+    describe_gauge!(ACTIVE_SESSIONS, "Sessions open now");
+    describe_counter!(
+        SESSIONS_TOTAL,
+        "Sessions ended, by outcome (completed, cancelled, invalid, refused, draining, failed)"
+    );
+    describe_counter!(FRAMES_TOTAL, "Frames sent");
+    describe_counter!(ERRORS_TOTAL, "Errors, by kind");
+}
+
+/// `metrics` counters are integers; audio seconds are not, so this one counter is kept
+/// here and appended to the scrape in the same exposition format.
+static AUDIO_SECONDS: Mutex<BTreeMap<(&'static str, String), f64>> = Mutex::new(BTreeMap::new());
+
+pub fn add_audio_seconds(transport: &'static str, model: &str, seconds: f64) {
+    let mut m = AUDIO_SECONDS.lock().expect("audio seconds poisoned");
+    *m.entry((transport, model.to_owned())).or_default() += seconds;
+}
+
+/// The whole scrape: the recorder's metrics, then the audio seconds counter.
+pub fn render(handle: &PrometheusHandle) -> String {
+    let mut out = handle.render();
+    out.push_str(&format!(
+        "# HELP {AUDIO_SECONDS_TOTAL} Seconds of audio received\n# TYPE {AUDIO_SECONDS_TOTAL} counter\n"
+    ));
+    let m = AUDIO_SECONDS.lock().expect("audio seconds poisoned");
+    for ((transport, model), v) in m.iter() {
+        let model = model.replace('\\', "\\\\").replace('"', "\\\"");
+        out.push_str(&format!(
+            "{AUDIO_SECONDS_TOTAL}{{transport=\"{transport}\",model=\"{model}\"}} {v}\n"
+        ));
+    }
+    out
+}

@@ -1,0 +1,219 @@
+//! `manifest.json`: what the server must know about a model folder, checked before any
+//! graph is loaded. Nothing is guessed: a field the server needs and the manifest lacks
+//! is an error that names the field and the file.
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+use super::ModelError;
+use crate::dsp;
+
+/// The manifest format this server reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Manifest {
+    pub format_version: u32,
+    pub name: String,
+    pub architecture: Architecture,
+    pub features: FeatureSpec,
+    pub state_size: usize,
+    pub outputs: Outputs,
+    pub graphs: Graphs,
+    /// Training data, seed, time: shown by `/v1/models`, never interpreted.
+    #[serde(default)]
+    pub training: Option<serde_json::Value>,
+    /// Evaluation figures: shown by `/v1/models`, never interpreted.
+    #[serde(default)]
+    pub evaluation: Option<serde_json::Value>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Architecture {
+    Static,
+    Gru,
+    Lstm,
+}
+
+impl Architecture {
+    pub fn name(self) -> &'static str {
+        match self {
+            Architecture::Static => "static",
+            Architecture::Gru => "gru",
+            Architecture::Lstm => "lstm",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct FeatureSpec {
+    pub sample_rate: u32,
+    pub fft_size: usize,
+    pub hop: usize,
+    pub bins: usize,
+    pub window_columns: usize,
+    pub window: String,
+    pub power_floor: f32,
+    pub db_min: f32,
+    pub db_max: f32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Outputs {
+    pub rotation: RotationSpec,
+    pub expression: ExpressionSpec,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct RotationSpec {
+    pub parameters: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct ExpressionSpec {
+    pub rig: String,
+    pub channels: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Graphs {
+    pub column: Option<GraphSpec>,
+    pub frame: Option<GraphSpec>,
+    pub window: Option<GraphSpec>,
+}
+
+/// One ONNX graph and the names of its inputs and outputs, in the order the server feeds
+/// and reads them.
+#[derive(Debug, Clone, Deserialize)]
+pub struct GraphSpec {
+    pub file: String,
+    pub inputs: Vec<String>,
+    pub outputs: Vec<String>,
+}
+
+impl Manifest {
+    pub fn read(folder: &Path) -> Result<Self, ModelError> {
+        let path = folder.join("manifest.json");
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            ModelError::invalid(folder, format!("cannot read {}: {e}", path.display()))
+        })?;
+        let manifest: Manifest = serde_json::from_str(&text)
+            .map_err(|e| ModelError::invalid(folder, format!("{}: {e}", path.display())))?;
+        manifest.validate(folder)?;
+        Ok(manifest)
+    }
+
+    fn validate(&self, folder: &Path) -> Result<(), ModelError> {
+        let bad = |msg: String| Err(ModelError::invalid(folder, msg));
+        if self.format_version != FORMAT_VERSION {
+            return bad(format!(
+                "manifest format_version {} is not supported (this server reads {FORMAT_VERSION})",
+                self.format_version
+            ));
+        }
+        let f = &self.features;
+        let expect = [
+            (
+                "sample_rate",
+                f.sample_rate as usize,
+                dsp::SAMPLE_RATE as usize,
+            ),
+            ("fft_size", f.fft_size, dsp::FFT_SIZE),
+            ("hop", f.hop, dsp::HOP),
+            ("bins", f.bins, dsp::BINS),
+            ("window_columns", f.window_columns, dsp::WINDOW_COLUMNS),
+        ];
+        for (name, got, want) in expect {
+            if got != want {
+                return bad(format!(
+                    "features.{name} is {got}; this server computes {want}"
+                ));
+            }
+        }
+        if f.window != "hann_periodic" {
+            return bad(format!(
+                "features.window is {:?}; this server computes \"hann_periodic\"",
+                f.window
+            ));
+        }
+        if !(f.db_max > f.db_min) || !(f.power_floor > 0.0) {
+            return bad("features need db_max > db_min and power_floor > 0".into());
+        }
+        let want_state = match self.architecture {
+            Architecture::Static => 0,
+            Architecture::Gru => 256,
+            Architecture::Lstm => 512,
+        };
+        if self.state_size != want_state {
+            return bad(format!(
+                "state_size is {} but a {} model carries {want_state}",
+                self.state_size,
+                self.architecture.name()
+            ));
+        }
+        if self.outputs.rotation.parameters.len() != 3 {
+            return bad(format!(
+                "outputs.rotation has {} parameters; expected 3",
+                self.outputs.rotation.parameters.len()
+            ));
+        }
+        if self.outputs.expression.channels.is_empty() {
+            return bad("outputs.expression.channels is empty".into());
+        }
+        let split = self.graphs.column.is_some() && self.graphs.frame.is_some();
+        if !split && self.graphs.window.is_none() {
+            return bad("graphs must hold column and frame, or window".into());
+        }
+        if self.graphs.column.is_some() != self.graphs.frame.is_some() {
+            return bad("graphs.column and graphs.frame come as a pair".into());
+        }
+        let stateful = self.state_size > 0;
+        for (name, graph, ins, outs) in [
+            ("column", &self.graphs.column, 1, 1),
+            (
+                "frame",
+                &self.graphs.frame,
+                1 + stateful as usize,
+                2 + stateful as usize,
+            ),
+            (
+                "window",
+                &self.graphs.window,
+                1 + stateful as usize,
+                2 + stateful as usize,
+            ),
+        ] {
+            if let Some(g) = graph {
+                if g.inputs.len() != ins || g.outputs.len() != outs {
+                    return bad(format!(
+                        "graphs.{name} lists {} inputs and {} outputs; a {} model's {name} graph has {ins} and {outs}",
+                        g.inputs.len(),
+                        g.outputs.len(),
+                        self.architecture.name()
+                    ));
+                }
+                if !folder.join(&g.file).is_file() {
+                    return bad(format!(
+                        "graphs.{name}.file {:?} does not exist in the folder",
+                        g.file
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    pub fn is_split(&self) -> bool {
+        self.graphs.column.is_some() && self.graphs.frame.is_some()
+    }
+
+    pub fn scaling(&self) -> dsp::stft::Scaling {
+        dsp::stft::Scaling {
+            power_floor: self.features.power_floor,
+            db_min: self.features.db_min,
+            db_max: self.features.db_max,
+        }
+    }
+}

@@ -1,0 +1,199 @@
+//! Models: manifest checking, folder loading, and the small synchronous [`Backend`] trait
+//! the engine's worker threads run. No tokio here: a backend is plain blocking code
+//! owned by one thread.
+//!
+//! A model is served one of two ways, fixed when it loads ([`Layout`]):
+//! - **split** (`column.onnx` + `frame.onnx`): Conv1-5 run once per new column, and the
+//!   frame graph runs on a window of cached column features: about 2.2x less work;
+//! - **window** (`window.onnx` only): the whole network runs on each 32-column window of
+//!   spectrogram, for models that cannot be split.
+//!
+//! Either way the engine keeps, per session, a ring of the last 32 columns (features or
+//! spectrogram) and calls [`Backend::frames`] on windows assembled from it.
+
+pub mod manifest;
+pub mod tract;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+pub use manifest::{Architecture, Manifest};
+
+use crate::dsp::{self, stft::StftPlan};
+
+/// Channels of Conv5's output: the width of a cached column feature.
+pub const FEATURE_CHANNELS: usize = 256;
+/// Rotation parameters per frame (the quaternion's vector part).
+pub const ROTATION_PARAMS: usize = 3;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("model folder {folder}: {message}")]
+    Invalid { folder: PathBuf, message: String },
+    #[error("inference failed: {0}")]
+    Inference(String),
+}
+
+impl ModelError {
+    pub fn invalid(folder: &Path, message: impl Into<String>) -> Self {
+        ModelError::Invalid {
+            folder: folder.to_owned(),
+            message: message.into(),
+        }
+    }
+}
+
+/// How a model's frames are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// column.onnx for new columns, frame.onnx on cached features.
+    Split,
+    /// window.onnx on the spectrogram window.
+    Window,
+}
+
+impl Layout {
+    /// Floats per cached column in a session's ring.
+    pub fn column_width(self) -> usize {
+        match self {
+            Layout::Split => FEATURE_CHANNELS,
+            Layout::Window => dsp::BINS,
+        }
+    }
+}
+
+/// The blocking inference interface, one instance per worker thread.
+pub trait Backend {
+    /// Conv1-5 on `count` spectrogram columns: `input` holds them one after another
+    /// (`count x 128`), `out` receives their features the same way (`count x 256`).
+    fn columns(&mut self, input: &[f32], count: usize, out: &mut [f32]) -> Result<(), ModelError>;
+
+    /// One step for `batch` sessions. `windows` is `batch x width x 32` (width 256 for a
+    /// split model, 128 for a window model), `state` is `batch x S` and is replaced by the
+    /// new state; `rotation` gets `batch x 3`, `expression` gets `batch x E`.
+    fn frames(
+        &mut self,
+        windows: &[f32],
+        state: &mut [f32],
+        batch: usize,
+        rotation: &mut [f32],
+        expression: &mut [f32],
+    ) -> Result<(), ModelError>;
+}
+
+/// Makes one [`Backend`] per worker thread; shared by all of them.
+pub trait Runtime: Send + Sync {
+    fn backend(&self) -> Result<Box<dyn Backend>, ModelError>;
+    /// Batch sizes for which the runtime has a dedicated plan (for metrics and docs).
+    fn frame_buckets(&self) -> Vec<usize>;
+}
+
+/// One loaded model: its manifest, the shared DSP plan, and its runtime.
+pub struct Model {
+    pub name: String,
+    pub folder: PathBuf,
+    pub manifest: Manifest,
+    pub layout: Layout,
+    pub channels: Arc<[String]>,
+    pub state_size: usize,
+    pub stft: Arc<StftPlan>,
+    /// The ring entry of a silent column (Conv1-5 of zeros, or zeros for a window model):
+    /// a new session's window is full of it, since audio before the session is silence.
+    pub silent_column: Vec<f32>,
+    pub runtime: Arc<dyn Runtime>,
+}
+
+impl std::fmt::Debug for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Model")
+            .field("name", &self.name)
+            .field("layout", &self.layout)
+            .finish()
+    }
+}
+
+/// Plan choices for a runtime: the fixed batch shapes it prepares.
+#[derive(Debug, Clone)]
+pub struct PlanOptions {
+    /// Column counts with a dedicated column-graph plan.
+    pub column_buckets: Vec<usize>,
+    /// Batch sizes with a dedicated frame-graph plan; the largest caps a batch.
+    pub frame_buckets: Vec<usize>,
+    /// Serve split models through window.onnx anyway (for comparisons).
+    pub force_window: bool,
+}
+
+impl Default for PlanOptions {
+    fn default() -> Self {
+        Self {
+            column_buckets: vec![12, 24, 48, 96, 192, 384],
+            frame_buckets: vec![1, 2, 4, 8, 16, 32, 64],
+            force_window: false,
+        }
+    }
+}
+
+impl Model {
+    pub fn load(folder: &Path, options: &PlanOptions) -> Result<Self, ModelError> {
+        let manifest = Manifest::read(folder)?;
+        let layout = if manifest.is_split() && !options.force_window {
+            Layout::Split
+        } else {
+            Layout::Window
+        };
+        if layout == Layout::Window && manifest.graphs.window.is_none() {
+            return Err(ModelError::invalid(
+                folder,
+                "window serving was asked for but the manifest lists no window graph",
+            ));
+        }
+        let runtime: Arc<dyn Runtime> = Arc::new(tract::TractRuntime::load(
+            folder, &manifest, layout, options,
+        )?);
+        let silent_column = match layout {
+            Layout::Window => vec![0.0; dsp::BINS],
+            Layout::Split => {
+                let mut out = vec![0.0; FEATURE_CHANNELS];
+                runtime.backend()?.columns(&[0.0; dsp::BINS], 1, &mut out)?;
+                out
+            }
+        };
+        Ok(Self {
+            name: manifest.name.clone(),
+            folder: folder.to_owned(),
+            layout,
+            channels: manifest.outputs.expression.channels.clone().into(),
+            state_size: manifest.state_size,
+            stft: StftPlan::new(manifest.scaling()),
+            silent_column,
+            runtime,
+            manifest,
+        })
+    }
+
+    pub fn expression_channels(&self) -> usize {
+        self.channels.len()
+    }
+}
+
+/// Every model folder under `path`: `path` itself if it holds a manifest, else each
+/// direct subfolder that does, in name order.
+pub fn discover(path: &Path) -> Result<Vec<PathBuf>, ModelError> {
+    if path.join("manifest.json").is_file() {
+        return Ok(vec![path.to_owned()]);
+    }
+    let entries = std::fs::read_dir(path)
+        .map_err(|e| ModelError::invalid(path, format!("cannot list model folders: {e}")))?;
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("manifest.json").is_file())
+        .collect();
+    found.sort();
+    if found.is_empty() {
+        return Err(ModelError::invalid(
+            path,
+            "holds no manifest.json, nor any subfolder with one",
+        ));
+    }
+    Ok(found)
+}

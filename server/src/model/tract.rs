@@ -1,0 +1,357 @@
+//! The tract backend: fixed-shape plans per batch-size bucket (tract runs fixed shapes
+//! 20-45% faster than symbolic ones on graphs this small), built once at load and shared
+//! by every worker; each worker owns its own tract states.
+//!
+//! A batch that does not fill its bucket is padded with zeros; the padding's outputs are
+//! discarded. Column work is laid out as all sessions' new columns side by side on the
+//! time axis, `[1, 1, 128, K]`: Conv1-5 never mix columns, so one convolution over K
+//! columns equals K separate ones, and it is one large product instead of K small ones.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use tract_onnx::prelude::*;
+
+use super::{
+    manifest::GraphSpec, Backend, Layout, Manifest, ModelError, Runtime, FEATURE_CHANNELS,
+    ROTATION_PARAMS,
+};
+use crate::dsp::{BINS, WINDOW_COLUMNS};
+
+type Plan = Arc<TypedSimplePlan>;
+
+/// Plans for one graph, one per bucket size, ascending.
+struct PlanSet {
+    buckets: Vec<(usize, Plan)>,
+}
+
+pub struct TractRuntime {
+    /// Present for split models only.
+    column: Option<PlanSet>,
+    /// frame.onnx for split models, window.onnx for window models.
+    frame: PlanSet,
+    /// Floats per column in a window: 256 features or 128 bins.
+    width: usize,
+    state_size: usize,
+    expression: usize,
+}
+
+fn tract_err<'a>(folder: &'a Path, what: &str) -> impl Fn(TractError) -> ModelError + 'a {
+    let what = what.to_owned();
+    move |e| ModelError::invalid(folder, format!("{what}: {e:#}"))
+}
+
+fn build_plans(
+    folder: &Path,
+    graph: &GraphSpec,
+    buckets: &[usize],
+    shapes: impl Fn(usize) -> Vec<Vec<usize>> + Sync,
+    expect_out: impl Fn(usize) -> Vec<Vec<usize>> + Sync,
+) -> Result<PlanSet, ModelError> {
+    let path = folder.join(&graph.file);
+    let mut proto = tract_onnx::onnx()
+        .model_for_path(&path)
+        .map_err(tract_err(folder, &format!("cannot load {}", graph.file)))?;
+    proto.set_input_names(&graph.inputs).map_err(tract_err(
+        folder,
+        &format!("{}: inputs {:?}", graph.file, graph.inputs),
+    ))?;
+    proto
+        .select_outputs_by_name(&graph.outputs)
+        .map_err(tract_err(
+            folder,
+            &format!("{}: outputs {:?}", graph.file, graph.outputs),
+        ))?;
+    let build = |size: usize| -> Result<(usize, Plan), ModelError> {
+        let mut m = proto.clone();
+        for (i, shape) in shapes(size).into_iter().enumerate() {
+            m.set_input_fact(i, f32::fact(&shape).into())
+                .map_err(tract_err(folder, &format!("{}: input {i}", graph.file)))?;
+        }
+        let typed = m.into_optimized().map_err(tract_err(
+            folder,
+            &format!("{}: cannot plan batch {size}", graph.file),
+        ))?;
+        for (i, want) in expect_out(size).into_iter().enumerate() {
+            let fact = typed
+                .output_fact(i)
+                .map_err(tract_err(folder, &graph.file))?;
+            let got: Option<Vec<usize>> = fact.shape.as_concrete().map(|s| s.to_vec());
+            if got.as_deref() != Some(&want[..]) {
+                return Err(ModelError::invalid(
+                    folder,
+                    format!(
+                        "{}: output {:?} has shape {:?}, expected {:?}",
+                        graph.file, graph.outputs[i], fact.shape, want
+                    ),
+                ));
+            }
+        }
+        let plan = typed
+            .into_runnable()
+            .map_err(tract_err(folder, &graph.file))?;
+        Ok((size, plan))
+    };
+    // Plans are independent: build them on all cores to keep start-up short.
+    let mut buckets: Vec<usize> = buckets.to_vec();
+    buckets.sort_unstable();
+    buckets.dedup();
+    let results: Vec<Result<(usize, Plan), ModelError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = buckets
+            .iter()
+            .map(|&b| scope.spawn(move || build(b)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("plan building panicked"))
+            .collect()
+    });
+    let buckets = results.into_iter().collect::<Result<Vec<_>, _>>()?;
+    Ok(PlanSet { buckets })
+}
+
+impl TractRuntime {
+    pub fn load(
+        folder: &Path,
+        manifest: &Manifest,
+        layout: Layout,
+        options: &super::PlanOptions,
+    ) -> Result<Self, ModelError> {
+        let s = manifest.state_size;
+        let e = manifest.outputs.expression.channels.len();
+        let width = layout.column_width();
+        let frame_out = move |b: usize| {
+            let mut v = vec![vec![b, ROTATION_PARAMS], vec![b, e]];
+            if s > 0 {
+                v.push(vec![b, s]);
+            }
+            v
+        };
+        let frame_in = move |b: usize, width: usize| {
+            let mut v = vec![vec![
+                b,
+                if width == BINS { 1 } else { FEATURE_CHANNELS },
+                if width == BINS { BINS } else { 1 },
+                WINDOW_COLUMNS,
+            ]];
+            if s > 0 {
+                v.push(vec![b, s]);
+            }
+            v
+        };
+        let (column, frame) = match layout {
+            Layout::Split => {
+                let cg = manifest
+                    .graphs
+                    .column
+                    .as_ref()
+                    .expect("split layout implies a column graph; this is a bug");
+                let fg = manifest
+                    .graphs
+                    .frame
+                    .as_ref()
+                    .expect("split layout implies a frame graph; this is a bug");
+                let column = build_plans(
+                    folder,
+                    cg,
+                    &options.column_buckets,
+                    |k| vec![vec![1, 1, BINS, k]],
+                    |k| vec![vec![1, FEATURE_CHANNELS, 1, k]],
+                )?;
+                let frame = build_plans(
+                    folder,
+                    fg,
+                    &options.frame_buckets,
+                    |b| frame_in(b, FEATURE_CHANNELS),
+                    frame_out,
+                )?;
+                (Some(column), frame)
+            }
+            Layout::Window => {
+                let wg = manifest
+                    .graphs
+                    .window
+                    .as_ref()
+                    .expect("window layout implies a window graph; this is a bug");
+                (
+                    None,
+                    build_plans(
+                        folder,
+                        wg,
+                        &options.frame_buckets,
+                        |b| frame_in(b, BINS),
+                        frame_out,
+                    )?,
+                )
+            }
+        };
+        Ok(Self {
+            column,
+            frame,
+            width,
+            state_size: s,
+            expression: e,
+        })
+    }
+}
+
+impl Runtime for TractRuntime {
+    fn backend(&self) -> Result<Box<dyn Backend>, ModelError> {
+        let states = |set: &PlanSet| -> Result<Vec<TypedSimpleState>, ModelError> {
+            set.buckets
+                .iter()
+                .map(|(_, p)| {
+                    TypedSimpleState::new(p).map_err(|e| ModelError::Inference(format!("{e:#}")))
+                })
+                .collect()
+        };
+        Ok(Box::new(TractBackend {
+            column_states: match &self.column {
+                Some(set) => states(set)?,
+                None => vec![],
+            },
+            frame_states: states(&self.frame)?,
+            runtime: TractRuntimeRef {
+                column_sizes: self
+                    .column
+                    .as_ref()
+                    .map(|c| c.buckets.iter().map(|(s, _)| *s).collect())
+                    .unwrap_or_default(),
+                frame_sizes: self.frame.buckets.iter().map(|(s, _)| *s).collect(),
+                width: self.width,
+                state_size: self.state_size,
+                expression: self.expression,
+            },
+            staging: Vec::new(),
+        }))
+    }
+
+    fn frame_buckets(&self) -> Vec<usize> {
+        self.frame.buckets.iter().map(|(s, _)| *s).collect()
+    }
+}
+
+/// What a backend needs to know of its runtime, without holding it.
+struct TractRuntimeRef {
+    column_sizes: Vec<usize>,
+    frame_sizes: Vec<usize>,
+    width: usize,
+    state_size: usize,
+    expression: usize,
+}
+
+fn pick(sizes: &[usize], n: usize) -> (usize, usize) {
+    sizes
+        .iter()
+        .enumerate()
+        .find(|(_, s)| **s >= n)
+        .map(|(i, s)| (i, *s))
+        .unwrap_or((sizes.len() - 1, sizes[sizes.len() - 1]))
+}
+
+pub struct TractBackend {
+    column_states: Vec<TypedSimpleState>,
+    frame_states: Vec<TypedSimpleState>,
+    runtime: TractRuntimeRef,
+    /// Reused transposition buffer for the column graph's `[1,1,128,K]` input.
+    staging: Vec<f32>,
+}
+
+fn infer(e: TractError) -> ModelError {
+    ModelError::Inference(format!("{e:#}"))
+}
+
+fn slice(v: &TValue) -> Result<&[f32], ModelError> {
+    v.try_as_plain_ram()
+        .and_then(|p| p.as_slice::<f32>())
+        .map_err(infer)
+}
+
+impl Backend for TractBackend {
+    fn columns(&mut self, input: &[f32], count: usize, out: &mut [f32]) -> Result<(), ModelError> {
+        assert_eq!(
+            input.len(),
+            count * BINS,
+            "column input size; this is a bug"
+        );
+        assert_eq!(
+            out.len(),
+            count * FEATURE_CHANNELS,
+            "column output size; this is a bug"
+        );
+        let mut done = 0;
+        while done < count {
+            let (ix, bucket) = pick(&self.runtime.column_sizes, count - done);
+            let n = bucket.min(count - done);
+            // [1,1,128,K]: frequency-major, columns side by side; padding columns are zero.
+            self.staging.clear();
+            self.staging.resize(BINS * bucket, 0.0);
+            for c in 0..n {
+                let col = &input[(done + c) * BINS..(done + c + 1) * BINS];
+                for (f, v) in col.iter().enumerate() {
+                    self.staging[f * bucket + c] = *v;
+                }
+            }
+            let tensor = Tensor::from_shape(&[1, 1, BINS, bucket], &self.staging).map_err(infer)?;
+            let outputs = self.column_states[ix]
+                .run(tvec![tensor.into_tvalue()])
+                .map_err(infer)?;
+            let feats = slice(&outputs[0])?;
+            for c in 0..n {
+                let dst =
+                    &mut out[(done + c) * FEATURE_CHANNELS..(done + c + 1) * FEATURE_CHANNELS];
+                for (ch, d) in dst.iter_mut().enumerate() {
+                    *d = feats[ch * bucket + c];
+                }
+            }
+            done += n;
+        }
+        Ok(())
+    }
+
+    fn frames(
+        &mut self,
+        windows: &[f32],
+        state: &mut [f32],
+        batch: usize,
+        rotation: &mut [f32],
+        expression: &mut [f32],
+    ) -> Result<(), ModelError> {
+        let rt = &self.runtime;
+        let (w, s, e) = (rt.width * WINDOW_COLUMNS, rt.state_size, rt.expression);
+        assert_eq!(windows.len(), batch * w, "window input size; this is a bug");
+        let mut done = 0;
+        while done < batch {
+            let (ix, bucket) = pick(&rt.frame_sizes, batch - done);
+            let n = bucket.min(batch - done);
+            let mut win = vec![0.0f32; bucket * w];
+            win[..n * w].copy_from_slice(&windows[done * w..(done + n) * w]);
+            let win_shape: [usize; 4] = if rt.width == BINS {
+                [bucket, 1, BINS, WINDOW_COLUMNS]
+            } else {
+                [bucket, FEATURE_CHANNELS, 1, WINDOW_COLUMNS]
+            };
+            let mut inputs: TVec<TValue> = tvec![Tensor::from_shape(&win_shape, &win)
+                .map_err(infer)?
+                .into_tvalue()];
+            if s > 0 {
+                let mut st = vec![0.0f32; bucket * s];
+                st[..n * s].copy_from_slice(&state[done * s..(done + n) * s]);
+                inputs.push(
+                    Tensor::from_shape(&[bucket, s], &st)
+                        .map_err(infer)?
+                        .into_tvalue(),
+                );
+            }
+            let outputs = self.frame_states[ix].run(inputs).map_err(infer)?;
+            rotation[done * ROTATION_PARAMS..(done + n) * ROTATION_PARAMS]
+                .copy_from_slice(&slice(&outputs[0])?[..n * ROTATION_PARAMS]);
+            expression[done * e..(done + n) * e].copy_from_slice(&slice(&outputs[1])?[..n * e]);
+            if s > 0 {
+                state[done * s..(done + n) * s].copy_from_slice(&slice(&outputs[2])?[..n * s]);
+            }
+            done += n;
+        }
+        Ok(())
+    }
+}

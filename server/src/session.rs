@@ -1,0 +1,602 @@
+//! One client's session and the transport-agnostic driver that runs it.
+//!
+//! A transport decodes its wire messages into [`ClientMessage`]s, hands the stream of
+//! them to [`drive`], and encodes the [`ServerMessage`]s it gets back. Everything between
+//! (validation, the audio clock, resampling, columns, the engine round trip, smoothing,
+//! quaternions, frame counting, end-of-audio flushing) happens here, once, so the same
+//! audio gives the same frames on every transport.
+//!
+//! Frame `t` is made as soon as it is certain to exist and its window's audio is in:
+//! the input has passed `t / fps` (frames are owed for `ceil(D * fps)`) and the 44.1 kHz
+//! signal reaches the window's end. No frame waits for later audio than that.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use bytes::Bytes;
+use futures::{Stream, StreamExt};
+use tokio::sync::{mpsc, OwnedSemaphorePermit};
+
+use crate::dsp::{
+    self, clock,
+    pcm::{Encoding, PcmDecoder},
+    resample::Resampler,
+    stft::ColumnStream,
+    BINS, WINDOW_COLUMNS,
+};
+use crate::engine::Step;
+use crate::error::{Error, ErrorKind};
+use crate::metrics as m;
+use crate::model::Model;
+use crate::service::Service;
+
+/// Highest smoothing factor: above it the face lags the voice visibly.
+pub const MAX_SMOOTHING: f32 = 0.95;
+/// Frame rates a session may ask for.
+pub const FPS_RANGE: std::ops::RangeInclusive<f64> = 1.0..=120.0;
+/// Most interleaved channels accepted.
+pub const MAX_CHANNELS: u32 = 8;
+/// Longest client label kept for logs.
+pub const MAX_LABEL_BYTES: usize = 128;
+
+/// Which transport a session arrived on: a metric label.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transport {
+    Grpc,
+    WebSocket,
+    /// The offline `animate` command.
+    File,
+}
+
+impl Transport {
+    pub fn label(self) -> &'static str {
+        match self {
+            Transport::Grpc => "grpc",
+            Transport::WebSocket => "websocket",
+            Transport::File => "file",
+        }
+    }
+}
+
+/// Output rig of the expression weights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Rig {
+    #[default]
+    FaceWarehouse46,
+    Arkit52,
+}
+
+/// A session's configuration as the client sent it (0 and "" mean "default").
+#[derive(Debug, Clone, Default)]
+pub struct SessionConfig {
+    pub sample_rate: u32,
+    pub encoding: Option<Encoding>,
+    pub channels: u32,
+    pub fps: f64,
+    pub model: String,
+    pub rig: Rig,
+    pub smoothing: f32,
+    pub client_label: String,
+}
+
+#[derive(Debug, Clone)]
+pub enum ClientMessage {
+    Config(SessionConfig),
+    Audio(Bytes),
+    End,
+}
+
+#[derive(Debug, Clone)]
+pub struct SessionStarted {
+    pub session_id: String,
+    pub model: String,
+    pub channels: Arc<[String]>,
+    pub fps: f64,
+    pub look_ahead_ms: f64,
+    pub resampler_delay_ms: f64,
+    pub sample_rate: u32,
+}
+
+#[derive(Debug, Clone)]
+pub struct FrameOut {
+    pub index: u64,
+    pub timestamp: f64,
+    /// Unit quaternion (w, x, y, z), w >= 0.
+    pub rotation: [f64; 4],
+    pub weights: Vec<f32>,
+    /// When the audio that completed this frame arrived: the start of its latency.
+    pub audio_arrived: Instant,
+    /// The serving model's name, for the latency histogram's label.
+    pub model: Arc<str>,
+}
+
+impl FrameOut {
+    /// Seconds from the audio's arrival to now; transports call it as the frame leaves,
+    /// and it records the latency histogram.
+    pub fn finish_latency(&self, transport: Transport) -> f64 {
+        let latency = self.audio_arrived.elapsed().as_secs_f64();
+        ::metrics::histogram!(m::FRAME_LATENCY_SECONDS, "transport" => transport.label(), "model" => self.model.to_string())
+            .record(latency);
+        latency
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct SessionEnded {
+    pub frames: u64,
+    pub audio_seconds: f64,
+}
+
+#[derive(Debug, Clone)]
+pub enum ServerMessage {
+    Started(SessionStarted),
+    Frame(FrameOut),
+    Ended(SessionEnded),
+}
+
+/// Validated settings of a session.
+#[derive(Debug, Clone)]
+struct Settings {
+    sample_rate: u32,
+    encoding: Encoding,
+    channels: u16,
+    fps: f64,
+    model: usize,
+    smoothing: f32,
+    label: String,
+}
+
+fn validate(service: &Service, c: SessionConfig) -> Result<Settings, Error> {
+    if c.sample_rate == 0 {
+        return Err(Error::invalid(
+            "config.sample_rate is required (Hz, 8000 to 96000)",
+        ));
+    }
+    if !(dsp::resample::MIN_RATE..=dsp::resample::MAX_RATE).contains(&c.sample_rate) {
+        return Err(Error::invalid(format!(
+            "config.sample_rate {} Hz is out of range: facestream takes {} to {} Hz",
+            c.sample_rate,
+            dsp::resample::MIN_RATE,
+            dsp::resample::MAX_RATE
+        )));
+    }
+    let encoding = c
+        .encoding
+        .ok_or_else(|| Error::invalid("config.encoding is required: pcm_s16le or pcm_f32le"))?;
+    let channels = if c.channels == 0 { 1 } else { c.channels };
+    if channels > MAX_CHANNELS {
+        return Err(Error::invalid(format!(
+            "config.channels {channels} is out of range: 1 to {MAX_CHANNELS}"
+        )));
+    }
+    let fps = if c.fps == 0.0 { 30.0 } else { c.fps };
+    if !FPS_RANGE.contains(&fps) {
+        return Err(Error::invalid(format!(
+            "config.fps {fps} is out of range: {} to {}",
+            FPS_RANGE.start(),
+            FPS_RANGE.end()
+        )));
+    }
+    if c.rig == Rig::Arkit52 {
+        return Err(Error::invalid(
+            "config.rig ARKIT_52 is not served yet; use FACEWAREHOUSE_46",
+        ));
+    }
+    if !(0.0..=MAX_SMOOTHING).contains(&c.smoothing) {
+        return Err(Error::invalid(format!(
+            "config.smoothing {} is out of range: 0 to {MAX_SMOOTHING}",
+            c.smoothing
+        )));
+    }
+    if c.client_label.len() > MAX_LABEL_BYTES {
+        return Err(Error::invalid(format!(
+            "config.client_label is longer than {MAX_LABEL_BYTES} bytes"
+        )));
+    }
+    let model = service.find_model(&c.model)?;
+    Ok(Settings {
+        sample_rate: c.sample_rate,
+        encoding,
+        channels: channels as u16,
+        fps,
+        model,
+        smoothing: c.smoothing,
+        label: c.client_label,
+    })
+}
+
+/// Counts the session in `facestream_active_sessions` while it lives and holds its
+/// place under the session limit; both are given back on drop, however the session ends.
+struct Admission {
+    _permit: OwnedSemaphorePermit,
+    transport: &'static str,
+    model: String,
+}
+
+impl Admission {
+    fn new(permit: OwnedSemaphorePermit, transport: Transport, model: &str) -> Self {
+        ::metrics::gauge!(m::ACTIVE_SESSIONS, "transport" => transport.label(), "model" => model.to_owned()).increment(1.0);
+        Self {
+            _permit: permit,
+            transport: transport.label(),
+            model: model.to_owned(),
+        }
+    }
+}
+
+impl Drop for Admission {
+    fn drop(&mut self) {
+        ::metrics::gauge!(m::ACTIVE_SESSIONS, "transport" => self.transport, "model" => self.model.clone()).decrement(1.0);
+    }
+}
+
+/// The signal-side state of one session: everything but the engine round trip.
+pub struct Session {
+    settings: Settings,
+    model: Arc<Model>,
+    model_name: Arc<str>,
+    decoder: PcmDecoder,
+    resampler: Resampler,
+    columns: ColumnStream,
+    /// The engine step, present between frames (it travels to the engine and back).
+    step: Option<Step>,
+    next_frame: u64,
+    /// 44.1 kHz samples emitted by the resampler so far.
+    resampled: u64,
+    /// Scratch for decoded input and resampled output, reused across chunks.
+    mono: Vec<f32>,
+    out: Vec<f32>,
+    /// Smoothed rotation parameters and weights of the previous frame.
+    smooth_rotation: [f32; 3],
+    smooth_weights: Vec<f32>,
+    ended: bool,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session")
+            .field("next_frame", &self.next_frame)
+            .finish()
+    }
+}
+
+impl Session {
+    fn new(settings: Settings, model: Arc<Model>, step: Step) -> Result<Self, Error> {
+        let resampler =
+            Resampler::new(settings.sample_rate).map_err(|e| Error::invalid(e.to_string()))?;
+        Ok(Self {
+            decoder: PcmDecoder::new(settings.encoding, settings.channels),
+            resampler,
+            // Columns up to 0 are silence and already in the step's ring.
+            columns: ColumnStream::new(Arc::clone(&model.stft), 1),
+            step: Some(step),
+            next_frame: 0,
+            resampled: 0,
+            mono: Vec::new(),
+            out: Vec::new(),
+            smooth_rotation: [0.0; 3],
+            smooth_weights: vec![0.0; model.expression_channels()],
+            settings,
+            model_name: model.name.as_str().into(),
+            model,
+            ended: false,
+        })
+    }
+
+    /// Audio in; nothing is kept from a chunk that fails.
+    pub fn feed(&mut self, pcm: &[u8]) -> Result<(), Error> {
+        self.mono.clear();
+        self.decoder
+            .decode(pcm, &mut self.mono)
+            .map_err(|e| Error::invalid(e.to_string()))?;
+        self.out.clear();
+        self.resampler.push(&self.mono, &mut self.out);
+        self.resampled += self.out.len() as u64;
+        self.columns.push(&self.out);
+        Ok(())
+    }
+
+    /// End of audio: flush the resampler and pad silence to the last owed frame's window.
+    pub fn end(&mut self) {
+        self.ended = true;
+        self.out.clear();
+        self.resampler.finish(self.resampled, &mut self.out);
+        self.resampled += self.out.len() as u64;
+        self.columns.push(&self.out);
+        let owed = self.owed();
+        if owed > 0 {
+            let need = clock::window_end(owed - 1, self.settings.fps);
+            let have = self.columns.available();
+            if need > have {
+                self.columns.push(&vec![0.0; (need - have) as usize]);
+            }
+        }
+    }
+
+    /// Frames owed for the audio received so far.
+    pub fn owed(&self) -> u64 {
+        clock::frame_count(
+            self.resampler.input_samples(),
+            self.settings.sample_rate,
+            self.settings.fps,
+        )
+    }
+
+    /// Whether the next frame can be made now.
+    pub fn frame_ready(&self) -> bool {
+        self.next_frame < self.owed()
+            && clock::window_end(self.next_frame, self.settings.fps) <= self.columns.available()
+    }
+
+    /// Takes the step for the next frame, with the new columns its window needs.
+    pub fn begin_frame(&mut self) -> Step {
+        let mut step = self
+            .step
+            .take()
+            .expect("a frame is begun only after the last one finished; this is a bug");
+        let last = clock::newest_column(self.next_frame, self.settings.fps);
+        let keep_from = last - WINDOW_COLUMNS as i64 + 1;
+        step.new_columns.clear();
+        if last >= self.columns.next_column() {
+            self.columns
+                .take_columns(last, keep_from, &mut step.new_columns);
+        }
+        debug_assert!(step.new_columns.len() <= WINDOW_COLUMNS * BINS);
+        step
+    }
+
+    /// Takes the step back from the engine and turns its outputs into the frame.
+    pub fn finish_frame(&mut self, step: Step, audio_arrived: Instant) -> FrameOut {
+        let a = self.settings.smoothing;
+        let (rot, weights) = if a > 0.0 && self.next_frame > 0 {
+            for (s, x) in self.smooth_rotation.iter_mut().zip(step.rotation) {
+                *s = a * *s + (1.0 - a) * x;
+            }
+            for (s, x) in self.smooth_weights.iter_mut().zip(&step.expression) {
+                *s = a * *s + (1.0 - a) * x;
+            }
+            (self.smooth_rotation, self.smooth_weights.clone())
+        } else {
+            self.smooth_rotation = step.rotation;
+            self.smooth_weights.copy_from_slice(&step.expression);
+            (step.rotation, step.expression.clone())
+        };
+        let frame = FrameOut {
+            index: self.next_frame,
+            timestamp: self.next_frame as f64 / self.settings.fps,
+            rotation: quaternion(rot),
+            weights,
+            audio_arrived,
+            model: Arc::clone(&self.model_name),
+        };
+        self.next_frame += 1;
+        self.step = Some(step);
+        frame
+    }
+
+    pub fn frames_made(&self) -> u64 {
+        self.next_frame
+    }
+
+    pub fn audio_seconds(&self) -> f64 {
+        self.resampler.input_samples() as f64 / f64::from(self.settings.sample_rate)
+    }
+}
+
+/// The rotation's 3 free parameters (the vector part) to a unit quaternion (w, x, y, z)
+/// with w >= 0. A vector part longer than 1 (tanh allows up to sqrt 3) is normalised:
+/// it is then a half-turn.
+pub fn quaternion(v: [f32; 3]) -> [f64; 4] {
+    let [x, y, z] = v.map(f64::from);
+    let n2 = x * x + y * y + z * z;
+    let (w, x, y, z) = if n2 > 1.0 {
+        let n = n2.sqrt();
+        (0.0, x / n, y / n, z / n)
+    } else {
+        ((1.0 - n2).sqrt(), x, y, z)
+    };
+    let norm = (w * w + x * x + y * y + z * z).sqrt();
+    [w / norm, x / norm, y / norm, z / norm]
+}
+
+/// How a session ended, for `facestream_sessions_total{outcome}`.
+fn outcome(e: &Error) -> &'static str {
+    match e.kind {
+        ErrorKind::InvalidArgument => "invalid",
+        ErrorKind::ResourceExhausted => "refused",
+        ErrorKind::Unavailable => "draining",
+        ErrorKind::Unauthenticated => "unauthenticated",
+        ErrorKind::Internal => "failed",
+    }
+}
+
+/// Outbound side of a session: frames and the final error go here. A closed channel
+/// means the client is gone.
+pub type Outbound = mpsc::Sender<Result<ServerMessage, Error>>;
+
+/// Why the driver stopped early without an error for the client.
+struct ClientGone;
+
+/// Runs one session from its first message to its end: validates the config, streams
+/// frames as audio arrives, flushes at end of audio (or when the server drains), and
+/// sends the error, if any, as the last message. Returns when the session is over.
+pub async fn drive<S>(service: Arc<Service>, transport: Transport, inbound: S, outbound: Outbound)
+where
+    S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
+{
+    let result = run(&service, transport, inbound, &outbound).await;
+    let label = match &result {
+        Ok(Ok(())) => "completed",
+        Ok(Err(e)) => outcome(e),
+        Err(ClientGone) => "cancelled",
+    };
+    ::metrics::counter!(m::SESSIONS_TOTAL, "transport" => transport.label(), "outcome" => label)
+        .increment(1);
+    if let Ok(Err(e)) = result {
+        ::metrics::counter!(m::ERRORS_TOTAL, "kind" => e.kind.label()).increment(1);
+        tracing::info!(transport = transport.label(), kind = e.kind.label(), error = %e.message, "session refused or failed");
+        let _ = outbound.send(Err(e)).await;
+    }
+}
+
+async fn send(outbound: &Outbound, msg: ServerMessage) -> Result<(), ClientGone> {
+    outbound.send(Ok(msg)).await.map_err(|_| ClientGone)
+}
+
+async fn run<S>(
+    service: &Arc<Service>,
+    transport: Transport,
+    mut inbound: S,
+    outbound: &Outbound,
+) -> Result<Result<(), Error>, ClientGone>
+where
+    S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
+{
+    let first = match tokio::time::timeout(service.limits.config_timeout, inbound.next()).await {
+        Err(_) => {
+            return Ok(Err(Error::invalid(format!(
+                "no config within {} s: the first message must be the session config",
+                service.limits.config_timeout.as_secs_f64()
+            ))))
+        }
+        Ok(None) => return Err(ClientGone),
+        Ok(Some(Err(e))) => return Ok(Err(e)),
+        Ok(Some(Ok(ClientMessage::Config(c)))) => c,
+        Ok(Some(Ok(ClientMessage::Audio(_)))) => {
+            return Ok(Err(Error::invalid(
+                "audio before config: the first message must be the session config",
+            )))
+        }
+        Ok(Some(Ok(ClientMessage::End))) => {
+            return Ok(Err(Error::invalid(
+                "end before config: the first message must be the session config",
+            )))
+        }
+    };
+    let permit = match service.admit() {
+        Ok(p) => p,
+        Err(e) => return Ok(Err(e)),
+    };
+    let settings = match validate(service, first) {
+        Ok(s) => s,
+        Err(e) => return Ok(Err(e)),
+    };
+    let model = Arc::clone(&service.models()[settings.model]);
+    let _admission = Admission::new(permit, transport, &model.name);
+    let step = service.engine().new_step(settings.model);
+    let mut session = match Session::new(settings, Arc::clone(&model), step) {
+        Ok(s) => s,
+        Err(e) => return Ok(Err(e)),
+    };
+    let id = uuid::Uuid::new_v4().to_string();
+    let span =
+        tracing::info_span!("session", %id, transport = transport.label(), model = %model.name);
+    let _enter = span.enter();
+    tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = %session.settings.label, "session started");
+    drop(_enter);
+    send(
+        outbound,
+        ServerMessage::Started(SessionStarted {
+            session_id: id,
+            model: model.name.clone(),
+            channels: Arc::clone(&model.channels),
+            fps: session.settings.fps,
+            look_ahead_ms: 0.0,
+            resampler_delay_ms: session.resampler.delay_seconds() * 1000.0,
+            sample_rate: session.settings.sample_rate,
+        }),
+    )
+    .await?;
+
+    let result = stream_frames(service, transport, &mut session, &mut inbound, outbound).await;
+    metrics_for(&session, transport);
+    let result = result?;
+    if result.is_ok() {
+        send(
+            outbound,
+            ServerMessage::Ended(SessionEnded {
+                frames: session.frames_made(),
+                audio_seconds: session.audio_seconds(),
+            }),
+        )
+        .await?;
+    }
+    span.in_scope(|| {
+        tracing::info!(
+            frames = session.frames_made(),
+            audio_seconds = session.audio_seconds(),
+            "session ended"
+        )
+    });
+    Ok(result)
+}
+
+fn metrics_for(session: &Session, transport: Transport) {
+    m::add_audio_seconds(
+        transport.label(),
+        &session.model.name,
+        session.audio_seconds(),
+    );
+}
+
+async fn stream_frames<S>(
+    service: &Arc<Service>,
+    transport: Transport,
+    session: &mut Session,
+    inbound: &mut S,
+    outbound: &Outbound,
+) -> Result<Result<(), Error>, ClientGone>
+where
+    S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
+{
+    let frames_counter = ::metrics::counter!(m::FRAMES_TOTAL, "transport" => transport.label(), "model" => session.model.name.clone());
+    loop {
+        let msg = tokio::select! {
+            biased;
+            _ = service.draining().cancelled() => None,
+            msg = tokio::time::timeout(service.limits.idle_timeout, inbound.next()) => match msg {
+                Err(_) => return Ok(Err(Error::invalid(format!(
+                    "no message for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64())))),
+                Ok(None) => return Err(ClientGone),
+                Ok(Some(m)) => Some(m),
+            },
+        };
+        let arrived = Instant::now();
+        match msg {
+            Some(Err(e)) => return Ok(Err(e)),
+            Some(Ok(ClientMessage::Config(_))) => {
+                return Ok(Err(Error::invalid(
+                    "a second config: a session takes exactly one, as its first message",
+                )))
+            }
+            Some(Ok(ClientMessage::Audio(pcm))) => {
+                if pcm.len() > service.limits.max_chunk_bytes {
+                    return Ok(Err(Error::invalid(format!(
+                        "audio chunk of {} bytes exceeds the limit of {} bytes",
+                        pcm.len(),
+                        service.limits.max_chunk_bytes
+                    ))));
+                }
+                if let Err(e) = session.feed(&pcm) {
+                    return Ok(Err(e));
+                }
+            }
+            // End of audio, or the server is draining: flush what is owed and end.
+            Some(Ok(ClientMessage::End)) | None => session.end(),
+        }
+        while session.frame_ready() {
+            let step = session.begin_frame();
+            let step = match service.engine().step(step).await {
+                Ok(s) => s,
+                Err(e) => return Ok(Err(e.into())),
+            };
+            let frame = session.finish_frame(step, arrived);
+            send(outbound, ServerMessage::Frame(frame)).await?;
+            frames_counter.increment(1);
+        }
+        if session.ended {
+            debug_assert_eq!(session.frames_made(), session.owed());
+            return Ok(Ok(()));
+        }
+    }
+}

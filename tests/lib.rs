@@ -1,1 +1,262 @@
+//! Helpers for the end-to-end tests: a real server on 127.0.0.1 port 0 (in process, or
+//! the real binary as a child process), real audio, and small raw clients for the cases
+//! the bundled client is too polite to produce (bad input).
 
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser as _;
+use facestream_server::config::Cli;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_owned()
+}
+
+pub fn default_model_dir() -> PathBuf {
+    repo_root().join("models").join("default")
+}
+
+/// A server running in this process on 127.0.0.1:0; shut down on drop.
+pub struct TestServer {
+    pub grpc: std::net::SocketAddr,
+    pub http: std::net::SocketAddr,
+    shutdown: Option<oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+}
+
+impl TestServer {
+    /// Starts with the default model and `extra` flags (e.g. `["--max-sessions", "2"]`).
+    pub async fn start(extra: &[&str]) -> anyhow::Result<Self> {
+        let mut args = vec!["facestream-server", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--workers", "1"];
+        let models = default_model_dir();
+        let models = models.to_str().expect("utf-8 path").to_owned();
+        if !extra.contains(&"--models") {
+            args.extend(["--models", &models]);
+        }
+        args.extend_from_slice(extra);
+        let cli = Cli::try_parse_from(&args)?;
+        let server = facestream_server::Server::build(&cli.serve)?;
+        let grpc = TcpListener::bind("127.0.0.1:0").await?;
+        let http = TcpListener::bind("127.0.0.1:0").await?;
+        let (grpc_addr, http_addr) = (grpc.local_addr()?, http.local_addr()?);
+        let (tx, rx) = oneshot::channel::<()>();
+        let task = tokio::spawn(server.run(grpc, http, async move {
+            let _ = rx.await;
+        }));
+        Ok(Self { grpc: grpc_addr, http: http_addr, shutdown: Some(tx), task: Some(task) })
+    }
+
+    pub fn grpc_target(&self) -> String {
+        format!("grpc://{}", self.grpc)
+    }
+
+    pub fn ws_target(&self) -> String {
+        format!("ws://{}/v1/animate", self.http)
+    }
+
+    pub fn http_url(&self, path: &str) -> String {
+        format!("http://{}{}", self.http, path)
+    }
+
+    /// Shuts down and waits (bounded) for the server to stop.
+    pub async fn stop(mut self) -> anyhow::Result<()> {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        let task = self.task.take().expect("stopped once");
+        tokio::time::timeout(Duration::from_secs(30), task).await.context("server did not stop within 30 s")??
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+    }
+}
+
+/// The real `facestream-server` binary as a child process on port 0; killed on drop.
+pub struct ChildServer {
+    pub child: Child,
+    pub grpc: String,
+    pub http: String,
+}
+
+impl ChildServer {
+    pub fn spawn(extra: &[&str]) -> anyhow::Result<Self> {
+        let bin = binary("facestream-server");
+        let mut child = Command::new(&bin)
+            .args(["--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("cannot start {}", bin.display()))?;
+        let stderr = child.stderr.take().expect("piped");
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            let mut grpc = None;
+            let mut http = None;
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                if let Some(a) = line.split("grpc listening on ").nth(1) {
+                    grpc = Some(a.trim().to_owned());
+                }
+                if let Some(a) = line.split("http listening on ").nth(1) {
+                    http = Some(a.trim().to_owned());
+                }
+                if let (Some(g), Some(h)) = (&grpc, &http) {
+                    let _ = tx.send((g.clone(), h.clone()));
+                    grpc = None;
+                }
+            }
+        });
+        let (grpc, http) = rx.recv_timeout(Duration::from_secs(60)).context("the server did not log its listening addresses within 60 s")?;
+        Ok(Self { child, grpc, http })
+    }
+}
+
+impl Drop for ChildServer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A binary of this workspace, from the same target directory as the test.
+pub fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    let dir = exe.parent().and_then(|p| p.parent()).expect("target/<profile>/deps");
+    dir.join(name)
+}
+
+/// Speech from espeak-ng, resampled by sox to `rate`, as a WAV path in `dir`.
+pub fn espeak_wav(dir: &Path, text: &str, rate: u32) -> anyhow::Result<PathBuf> {
+    let raw = dir.join("espeak.wav");
+    let out = dir.join(format!("speech-{rate}.wav"));
+    let st = Command::new("espeak-ng").args(["-w"]).arg(&raw).arg(text).status().context("espeak-ng is needed (apt-get install espeak-ng)")?;
+    anyhow::ensure!(st.success(), "espeak-ng failed");
+    let st = Command::new("sox").arg(&raw).args(["-r", &rate.to_string(), "-b", "16"]).arg(&out).status().context("sox is needed (apt-get install sox)")?;
+    anyhow::ensure!(st.success(), "sox failed");
+    Ok(out)
+}
+
+pub fn tempdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("facestream-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+/// A copy of the default model with only its window graph listed.
+pub fn window_only_model(dir: &Path) -> anyhow::Result<PathBuf> {
+    let src = default_model_dir();
+    let dst = dir.join("window-only");
+    std::fs::create_dir_all(&dst)?;
+    std::fs::copy(src.join("window.onnx"), dst.join("window.onnx"))?;
+    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src.join("manifest.json"))?)?;
+    m["name"] = "window-only".into();
+    m["graphs"].as_object_mut().expect("graphs object").retain(|k, _| k == "window");
+    std::fs::write(dst.join("manifest.json"), serde_json::to_string_pretty(&m)?)?;
+    Ok(dst)
+}
+
+/// Sends `requests` as one Animate call and collects the responses and the final status
+/// (None when the stream ended cleanly).
+pub async fn grpc_raw(
+    addr: std::net::SocketAddr,
+    requests: Vec<facestream_proto::v1::AnimateRequest>,
+) -> anyhow::Result<(Vec<facestream_proto::v1::AnimateResponse>, Option<tonic::Status>)> {
+    use facestream_proto::v1::face_animation_client::FaceAnimationClient;
+    let mut client = FaceAnimationClient::connect(format!("http://{addr}")).await?.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20);
+    let stream = futures::stream::iter(requests);
+    let mut out = vec![];
+    let mut resp = match client.animate(stream).await {
+        Ok(r) => r.into_inner(),
+        Err(s) => return Ok((out, Some(s))),
+    };
+    loop {
+        match tokio::time::timeout(Duration::from_secs(30), resp.message()).await.context("no response within 30 s")? {
+            Ok(Some(m)) => out.push(m),
+            Ok(None) => return Ok((out, None)),
+            Err(s) => return Ok((out, Some(s))),
+        }
+    }
+}
+
+/// Sends `messages` on a WebSocket session; returns the text messages received and the
+/// close code (None if the connection dropped without one).
+pub async fn ws_raw(url: &str, messages: Vec<tokio_tungstenite::tungstenite::Message>) -> anyhow::Result<(Vec<String>, Option<u16>)> {
+    use futures::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let (mut ws, _) = tokio_tungstenite::connect_async(url).await?;
+    for m in messages {
+        if ws.send(m).await.is_err() {
+            break;
+        }
+    }
+    let mut texts = vec![];
+    loop {
+        match tokio::time::timeout(Duration::from_secs(30), ws.next()).await.context("no message within 30 s")? {
+            Some(Ok(Message::Text(t))) => texts.push(t.to_string()),
+            Some(Ok(Message::Close(f))) => return Ok((texts, f.map(|f| u16::from(f.code)))),
+            Some(Ok(_)) => {}
+            Some(Err(_)) | None => return Ok((texts, None)),
+        }
+    }
+}
+
+/// A minimal HTTP/1.1 GET over a fresh connection: (status, body).
+pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> anyhow::Result<(u16, String)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await?;
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes()).await?;
+    let mut buf = Vec::new();
+    tokio::time::timeout(Duration::from_secs(10), s.read_to_end(&mut buf)).await??;
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let status: u16 = text.split_whitespace().nth(1).context("no status line")?.parse()?;
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default();
+    // Bodies may be chunked; tests only look for substrings, so strip the chunk sizes.
+    let body = if text.to_ascii_lowercase().contains("transfer-encoding: chunked") { dechunk(&body) } else { body };
+    Ok((status, body))
+}
+
+fn dechunk(body: &str) -> String {
+    let mut out = String::new();
+    let mut rest = body;
+    while let Some((size, tail)) = rest.split_once("\r\n") {
+        let n = usize::from_str_radix(size.trim(), 16).unwrap_or(0);
+        if n == 0 || tail.len() < n {
+            break;
+        }
+        out.push_str(&tail[..n]);
+        rest = tail[n..].strip_prefix("\r\n").unwrap_or(&tail[n..]);
+    }
+    out
+}
+
+pub fn s16_bytes(samples: &[f32]) -> Vec<u8> {
+    samples.iter().flat_map(|s| ((s.clamp(-1.0, 1.0) * 32767.0) as i16).to_le_bytes()).collect()
+}
+
+pub fn config_request(rate: u32, encoding: facestream_proto::v1::AudioEncoding) -> facestream_proto::v1::AnimateRequest {
+    use facestream_proto::v1 as pb;
+    pb::AnimateRequest {
+        kind: Some(pb::animate_request::Kind::Config(pb::SessionConfig { sample_rate: rate, encoding: encoding as i32, ..Default::default() })),
+    }
+}
+
+pub fn audio_request(pcm: Vec<u8>) -> facestream_proto::v1::AnimateRequest {
+    use facestream_proto::v1 as pb;
+    pb::AnimateRequest { kind: Some(pb::animate_request::Kind::Audio(pb::AudioChunk { pcm })) }
+}
+
+pub fn end_request() -> facestream_proto::v1::AnimateRequest {
+    use facestream_proto::v1 as pb;
+    pb::AnimateRequest { kind: Some(pb::animate_request::Kind::End(pb::EndOfAudio {})) }
+}

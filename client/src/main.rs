@@ -1,1 +1,298 @@
-fn main() {}
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use facestream_client::audio::{self, Pcm};
+use facestream_client::capacity::{self, CapacityOptions};
+use facestream_client::conn::ClientConfig;
+use facestream_client::load::{self, LoadOptions};
+use facestream_client::report::{self, Percentiles};
+use facestream_client::session::{self, SessionOptions};
+use facestream_client::Target;
+
+/// Stream audio to a facestream server, load-test it, and find its capacity.
+#[derive(Debug, Parser)]
+#[command(name = "facestream-client", version)]
+struct Cli {
+    #[command(flatten)]
+    common: Common,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Clone, Args)]
+struct Common {
+    /// Server: grpc://HOST:PORT or ws://HOST:PORT/v1/animate.
+    #[arg(long, global = true, env = "FACESTREAM_TARGET", default_value = "grpc://127.0.0.1:50051")]
+    target: Target,
+    /// Video frames per second to ask for.
+    #[arg(long, global = true, default_value_t = 30.0)]
+    fps: f64,
+    /// Audio per chunk, in milliseconds.
+    #[arg(long, global = true, default_value_t = 20.0)]
+    chunk_ms: f64,
+    /// Model name (default: the server's default).
+    #[arg(long, global = true, default_value = "")]
+    model: String,
+    /// API key, sent as `authorization: Bearer KEY`.
+    #[arg(long, global = true, env = "FACESTREAM_API_KEY")]
+    api_key: Option<String>,
+    /// WebSocket: ask for binary protobuf frames instead of JSON.
+    #[arg(long, global = true)]
+    protobuf_frames: bool,
+    /// Print the summary as JSON on stdout.
+    #[arg(long, global = true)]
+    json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Stream one file and write the frames it gets back.
+    Stream(StreamArgs),
+    /// Many real-time sessions at once; fails (exit 1) on errors or a p99 over the bound.
+    Load(LoadArgs),
+    /// Find the most real-time sessions the server holds within a p99 bound.
+    Capacity(CapacityArgs),
+}
+
+#[derive(Debug, Args)]
+struct StreamArgs {
+    /// WAV file (any rate, any channels), or raw s16le with --raw-rate.
+    file: PathBuf,
+    /// Treat FILE as raw s16le at this rate.
+    #[arg(long)]
+    raw_rate: Option<u32>,
+    /// Channels of raw input.
+    #[arg(long, default_value_t = 1)]
+    raw_channels: u32,
+    /// Send as fast as possible instead of in real time.
+    #[arg(long)]
+    fast: bool,
+    /// Write frames here: .csv for CSV, anything else JSON lines; `-` is stdout.
+    #[arg(short, long)]
+    output: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Args)]
+struct LoadArgs {
+    /// Concurrent sessions.
+    #[arg(long, default_value_t = 10)]
+    sessions: usize,
+    /// Seconds of audio each session streams (in real time).
+    #[arg(long, default_value_t = 10.0)]
+    duration: f64,
+    /// Sessions started per second while ramping up (0: all at once).
+    #[arg(long, default_value_t = 50.0)]
+    ramp: f64,
+    /// Audio to stream, looped to the duration (default: a generated speech-like signal).
+    #[arg(long)]
+    audio: Option<PathBuf>,
+    /// Sample rate of the generated signal.
+    #[arg(long, default_value_t = 16_000)]
+    rate: u32,
+    /// Errors (refused or failed sessions, missing or duplicated frames) allowed before exit 1.
+    #[arg(long, default_value_t = 0)]
+    max_errors: u64,
+    /// Exit 1 when the server's p99 frame latency exceeds this many milliseconds.
+    #[arg(long)]
+    p99_ms: Option<f64>,
+    /// No progress line.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Args)]
+struct CapacityArgs {
+    #[command(flatten)]
+    load: LoadArgs,
+    /// First session count tried.
+    #[arg(long, default_value_t = 10)]
+    start: usize,
+    /// Session count added per step.
+    #[arg(long, default_value_t = 10)]
+    step: usize,
+    /// Largest session count tried.
+    #[arg(long, default_value_t = 1000)]
+    max: usize,
+    /// Bisect between the last passing and the first failing step.
+    #[arg(long)]
+    bisect: bool,
+    /// p99 bound on the server's frame latency, ms.
+    #[arg(long = "bound-ms", default_value_t = 10.0)]
+    bound_ms: f64,
+    /// Write the curve as an SVG plot here.
+    #[arg(long, default_value = "capacity.svg")]
+    plot: PathBuf,
+}
+
+fn client_config(c: &Common, pcm: &Pcm) -> ClientConfig {
+    ClientConfig {
+        sample_rate: pcm.rate,
+        channels: pcm.channels,
+        float: false,
+        fps: c.fps,
+        model: c.model.clone(),
+        smoothing: 0.0,
+        protobuf_frames: c.protobuf_frames,
+        api_key: c.api_key.clone(),
+    }
+}
+
+fn load_audio(a: &LoadArgs) -> anyhow::Result<Pcm> {
+    let base = match &a.audio {
+        Some(p) => audio::read(p, None)?,
+        None => audio::speech_like(a.rate, a.duration.min(30.0), 7),
+    };
+    Ok(base.looped(a.duration))
+}
+
+fn load_options(c: &Common, a: &LoadArgs, pcm: &Pcm) -> LoadOptions {
+    LoadOptions {
+        session: SessionOptions { target: c.target.clone(), config: client_config(c, pcm), chunk_ms: c.chunk_ms, realtime: true },
+        sessions: a.sessions,
+        ramp_per_second: a.ramp,
+        progress: !a.quiet,
+    }
+}
+
+async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
+    let pcm = audio::read(&a.file, a.raw_rate.map(|r| (r, a.raw_channels)))?;
+    let opts = SessionOptions { target: c.target.clone(), config: client_config(c, &pcm), chunk_ms: c.chunk_ms, realtime: !a.fast };
+    let mut out: Option<Box<dyn Write>> = match &a.output {
+        None => None,
+        Some(p) if p.as_os_str() == "-" => Some(Box::new(std::io::stdout())),
+        Some(p) => Some(Box::new(std::io::BufWriter::new(std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?))),
+    };
+    let csv = a.output.as_ref().is_some_and(|p| p.extension().is_some_and(|e| e == "csv"));
+    let mut header_done = false;
+    let mut write_err = None;
+    let r = session::run(&opts, &pcm, |f| {
+        let Some(w) = out.as_mut() else { return };
+        let res = if csv {
+            let mut line = String::new();
+            if !header_done {
+                header_done = true;
+                line += "index,timestamp,qw,qx,qy,qz";
+                for i in 0..f.weights.len() {
+                    line += &format!(",w{i}");
+                }
+                line += "\n";
+            }
+            line += &format!("{},{},{},{},{},{}", f.index, f.timestamp, f.rotation[0], f.rotation[1], f.rotation[2], f.rotation[3]);
+            for v in &f.weights {
+                line += &format!(",{v}");
+            }
+            writeln!(w, "{line}")
+        } else {
+            let v = serde_json::json!({"index": f.index, "timestamp": f.timestamp, "rotation": f.rotation, "weights": f.weights, "server_latency": f.server_latency});
+            writeln!(w, "{v}")
+        };
+        if let Err(e) = res {
+            write_err.get_or_insert(e);
+        }
+    })
+    .await;
+    if let Some(w) = out.as_mut() {
+        w.flush()?;
+    }
+    if let Some(e) = write_err {
+        return Err(e).context("writing frames");
+    }
+    let rep = load::summarize(&c.target.to_string(), 1, std::slice::from_ref(&r), 0.0);
+    let mut e2e = report::histogram();
+    r.end_to_end.iter().for_each(|v| report::record(&mut e2e, *v));
+    let summary = serde_json::json!({
+        "session_id": r.session_id, "frames_expected": r.expected, "frames_received": r.indices.len(),
+        "frames_missing": r.missing(), "frames_duplicated": r.duplicated(), "audio_seconds": pcm.seconds(),
+        "time_to_first_frame_ms": r.first_frame.map(|v| v * 1000.0), "end_to_end": Percentiles::of(&e2e),
+        "server": rep.server, "error": r.error,
+    });
+    if c.json {
+        println!("{summary}");
+    } else {
+        eprintln!(
+            "stream: {} frames of {} expected for {:.2} s of audio; first frame after {:.1} ms\nend-to-end  {}\nserver      {}",
+            r.indices.len(),
+            r.expected,
+            pcm.seconds(),
+            r.first_frame.unwrap_or(f64::NAN) * 1000.0,
+            Percentiles::of(&e2e).row(),
+            rep.server.row()
+        );
+        if let Some(e) = &r.error {
+            eprintln!("error: {e}");
+        }
+    }
+    Ok(r.error.is_none() && r.missing() == 0 && r.duplicated() == 0)
+}
+
+async fn run(cli: Cli) -> anyhow::Result<bool> {
+    let c = &cli.common;
+    anyhow::ensure!(c.chunk_ms > 0.0 && c.chunk_ms <= 10_000.0, "--chunk-ms must be in (0, 10000]");
+    match &cli.command {
+        Command::Stream(a) => stream(c, a).await,
+        Command::Load(a) => {
+            let pcm = load_audio(a)?;
+            let rep = load::run(&load_options(c, a, &pcm), &pcm).await;
+            if c.json {
+                println!("{}", serde_json::to_string_pretty(&rep)?);
+            } else {
+                print!("{}", rep.human());
+            }
+            let mut ok = rep.error_count() <= a.max_errors;
+            if let Some(bound) = a.p99_ms {
+                if rep.server.p99_ms > bound {
+                    eprintln!("server p99 {:.2} ms exceeds the bound of {bound} ms", rep.server.p99_ms);
+                    ok = false;
+                }
+            }
+            if rep.error_count() > a.max_errors {
+                eprintln!("{} errors exceed the allowed {}", rep.error_count(), a.max_errors);
+            }
+            Ok(ok)
+        }
+        Command::Capacity(a) => {
+            let pcm = load_audio(&a.load)?;
+            let mut lo = load_options(c, &a.load, &pcm);
+            lo.progress = false;
+            let opts = CapacityOptions { load: lo, start: a.start, step: a.step, max: a.max, p99_ms: a.bound_ms, bisect: a.bisect };
+            let quiet = a.load.quiet;
+            let rep = capacity::run(&opts, &pcm, |p| {
+                if !quiet {
+                    eprintln!(
+                        "capacity: {} sessions: server p99 {:.2} ms, end-to-end p99 {:.2} ms, {} errors -> {}",
+                        p.sessions,
+                        p.server_p99_ms,
+                        p.end_to_end_p99_ms,
+                        p.errors,
+                        if p.pass { "pass" } else { "fail" }
+                    )
+                }
+            })
+            .await;
+            std::fs::write(&a.plot, rep.svg()).with_context(|| format!("cannot write {}", a.plot.display()))?;
+            if c.json {
+                println!("{}", serde_json::to_string_pretty(&rep)?);
+            } else {
+                print!("{}", rep.table());
+                println!("plot: {}", a.plot.display());
+            }
+            Ok(rep.capacity > 0)
+        }
+    }
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli).await {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(1),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,308 @@
+//! One connection to a server, either transport, as channels: [`Outgoing`] audio in,
+//! [`Event`]s out, each stamped with the instant it was received.
+
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use facestream_proto::v1 as pb;
+use futures::{SinkExt, StreamExt};
+use prost::Message as _;
+use tokio::sync::mpsc;
+use tokio_tungstenite::tungstenite::{self, client::IntoClientRequest, Message};
+
+/// Where to connect: `grpc://HOST:PORT` or `ws://HOST:PORT/v1/animate`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Target {
+    Grpc(String),
+    WebSocket(String),
+}
+
+impl std::str::FromStr for Target {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        let url = url::Url::parse(s).with_context(|| format!("--target {s:?} is not a URL"))?;
+        match url.scheme() {
+            "grpc" | "http" => Ok(Target::Grpc(format!(
+                "http://{}:{}",
+                url.host_str().context("--target needs a host")?,
+                url.port().unwrap_or(50051)
+            ))),
+            "ws" => {
+                let mut u = url.clone();
+                if u.path() == "/" || u.path().is_empty() {
+                    u.set_path("/v1/animate");
+                }
+                Ok(Target::WebSocket(u.to_string()))
+            }
+            "grpcs" | "https" | "wss" => bail!("TLS targets ({s}) are not supported by this build yet; use grpc:// or ws://"),
+            other => bail!("--target scheme {other:?} is not grpc:// or ws://"),
+        }
+    }
+}
+
+impl std::fmt::Display for Target {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Target::Grpc(u) => write!(f, "{}", u.replacen("http://", "grpc://", 1)),
+            Target::WebSocket(u) => write!(f, "{u}"),
+        }
+    }
+}
+
+/// What the client sends after the config.
+#[derive(Debug)]
+pub enum Outgoing {
+    Audio(Vec<u8>),
+    End,
+}
+
+/// One received frame.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub index: u64,
+    pub timestamp: f64,
+    pub rotation: [f64; 4],
+    pub weights: Vec<f32>,
+    /// The server's own latency for this frame, seconds.
+    pub server_latency: f64,
+}
+
+#[derive(Debug, Clone)]
+pub enum Event {
+    Started { session_id: String, model: String, channels: Vec<String>, fps: f64, resampler_delay_ms: f64 },
+    Frame(Frame),
+    Ended { frames: u64, audio_seconds: f64 },
+    /// A gRPC status or a WebSocket error message / close code.
+    Error { code: String, message: String },
+    /// The connection ended without `Ended` or an error.
+    Closed,
+}
+
+/// Session settings the client sends as its config.
+#[derive(Debug, Clone)]
+pub struct ClientConfig {
+    pub sample_rate: u32,
+    pub channels: u32,
+    /// f32le when true, s16le otherwise.
+    pub float: bool,
+    pub fps: f64,
+    pub model: String,
+    pub smoothing: f32,
+    /// WebSocket only: ask for binary protobuf frames.
+    pub protobuf_frames: bool,
+    /// Sent as `authorization: Bearer …` when set.
+    pub api_key: Option<String>,
+}
+
+pub struct Conn {
+    pub tx: mpsc::Sender<Outgoing>,
+    pub rx: mpsc::Receiver<(Instant, Event)>,
+}
+
+fn pb_config(c: &ClientConfig) -> pb::SessionConfig {
+    pb::SessionConfig {
+        sample_rate: c.sample_rate,
+        encoding: if c.float { pb::AudioEncoding::PcmF32le } else { pb::AudioEncoding::PcmS16le } as i32,
+        channels: c.channels,
+        fps: c.fps,
+        model: c.model.clone(),
+        rig: pb::OutputRig::Facewarehouse46 as i32,
+        smoothing: c.smoothing,
+        frame_encoding: if c.protobuf_frames { pb::FrameEncoding::Protobuf } else { pb::FrameEncoding::Json } as i32,
+        client_label: "facestream-client".into(),
+    }
+}
+
+fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
+    use pb::animate_response::Kind;
+    Some(match r.kind? {
+        Kind::Started(s) => Event::Started {
+            session_id: s.session_id,
+            model: s.model,
+            channels: s.channels,
+            fps: s.fps,
+            resampler_delay_ms: s.resampler_delay_ms,
+        },
+        Kind::Frame(f) => {
+            let q = f.rotation.unwrap_or_default();
+            Event::Frame(Frame {
+                index: f.index,
+                timestamp: f.timestamp,
+                rotation: [q.w, q.x, q.y, q.z],
+                weights: f.weights,
+                server_latency: f.latency,
+            })
+        }
+        Kind::Ended(e) => Event::Ended { frames: e.frames, audio_seconds: e.audio_seconds },
+    })
+}
+
+fn from_json(text: &str) -> anyhow::Result<Event> {
+    let v: serde_json::Value = serde_json::from_str(text).context("server sent text that is not JSON")?;
+    let f64_of = |k: &str| v[k].as_f64().unwrap_or_default();
+    Ok(match v["type"].as_str().unwrap_or_default() {
+        "started" => Event::Started {
+            session_id: v["session_id"].as_str().unwrap_or_default().into(),
+            model: v["model"].as_str().unwrap_or_default().into(),
+            channels: serde_json::from_value(v["channels"].clone()).unwrap_or_default(),
+            fps: f64_of("fps"),
+            resampler_delay_ms: f64_of("resampler_delay_ms"),
+        },
+        "frame" => {
+            let r = &v["rotation"];
+            Event::Frame(Frame {
+                index: v["index"].as_u64().context("frame without index")?,
+                timestamp: f64_of("timestamp"),
+                rotation: ["w", "x", "y", "z"].map(|k| r[k].as_f64().unwrap_or_default()),
+                weights: serde_json::from_value(v["weights"].clone()).context("frame weights")?,
+                server_latency: f64_of("latency"),
+            })
+        }
+        "ended" => Event::Ended { frames: v["frames"].as_u64().unwrap_or_default(), audio_seconds: f64_of("audio_seconds") },
+        "error" => Event::Error {
+            code: v["code"].as_str().unwrap_or_default().into(),
+            message: v["message"].as_str().unwrap_or_default().into(),
+        },
+        other => bail!("server sent a message of unknown type {other:?}"),
+    })
+}
+
+/// Connects and sends the config; the returned channels carry the rest.
+pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn> {
+    let (tx, mut out_rx) = mpsc::channel::<Outgoing>(64);
+    let (ev_tx, rx) = mpsc::channel::<(Instant, Event)>(1024);
+    match target {
+        Target::Grpc(uri) => {
+            let channel = tonic::transport::Endpoint::from_shared(uri.clone())?
+                .connect()
+                .await
+                .with_context(|| format!("cannot connect to {target}"))?;
+            let mut client = pb::face_animation_client::FaceAnimationClient::new(channel)
+                .max_decoding_message_size(16 << 20)
+                .max_encoding_message_size(16 << 20);
+            let first = pb::AnimateRequest { kind: Some(pb::animate_request::Kind::Config(pb_config(config))) };
+            let requests = async_stream(first, move |tx: mpsc::Sender<pb::AnimateRequest>| async move {
+                while let Some(o) = out_rx.recv().await {
+                    let kind = match o {
+                        Outgoing::Audio(pcm) => pb::animate_request::Kind::Audio(pb::AudioChunk { pcm }),
+                        Outgoing::End => pb::animate_request::Kind::End(pb::EndOfAudio {}),
+                    };
+                    if tx.send(pb::AnimateRequest { kind: Some(kind) }).await.is_err() {
+                        return;
+                    }
+                }
+            });
+            let mut request = tonic::Request::new(requests);
+            if let Some(key) = &config.api_key {
+                request.metadata_mut().insert("authorization", format!("Bearer {key}").parse()?);
+            }
+            let response = client.animate(request).await;
+            tokio::spawn(async move {
+                let mut stream = match response {
+                    Ok(r) => r.into_inner(),
+                    Err(status) => {
+                        let _ = ev_tx.send((Instant::now(), status_event(&status))).await;
+                        return;
+                    }
+                };
+                loop {
+                    let ev = match stream.message().await {
+                        Ok(Some(r)) => match from_pb(r) {
+                            Some(e) => e,
+                            None => continue,
+                        },
+                        Ok(None) => {
+                            let _ = ev_tx.send((Instant::now(), Event::Closed)).await;
+                            return;
+                        }
+                        Err(status) => {
+                            let _ = ev_tx.send((Instant::now(), status_event(&status))).await;
+                            return;
+                        }
+                    };
+                    if ev_tx.send((Instant::now(), ev)).await.is_err() {
+                        return;
+                    }
+                }
+            });
+        }
+        Target::WebSocket(url) => {
+            let mut request = url.as_str().into_client_request()?;
+            if let Some(key) = &config.api_key {
+                request.headers_mut().insert("authorization", format!("Bearer {key}").parse()?);
+            }
+            let (socket, _) = tokio_tungstenite::connect_async(request).await.with_context(|| format!("cannot connect to {target}"))?;
+            let (mut sink, mut stream) = socket.split();
+            let c = config;
+            let cfg = serde_json::json!({
+                "type": "config", "sample_rate": c.sample_rate, "encoding": if c.float { "pcm_f32le" } else { "pcm_s16le" },
+                "channels": c.channels, "fps": c.fps, "model": c.model, "smoothing": c.smoothing,
+                "frame_encoding": if c.protobuf_frames { "protobuf" } else { "json" }, "client_label": "facestream-client",
+            });
+            sink.send(Message::text(cfg.to_string())).await?;
+            tokio::spawn(async move {
+                while let Some(o) = out_rx.recv().await {
+                    let msg = match o {
+                        Outgoing::Audio(pcm) => Message::binary(pcm),
+                        Outgoing::End => Message::text(r#"{"type":"end"}"#),
+                    };
+                    if sink.send(msg).await.is_err() {
+                        return;
+                    }
+                }
+            });
+            tokio::spawn(async move {
+                let mut errored = false;
+                while let Some(msg) = stream.next().await {
+                    let now = Instant::now();
+                    let ev = match msg {
+                        Ok(Message::Text(t)) => match from_json(t.as_str()) {
+                            Ok(e) => e,
+                            Err(e) => Event::Error { code: "CLIENT".into(), message: e.to_string() },
+                        },
+                        Ok(Message::Binary(b)) => match pb::AnimateResponse::decode(b.as_ref()) {
+                            Ok(r) => match from_pb(r) {
+                                Some(e) => e,
+                                None => continue,
+                            },
+                            Err(e) => Event::Error { code: "CLIENT".into(), message: format!("bad protobuf frame: {e}") },
+                        },
+                        Ok(Message::Close(frame)) => {
+                            if let Some(f) = frame {
+                                let code = u16::from(f.code);
+                                if code != 1000 && !errored {
+                                    let _ = ev_tx.send((now, Event::Error { code: format!("close {code}"), message: f.reason.to_string() })).await;
+                                }
+                            }
+                            break;
+                        }
+                        Ok(_) => continue,
+                        Err(tungstenite::Error::ConnectionClosed) => break,
+                        Err(e) => Event::Error { code: "TRANSPORT".into(), message: e.to_string() },
+                    };
+                    errored |= matches!(ev, Event::Error { .. });
+                    if ev_tx.send((now, ev)).await.is_err() {
+                        return;
+                    }
+                }
+                let _ = ev_tx.send((Instant::now(), Event::Closed)).await;
+            });
+        }
+    }
+    Ok(Conn { tx, rx })
+}
+
+fn status_event(status: &tonic::Status) -> Event {
+    Event::Error { code: format!("{:?}", status.code()), message: status.message().to_owned() }
+}
+
+/// A request stream that yields `first` and then whatever `fill` sends.
+fn async_stream<F, Fut>(first: pb::AnimateRequest, fill: F) -> impl futures::Stream<Item = pb::AnimateRequest> + Send + 'static
+where
+    F: FnOnce(mpsc::Sender<pb::AnimateRequest>) -> Fut + Send + 'static,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = mpsc::channel(64);
+    tokio::spawn(fill(tx));
+    futures::stream::once(async move { first }).chain(tokio_stream::wrappers::ReceiverStream::new(rx))
+}

@@ -1,0 +1,1 @@
+"""facestream's model side: the paper's network, features, corpus, training, export."""

@@ -1,0 +1,128 @@
+"""`python -m facestream_train …`: corpus, train, export, evaluate, vectors, pipeline."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import corpus, evaluate, export, features, vectors
+from .train import load_trained, train
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def speech_sample() -> np.ndarray | None:
+    try:
+        audio, rate, _ = corpus.synthesize(0, "neutral", "Kids are talking by the door.")
+        return corpus.to_44k(audio, rate)
+    except (OSError, subprocess.CalledProcessError, RuntimeError) as e:
+        log(f"no speech for the test vectors ({e}); using synthetic signals only")
+        return None
+
+
+def pipeline(args) -> int:
+    work = Path(args.work)
+    cdir = work / "corpus"
+    torch.set_num_threads(args.threads)
+    if args.small:
+        actors, per_emotion, silences = [0, corpus.HELD_OUT[0]], 1, 4
+    else:
+        actors, per_emotion, silences = None, args.sentences_per_emotion, 24
+    if not (cdir / "index.json").exists() or args.regenerate:
+        t = time.time()
+        recs = corpus.generate(cdir, seed=args.seed, sentences_per_emotion=per_emotion, actors=actors,
+                               silences=silences, progress=log)
+        log(f"corpus: {len(recs)} utterances, {sum(r.seconds for r in recs) / 60:.1f} min of audio in {time.time() - t:.0f} s")
+    index, records = corpus.load(cdir)
+    epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
+    nets, runs = {}, {}
+    for arch in args.archs.split(","):
+        run = train(arch, cdir, work / "runs" / arch, epochs=epochs[arch], seed=args.seed,
+                    max_utterances=args.max_utterances, progress=log)
+        nets[arch], runs[arch] = run["net"], run
+    log("evaluating")
+    test = evaluate.evaluate(nets, cdir, "test")
+    trainerr = evaluate.evaluate(nets, cdir, "train")
+    table = evaluate.tables(test, trainerr)
+    print(table)
+    (work / "EVALUATION.md").write_text(table + "\n")
+    audio_min = sum(r["seconds"] for r in records) / 60
+    for arch, net in nets.items():
+        name = args.name if arch == "gru" else f"{args.name}-{arch}"
+        out = (Path(args.models_out) / name) if arch == "gru" or args.export_all else (work / "export" / name)
+        if out.exists():
+            shutil.rmtree(out)
+        extra = {
+            "training": {
+                "data": "synthetic RAVDESS-shaped corpus (flite + espeak-ng voices, rule-based face teacher); see training/README.md",
+                "corpus_seed": index["seed"], "seed": args.seed, "utterances": runs[arch]["train_utterances"],
+                "train_frames": runs[arch]["train_frames"], "corpus_minutes": round(audio_min, 2),
+                "epochs": runs[arch]["state"]["epoch"], "train_seconds": round(runs[arch]["state"]["seconds"], 1),
+                "loss": "squared error + 1.0 x squared error of frame-to-frame differences", "optimizer": "AdamW lr 1e-3 cosine",
+                "held_out_actors": list(corpus.HELD_OUT), "command": " ".join(sys.argv),
+            },
+            "evaluation": {"held_out": test[arch], "train": {k: trainerr[arch][k] for k in ("expression_mse", "rotation_mse", "jitter")},
+                           "teacher_jitter": test["teacher_jitter"]},
+        }
+        export.export(net, out, name, extra)
+        parity = export.check(net, out)
+        manifest = json.loads((out / "manifest.json").read_text())
+        manifest["evaluation"]["parity"] = parity
+        export.write_manifest(out, manifest)
+        log(f"exported {arch} to {out}: parity {parity}")
+        if arch == "gru":
+            vectors.write(out, speech_sample())
+            log(f"test vectors written to {out / 'test_vectors.json'}")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="facestream_train", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    pp = sub.add_parser("pipeline", help="corpus -> train -> evaluate -> export -> parity -> test vectors")
+    pp.add_argument("--work", default="training/work", help="corpus, checkpoints and reports go here")
+    pp.add_argument("--models-out", default="models", help="the GRU model is exported here as NAME")
+    pp.add_argument("--name", default="default")
+    pp.add_argument("--archs", default="gru,static,lstm")
+    pp.add_argument("--epochs", type=int, default=12, help="epochs of the CNN+GRU model")
+    pp.add_argument("--epochs-other", type=int, default=6, help="epochs of CNN-static and CNN+LSTM")
+    pp.add_argument("--sentences-per-emotion", type=int, default=4)
+    pp.add_argument("--max-utterances", type=int, default=None)
+    pp.add_argument("--seed", type=int, default=0)
+    pp.add_argument("--threads", type=int, default=2)
+    pp.add_argument("--small", action="store_true", help="tiny corpus and run, for tests")
+    pp.add_argument("--regenerate", action="store_true")
+    pp.add_argument("--export-all", action="store_true", help="export static and lstm next to the GRU model too")
+    pc = sub.add_parser("corpus", help="generate the synthetic corpus only")
+    pc.add_argument("--out", required=True)
+    pc.add_argument("--seed", type=int, default=0)
+    pc.add_argument("--sentences-per-emotion", type=int, default=4)
+    pr = sub.add_parser("ravdess", help="convert a RAVDESS-layout folder with tracked targets")
+    pr.add_argument("root")
+    pr.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    if args.cmd == "pipeline":
+        return pipeline(args)
+    if args.cmd == "corpus":
+        recs = corpus.generate(Path(args.out), seed=args.seed, sentences_per_emotion=args.sentences_per_emotion, progress=log)
+        log(f"{len(recs)} utterances")
+        return 0
+    if args.cmd == "ravdess":
+        recs = corpus.load_ravdess(Path(args.root), Path(args.out))
+        log(f"{len(recs)} utterances")
+        return 0
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

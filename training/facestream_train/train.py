@@ -1,0 +1,123 @@
+"""Training with the column trick and truncated back-propagation through time.
+
+Each batch holds whole utterances. Conv1-5 run once over all of an utterance's columns
+and the 32-column windows of its frames are gathered from their output (model.FaceNet.
+sequence), which is how serving computes them too. Recurrent models start every
+utterance from a zero state (as a session does) and cut gradients every `tbptt` frames.
+
+Loss: squared error on the 49 outputs (paper eq. 3), plus squared error on their
+frame-to-frame differences (weight `velocity_weight`, 0 disables), which penalises jitter
+the teacher does not have. Adam(W). A checkpoint is written after every epoch and a run
+resumes from it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import corpus as corpus_mod
+from . import features
+from .model import FaceNet
+
+
+def prepare(corpus: Path, records: list[dict]) -> list[dict]:
+    items = []
+    for r in records:
+        audio, targets = corpus_mod.load_utterance(corpus, r["id"])
+        cols, index = features.utterance_columns(audio, corpus_mod.FPS, len(targets))
+        items.append({"id": r["id"], "actor": r["actor"], "emotion": r["emotion"], "cols": cols,
+                      "index": index, "targets": targets})
+    return items
+
+
+def collate(items: list[dict]):
+    b = len(items)
+    c = max(len(it["cols"]) for it in items)
+    t = max(len(it["targets"]) for it in items)
+    cols = np.zeros((b, 1, features.BINS, c), np.float32)
+    index = np.zeros((b, t, features.WINDOW_COLUMNS), np.int64)
+    targets = np.zeros((b, t, 49), np.float32)
+    mask = np.zeros((b, t), np.float32)
+    for i, it in enumerate(items):
+        n = len(it["targets"])
+        cols[i, 0, :, : len(it["cols"])] = it["cols"].T
+        index[i, :n] = it["index"]
+        targets[i, :n] = it["targets"]
+        mask[i, :n] = 1
+    return (torch.from_numpy(cols), torch.from_numpy(index), torch.from_numpy(targets), torch.from_numpy(mask))
+
+
+def loss_fn(rot, expr, targets, mask, velocity_weight: float):
+    pred = torch.cat([rot, expr], dim=2)
+    m = mask.unsqueeze(2)
+    se = ((pred - targets) ** 2 * m).sum() / (m.sum() * 49)
+    if velocity_weight > 0:
+        dv = (pred[:, 1:] - pred[:, :-1]) - (targets[:, 1:] - targets[:, :-1])
+        mv = (mask[:, 1:] * mask[:, :-1]).unsqueeze(2)
+        se = se + velocity_weight * (dv**2 * mv).sum() / (mv.sum() * 49 + 1e-9)
+    return se
+
+
+def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 8, lr: float = 1e-3,
+          tbptt: int = 50, seed: int = 0, velocity_weight: float = 1.0, dropout: float = 0.1,
+          max_utterances: int | None = None, progress=print) -> dict:
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    index, records = corpus_mod.load(corpus)
+    train_recs = [r for r in records if r["split"] == "train"][: max_utterances or None]
+    items = prepare(corpus, train_recs)
+    frames_total = sum(len(it["targets"]) for it in items)
+    net = FaceNet(arch, dropout=dropout)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    state = {"epoch": 0, "history": [], "seconds": 0.0}
+    if ckpt.exists():
+        saved = torch.load(ckpt, weights_only=False)
+        net.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["opt"])
+        state = saved["state"]
+        progress(f"train {arch}: resuming after epoch {state['epoch']}")
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), last_epoch=state["epoch"] - 1) \
+        if state["epoch"] else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
+    for epoch in range(state["epoch"], epochs):
+        t0 = time.time()
+        net.train()
+        # Similar lengths together, so padding stays small; batches in random order.
+        order = np.argsort([len(it["targets"]) + rng.uniform(0, 20) for it in items])
+        batches = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+        rng.shuffle(batches)
+        total, count = 0.0, 0
+        for k, bidx in enumerate(batches):
+            cols, idx, targets, mask = collate([items[i] for i in bidx])
+            rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
+            loss = loss_fn(rot, expr, targets, mask, velocity_weight)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            total += float(loss) * len(bidx)
+            count += len(bidx)
+            if (k + 1) % 20 == 0:
+                progress(f"train {arch}: epoch {epoch + 1}/{epochs} batch {k + 1}/{len(batches)} loss {total / count:.5f}")
+        sched.step()
+        dt = time.time() - t0
+        state["epoch"] = epoch + 1
+        state["seconds"] += dt
+        state["history"].append({"epoch": epoch + 1, "loss": total / max(count, 1), "seconds": dt})
+        torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
+        progress(f"train {arch}: epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} "
+                 f"({dt:.0f} s, {frames_total / dt:.0f} frames/s)")
+    (out / "history.json").write_text(json.dumps(state, indent=1))
+    return {"net": net.eval(), "state": state, "train_frames": frames_total, "train_utterances": len(items)}
+
+
+def load_trained(arch: str, out: Path) -> FaceNet:
+    net = FaceNet(arch)
+    net.load_state_dict(torch.load(out / "checkpoint.pt", weights_only=False)["model"])
+    return net.eval()

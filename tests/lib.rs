@@ -13,7 +13,10 @@ use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_owned()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ has a parent")
+        .to_owned()
 }
 
 pub fn default_model_dir() -> PathBuf {
@@ -31,7 +34,15 @@ pub struct TestServer {
 impl TestServer {
     /// Starts with the default model and `extra` flags (e.g. `["--max-sessions", "2"]`).
     pub async fn start(extra: &[&str]) -> anyhow::Result<Self> {
-        let mut args = vec!["facestream-server", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--workers", "1"];
+        let mut args = vec![
+            "facestream-server",
+            "--grpc-addr",
+            "127.0.0.1:0",
+            "--http-addr",
+            "127.0.0.1:0",
+            "--workers",
+            "1",
+        ];
         let models = default_model_dir();
         let models = models.to_str().expect("utf-8 path").to_owned();
         if !extra.contains(&"--models") {
@@ -47,7 +58,12 @@ impl TestServer {
         let task = tokio::spawn(server.run(grpc, http, async move {
             let _ = rx.await;
         }));
-        Ok(Self { grpc: grpc_addr, http: http_addr, shutdown: Some(tx), task: Some(task) })
+        Ok(Self {
+            grpc: grpc_addr,
+            http: http_addr,
+            shutdown: Some(tx),
+            task: Some(task),
+        })
     }
 
     pub fn grpc_target(&self) -> String {
@@ -68,7 +84,9 @@ impl TestServer {
             let _ = tx.send(());
         }
         let task = self.task.take().expect("stopped once");
-        tokio::time::timeout(Duration::from_secs(30), task).await.context("server did not stop within 30 s")??
+        tokio::time::timeout(Duration::from_secs(30), task)
+            .await
+            .context("server did not stop within 30 s")??
     }
 }
 
@@ -103,7 +121,10 @@ impl ChildServer {
             use std::io::BufRead;
             let mut grpc = None;
             let mut http = None;
-            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
                 if let Some(a) = line.split("grpc listening on ").nth(1) {
                     grpc = Some(a.trim().to_owned());
                 }
@@ -116,7 +137,9 @@ impl ChildServer {
                 }
             }
         });
-        let (grpc, http) = rx.recv_timeout(Duration::from_secs(60)).context("the server did not log its listening addresses within 60 s")?;
+        let (grpc, http) = rx
+            .recv_timeout(Duration::from_secs(60))
+            .context("the server did not log its listening addresses within 60 s")?;
         Ok(Self { child, grpc, http })
     }
 }
@@ -131,7 +154,10 @@ impl Drop for ChildServer {
 /// A binary of this workspace, from the same target directory as the test.
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test binary path");
-    let dir = exe.parent().and_then(|p| p.parent()).expect("target/<profile>/deps");
+    let dir = exe
+        .parent()
+        .and_then(|p| p.parent())
+        .expect("target/<profile>/deps");
     dir.join(name)
 }
 
@@ -139,9 +165,19 @@ pub fn binary(name: &str) -> PathBuf {
 pub fn espeak_wav(dir: &Path, text: &str, rate: u32) -> anyhow::Result<PathBuf> {
     let raw = dir.join("espeak.wav");
     let out = dir.join(format!("speech-{rate}.wav"));
-    let st = Command::new("espeak-ng").args(["-w"]).arg(&raw).arg(text).status().context("espeak-ng is needed (apt-get install espeak-ng)")?;
+    let st = Command::new("espeak-ng")
+        .args(["-w"])
+        .arg(&raw)
+        .arg(text)
+        .status()
+        .context("espeak-ng is needed (apt-get install espeak-ng)")?;
     anyhow::ensure!(st.success(), "espeak-ng failed");
-    let st = Command::new("sox").arg(&raw).args(["-r", &rate.to_string(), "-b", "16"]).arg(&out).status().context("sox is needed (apt-get install sox)")?;
+    let st = Command::new("sox")
+        .arg(&raw)
+        .args(["-r", &rate.to_string(), "-b", "16"])
+        .arg(&out)
+        .status()
+        .context("sox is needed (apt-get install sox)")?;
     anyhow::ensure!(st.success(), "sox failed");
     Ok(out)
 }
@@ -159,9 +195,13 @@ pub fn window_only_model(dir: &Path) -> anyhow::Result<PathBuf> {
     let dst = dir.join("window-only");
     std::fs::create_dir_all(&dst)?;
     std::fs::copy(src.join("window.onnx"), dst.join("window.onnx"))?;
-    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src.join("manifest.json"))?)?;
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("manifest.json"))?)?;
     m["name"] = "window-only".into();
-    m["graphs"].as_object_mut().expect("graphs object").retain(|k, _| k == "window");
+    m["graphs"]
+        .as_object_mut()
+        .expect("graphs object")
+        .retain(|k, _| k == "window");
     std::fs::write(dst.join("manifest.json"), serde_json::to_string_pretty(&m)?)?;
     Ok(dst)
 }
@@ -171,9 +211,15 @@ pub fn window_only_model(dir: &Path) -> anyhow::Result<PathBuf> {
 pub async fn grpc_raw(
     addr: std::net::SocketAddr,
     requests: Vec<facestream_proto::v1::AnimateRequest>,
-) -> anyhow::Result<(Vec<facestream_proto::v1::AnimateResponse>, Option<tonic::Status>)> {
+) -> anyhow::Result<(
+    Vec<facestream_proto::v1::AnimateResponse>,
+    Option<tonic::Status>,
+)> {
     use facestream_proto::v1::face_animation_client::FaceAnimationClient;
-    let mut client = FaceAnimationClient::connect(format!("http://{addr}")).await?.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20);
+    let mut client = FaceAnimationClient::connect(format!("http://{addr}"))
+        .await?
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20);
     let stream = futures::stream::iter(requests);
     let mut out = vec![];
     let mut resp = match client.animate(stream).await {
@@ -181,7 +227,10 @@ pub async fn grpc_raw(
         Err(s) => return Ok((out, Some(s))),
     };
     loop {
-        match tokio::time::timeout(Duration::from_secs(30), resp.message()).await.context("no response within 30 s")? {
+        match tokio::time::timeout(Duration::from_secs(30), resp.message())
+            .await
+            .context("no response within 30 s")?
+        {
             Ok(Some(m)) => out.push(m),
             Ok(None) => return Ok((out, None)),
             Err(s) => return Ok((out, Some(s))),
@@ -191,7 +240,10 @@ pub async fn grpc_raw(
 
 /// Sends `messages` on a WebSocket session; returns the text messages received and the
 /// close code (None if the connection dropped without one).
-pub async fn ws_raw(url: &str, messages: Vec<tokio_tungstenite::tungstenite::Message>) -> anyhow::Result<(Vec<String>, Option<u16>)> {
+pub async fn ws_raw(
+    url: &str,
+    messages: Vec<tokio_tungstenite::tungstenite::Message>,
+) -> anyhow::Result<(Vec<String>, Option<u16>)> {
     use futures::{SinkExt, StreamExt};
     use tokio_tungstenite::tungstenite::Message;
     let (mut ws, _) = tokio_tungstenite::connect_async(url).await?;
@@ -202,7 +254,10 @@ pub async fn ws_raw(url: &str, messages: Vec<tokio_tungstenite::tungstenite::Mes
     }
     let mut texts = vec![];
     loop {
-        match tokio::time::timeout(Duration::from_secs(30), ws.next()).await.context("no message within 30 s")? {
+        match tokio::time::timeout(Duration::from_secs(30), ws.next())
+            .await
+            .context("no message within 30 s")?
+        {
             Some(Ok(Message::Text(t))) => texts.push(t.to_string()),
             Some(Ok(Message::Close(f))) => return Ok((texts, f.map(|f| u16::from(f.code)))),
             Some(Ok(_)) => {}
@@ -215,14 +270,31 @@ pub async fn ws_raw(url: &str, messages: Vec<tokio_tungstenite::tungstenite::Mes
 pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> anyhow::Result<(u16, String)> {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut s = tokio::net::TcpStream::connect(addr).await?;
-    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes()).await?;
+    s.write_all(
+        format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").as_bytes(),
+    )
+    .await?;
     let mut buf = Vec::new();
     tokio::time::timeout(Duration::from_secs(10), s.read_to_end(&mut buf)).await??;
     let text = String::from_utf8_lossy(&buf).to_string();
-    let status: u16 = text.split_whitespace().nth(1).context("no status line")?.parse()?;
-    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default();
+    let status: u16 = text
+        .split_whitespace()
+        .nth(1)
+        .context("no status line")?
+        .parse()?;
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_owned())
+        .unwrap_or_default();
     // Bodies may be chunked; tests only look for substrings, so strip the chunk sizes.
-    let body = if text.to_ascii_lowercase().contains("transfer-encoding: chunked") { dechunk(&body) } else { body };
+    let body = if text
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
+        dechunk(&body)
+    } else {
+        body
+    };
     Ok((status, body))
 }
 
@@ -241,22 +313,36 @@ fn dechunk(body: &str) -> String {
 }
 
 pub fn s16_bytes(samples: &[f32]) -> Vec<u8> {
-    samples.iter().flat_map(|s| ((s.clamp(-1.0, 1.0) * 32767.0) as i16).to_le_bytes()).collect()
+    samples
+        .iter()
+        .flat_map(|s| ((s.clamp(-1.0, 1.0) * 32767.0) as i16).to_le_bytes())
+        .collect()
 }
 
-pub fn config_request(rate: u32, encoding: facestream_proto::v1::AudioEncoding) -> facestream_proto::v1::AnimateRequest {
+pub fn config_request(
+    rate: u32,
+    encoding: facestream_proto::v1::AudioEncoding,
+) -> facestream_proto::v1::AnimateRequest {
     use facestream_proto::v1 as pb;
     pb::AnimateRequest {
-        kind: Some(pb::animate_request::Kind::Config(pb::SessionConfig { sample_rate: rate, encoding: encoding as i32, ..Default::default() })),
+        kind: Some(pb::animate_request::Kind::Config(pb::SessionConfig {
+            sample_rate: rate,
+            encoding: encoding as i32,
+            ..Default::default()
+        })),
     }
 }
 
 pub fn audio_request(pcm: Vec<u8>) -> facestream_proto::v1::AnimateRequest {
     use facestream_proto::v1 as pb;
-    pb::AnimateRequest { kind: Some(pb::animate_request::Kind::Audio(pb::AudioChunk { pcm })) }
+    pb::AnimateRequest {
+        kind: Some(pb::animate_request::Kind::Audio(pb::AudioChunk { pcm })),
+    }
 }
 
 pub fn end_request() -> facestream_proto::v1::AnimateRequest {
     use facestream_proto::v1 as pb;
-    pb::AnimateRequest { kind: Some(pb::animate_request::Kind::End(pb::EndOfAudio {})) }
+    pb::AnimateRequest {
+        kind: Some(pb::animate_request::Kind::End(pb::EndOfAudio {})),
+    }
 }

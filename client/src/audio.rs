@@ -28,31 +28,55 @@ impl Pcm {
     pub fn looped(&self, seconds: f64) -> Pcm {
         let want = (seconds * f64::from(self.rate)).round() as usize * self.frame_bytes();
         let bytes = self.bytes.iter().copied().cycle().take(want).collect();
-        Pcm { bytes, rate: self.rate, channels: self.channels }
+        Pcm {
+            bytes,
+            rate: self.rate,
+            channels: self.channels,
+        }
     }
 }
 
 fn to_s16(samples: impl Iterator<Item = f32>) -> Vec<u8> {
-    samples.flat_map(|s| ((s.clamp(-1.0, 1.0) * 32767.0).round() as i16).to_le_bytes()).collect()
+    samples
+        .flat_map(|s| ((s.clamp(-1.0, 1.0) * 32767.0).round() as i16).to_le_bytes())
+        .collect()
 }
 
 /// A WAV file (integer or float samples), or raw s16le when `raw` gives (rate, channels).
 pub fn read(path: &Path, raw: Option<(u32, u32)>) -> anyhow::Result<Pcm> {
     if let Some((rate, channels)) = raw {
-        let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-        anyhow::ensure!(bytes.len() % (2 * channels as usize) == 0, "{}: raw s16le length is not a whole number of sample frames", path.display());
-        return Ok(Pcm { bytes, rate, channels });
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        anyhow::ensure!(
+            bytes.len() % (2 * channels as usize) == 0,
+            "{}: raw s16le length is not a whole number of sample frames",
+            path.display()
+        );
+        return Ok(Pcm {
+            bytes,
+            rate,
+            channels,
+        });
     }
-    let mut reader = hound::WavReader::open(path).with_context(|| format!("cannot read WAV file {}", path.display()))?;
+    let mut reader = hound::WavReader::open(path)
+        .with_context(|| format!("cannot read WAV file {}", path.display()))?;
     let spec = reader.spec();
     let bytes = match spec.sample_format {
         hound::SampleFormat::Float => to_s16(reader.samples::<f32>().map(|s| s.unwrap_or(0.0))),
         hound::SampleFormat::Int => {
             let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
-            to_s16(reader.samples::<i32>().map(|s| s.map(|v| v as f32 * scale).unwrap_or(0.0)))
+            to_s16(
+                reader
+                    .samples::<i32>()
+                    .map(|s| s.map(|v| v as f32 * scale).unwrap_or(0.0)),
+            )
         }
     };
-    Ok(Pcm { bytes, rate: spec.sample_rate, channels: u32::from(spec.channels) })
+    Ok(Pcm {
+        bytes,
+        rate: spec.sample_rate,
+        channels: u32::from(spec.channels),
+    })
 }
 
 /// A deterministic speech-like signal: a voiced source with a wandering pitch, shaped by
@@ -60,9 +84,13 @@ pub fn read(path: &Path, raw: Option<(u32, u32)>) -> anyhow::Result<Pcm> {
 /// as on speech and the face moves.
 pub fn speech_like(rate: u32, seconds: f64, seed: u64) -> Pcm {
     let n = (seconds * f64::from(rate)) as usize;
-    let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     let mut rnd = move || {
-        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((state >> 33) as f64) / (1u64 << 31) as f64
     };
     let mut out = Vec::with_capacity(n);
@@ -82,11 +110,16 @@ pub fn speech_like(rate: u32, seconds: f64, seed: u64) -> Pcm {
             }
             // Two formant bumps that move with the syllable.
             let f1 = 500.0 + 300.0 * syll;
-            let g = (-((hf - f1) / 300.0).powi(2)).exp() + 0.5 * (-((hf - 1800.0) / 500.0).powi(2)).exp();
+            let g = (-((hf - f1) / 300.0).powi(2)).exp()
+                + 0.5 * (-((hf - 1800.0) / 500.0).powi(2)).exp();
             v += g * (h as f64 * phase).sin();
         }
         let noise = (rnd() - 0.5) * 0.02;
         out.push((0.25 * v * syll * phrase + noise) as f32);
     }
-    Pcm { bytes: to_s16(out.into_iter()), rate, channels: 1 }
+    Pcm {
+        bytes: to_s16(out.into_iter()),
+        rate,
+        channels: 1,
+    }
 }

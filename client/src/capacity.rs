@@ -39,10 +39,20 @@ pub struct CapacityReport {
 
 fn point(n: usize, r: &LoadReport, bound: f64) -> Point {
     let errors = r.error_count();
-    Point { sessions: n, server_p99_ms: r.server.p99_ms, end_to_end_p99_ms: r.end_to_end.p99_ms, errors, pass: errors == 0 && r.server.p99_ms < bound }
+    Point {
+        sessions: n,
+        server_p99_ms: r.server.p99_ms,
+        end_to_end_p99_ms: r.end_to_end.p99_ms,
+        errors,
+        pass: errors == 0 && r.server.p99_ms < bound,
+    }
 }
 
-pub async fn run(opts: &CapacityOptions, audio: &Pcm, mut on_point: impl FnMut(&Point)) -> CapacityReport {
+pub async fn run(
+    opts: &CapacityOptions,
+    audio: &Pcm,
+    mut on_point: impl FnMut(&Point),
+) -> CapacityReport {
     let mut curve = Vec::new();
     let mut measure = async |n: usize, curve: &mut Vec<Point>| {
         let mut o = opts.load.clone();
@@ -81,12 +91,19 @@ pub async fn run(opts: &CapacityOptions, audio: &Pcm, mut on_point: impl FnMut(&
         best = lo;
     }
     curve.sort_by_key(|p| p.sessions);
-    CapacityReport { p99_bound_ms: opts.p99_ms, capacity: best, curve }
+    CapacityReport {
+        p99_bound_ms: opts.p99_ms,
+        capacity: best,
+        curve,
+    }
 }
 
 impl CapacityReport {
     pub fn table(&self) -> String {
-        let mut s = format!("{:>9}  {:>14}  {:>16}  {:>7}  result\n", "sessions", "server p99 ms", "end-to-end p99", "errors");
+        let mut s = format!(
+            "{:>9}  {:>14}  {:>16}  {:>7}  result\n",
+            "sessions", "server p99 ms", "end-to-end p99", "errors"
+        );
         for p in &self.curve {
             s += &format!(
                 "{:>9}  {:>14.2}  {:>16.2}  {:>7}  {}\n",
@@ -97,30 +114,78 @@ impl CapacityReport {
                 if p.pass { "pass" } else { "FAIL" }
             );
         }
-        s += &format!("capacity: {} sessions with server p99 < {} ms and no lost frame\n", self.capacity, self.p99_bound_ms);
+        s += &format!(
+            "capacity: {} sessions with server p99 < {} ms and no lost frame\n",
+            self.capacity, self.p99_bound_ms
+        );
         s
     }
 
     /// A small SVG line plot: sessions against server p99, with the bound drawn.
     pub fn svg(&self) -> String {
         let (w, h, m) = (640.0, 360.0, 50.0);
-        let max_n = self.curve.iter().map(|p| p.sessions).max().unwrap_or(1).max(1) as f64;
-        let max_y = self.curve.iter().map(|p| p.server_p99_ms).fold(self.p99_bound_ms * 1.2, f64::max);
+        let max_n = self
+            .curve
+            .iter()
+            .map(|p| p.sessions)
+            .max()
+            .unwrap_or(1)
+            .max(1) as f64;
+        let max_y = self
+            .curve
+            .iter()
+            .map(|p| p.server_p99_ms)
+            .fold(self.p99_bound_ms * 1.2, f64::max);
         let x = |n: f64| m + (w - 2.0 * m) * n / max_n;
         let y = |v: f64| h - m - (h - 2.0 * m) * v / max_y;
-        let pts: Vec<String> = self.curve.iter().map(|p| format!("{:.1},{:.1}", x(p.sessions as f64), y(p.server_p99_ms))).collect();
-        let mut s = format!(r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">"#);
+        let pts: Vec<String> = self
+            .curve
+            .iter()
+            .map(|p| format!("{:.1},{:.1}", x(p.sessions as f64), y(p.server_p99_ms)))
+            .collect();
+        let mut s = format!(
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">"#
+        );
         s += &format!(r#"<rect width="{w}" height="{h}" fill="white"/>"#);
-        s += &format!(r#"<line x1="{m}" y1="{0}" x2="{1}" y2="{0}" stroke="black"/><line x1="{m}" y1="{m}" x2="{m}" y2="{0}" stroke="black"/>"#, h - m, w - m);
-        s += &format!(r#"<line x1="{m}" y1="{0:.1}" x2="{1}" y2="{0:.1}" stroke="red" stroke-dasharray="4"/><text x="{2}" y="{3:.1}" fill="red">p99 bound {4} ms</text>"#, y(self.p99_bound_ms), w - m, w - m - 110.0, y(self.p99_bound_ms) - 4.0, self.p99_bound_ms);
-        s += &format!(r#"<polyline fill="none" stroke="steelblue" stroke-width="2" points="{}"/>"#, pts.join(" "));
+        s += &format!(
+            r#"<line x1="{m}" y1="{0}" x2="{1}" y2="{0}" stroke="black"/><line x1="{m}" y1="{m}" x2="{m}" y2="{0}" stroke="black"/>"#,
+            h - m,
+            w - m
+        );
+        s += &format!(
+            r#"<line x1="{m}" y1="{0:.1}" x2="{1}" y2="{0:.1}" stroke="red" stroke-dasharray="4"/><text x="{2}" y="{3:.1}" fill="red">p99 bound {4} ms</text>"#,
+            y(self.p99_bound_ms),
+            w - m,
+            w - m - 110.0,
+            y(self.p99_bound_ms) - 4.0,
+            self.p99_bound_ms
+        );
+        s += &format!(
+            r#"<polyline fill="none" stroke="steelblue" stroke-width="2" points="{}"/>"#,
+            pts.join(" ")
+        );
         for p in &self.curve {
             let color = if p.pass { "steelblue" } else { "red" };
-            s += &format!(r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{color}"/>"#, x(p.sessions as f64), y(p.server_p99_ms));
+            s += &format!(
+                r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{color}"/>"#,
+                x(p.sessions as f64),
+                y(p.server_p99_ms)
+            );
         }
-        s += &format!(r#"<text x="{0}" y="{1}" text-anchor="middle">concurrent sessions (max {max_n})</text>"#, w / 2.0, h - 15.0);
-        s += &format!(r#"<text x="15" y="{0}" transform="rotate(-90 15 {0})" text-anchor="middle">server p99 latency, ms (max {max_y:.1})</text>"#, h / 2.0);
-        s += &format!(r#"<text x="{0}" y="25" text-anchor="middle">facestream capacity: {1} sessions</text></svg>"#, w / 2.0, self.capacity);
+        s += &format!(
+            r#"<text x="{0}" y="{1}" text-anchor="middle">concurrent sessions (max {max_n})</text>"#,
+            w / 2.0,
+            h - 15.0
+        );
+        s += &format!(
+            r#"<text x="15" y="{0}" transform="rotate(-90 15 {0})" text-anchor="middle">server p99 latency, ms (max {max_y:.1})</text>"#,
+            h / 2.0
+        );
+        s += &format!(
+            r#"<text x="{0}" y="25" text-anchor="middle">facestream capacity: {1} sessions</text></svg>"#,
+            w / 2.0,
+            self.capacity
+        );
         s
     }
 }

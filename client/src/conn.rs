@@ -34,7 +34,9 @@ impl std::str::FromStr for Target {
                 }
                 Ok(Target::WebSocket(u.to_string()))
             }
-            "grpcs" | "https" | "wss" => bail!("TLS targets ({s}) are not supported by this build yet; use grpc:// or ws://"),
+            "grpcs" | "https" | "wss" => {
+                bail!("TLS targets ({s}) are not supported by this build yet; use grpc:// or ws://")
+            }
             other => bail!("--target scheme {other:?} is not grpc:// or ws://"),
         }
     }
@@ -69,11 +71,23 @@ pub struct Frame {
 
 #[derive(Debug, Clone)]
 pub enum Event {
-    Started { session_id: String, model: String, channels: Vec<String>, fps: f64, resampler_delay_ms: f64 },
+    Started {
+        session_id: String,
+        model: String,
+        channels: Vec<String>,
+        fps: f64,
+        resampler_delay_ms: f64,
+    },
     Frame(Frame),
-    Ended { frames: u64, audio_seconds: f64 },
+    Ended {
+        frames: u64,
+        audio_seconds: f64,
+    },
     /// A gRPC status or a WebSocket error message / close code.
-    Error { code: String, message: String },
+    Error {
+        code: String,
+        message: String,
+    },
     /// The connection ended without `Ended` or an error.
     Closed,
 }
@@ -102,13 +116,21 @@ pub struct Conn {
 fn pb_config(c: &ClientConfig) -> pb::SessionConfig {
     pb::SessionConfig {
         sample_rate: c.sample_rate,
-        encoding: if c.float { pb::AudioEncoding::PcmF32le } else { pb::AudioEncoding::PcmS16le } as i32,
+        encoding: if c.float {
+            pb::AudioEncoding::PcmF32le
+        } else {
+            pb::AudioEncoding::PcmS16le
+        } as i32,
         channels: c.channels,
         fps: c.fps,
         model: c.model.clone(),
         rig: pb::OutputRig::Facewarehouse46 as i32,
         smoothing: c.smoothing,
-        frame_encoding: if c.protobuf_frames { pb::FrameEncoding::Protobuf } else { pb::FrameEncoding::Json } as i32,
+        frame_encoding: if c.protobuf_frames {
+            pb::FrameEncoding::Protobuf
+        } else {
+            pb::FrameEncoding::Json
+        } as i32,
         client_label: "facestream-client".into(),
     }
 }
@@ -133,12 +155,16 @@ fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
                 server_latency: f.latency,
             })
         }
-        Kind::Ended(e) => Event::Ended { frames: e.frames, audio_seconds: e.audio_seconds },
+        Kind::Ended(e) => Event::Ended {
+            frames: e.frames,
+            audio_seconds: e.audio_seconds,
+        },
     })
 }
 
 fn from_json(text: &str) -> anyhow::Result<Event> {
-    let v: serde_json::Value = serde_json::from_str(text).context("server sent text that is not JSON")?;
+    let v: serde_json::Value =
+        serde_json::from_str(text).context("server sent text that is not JSON")?;
     let f64_of = |k: &str| v[k].as_f64().unwrap_or_default();
     Ok(match v["type"].as_str().unwrap_or_default() {
         "started" => Event::Started {
@@ -158,7 +184,10 @@ fn from_json(text: &str) -> anyhow::Result<Event> {
                 server_latency: f64_of("latency"),
             })
         }
-        "ended" => Event::Ended { frames: v["frames"].as_u64().unwrap_or_default(), audio_seconds: f64_of("audio_seconds") },
+        "ended" => Event::Ended {
+            frames: v["frames"].as_u64().unwrap_or_default(),
+            audio_seconds: f64_of("audio_seconds"),
+        },
         "error" => Event::Error {
             code: v["code"].as_str().unwrap_or_default().into(),
             message: v["message"].as_str().unwrap_or_default().into(),
@@ -180,21 +209,34 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
             let mut client = pb::face_animation_client::FaceAnimationClient::new(channel)
                 .max_decoding_message_size(16 << 20)
                 .max_encoding_message_size(16 << 20);
-            let first = pb::AnimateRequest { kind: Some(pb::animate_request::Kind::Config(pb_config(config))) };
-            let requests = async_stream(first, move |tx: mpsc::Sender<pb::AnimateRequest>| async move {
-                while let Some(o) = out_rx.recv().await {
-                    let kind = match o {
-                        Outgoing::Audio(pcm) => pb::animate_request::Kind::Audio(pb::AudioChunk { pcm }),
-                        Outgoing::End => pb::animate_request::Kind::End(pb::EndOfAudio {}),
-                    };
-                    if tx.send(pb::AnimateRequest { kind: Some(kind) }).await.is_err() {
-                        return;
+            let first = pb::AnimateRequest {
+                kind: Some(pb::animate_request::Kind::Config(pb_config(config))),
+            };
+            let requests = async_stream(
+                first,
+                move |tx: mpsc::Sender<pb::AnimateRequest>| async move {
+                    while let Some(o) = out_rx.recv().await {
+                        let kind = match o {
+                            Outgoing::Audio(pcm) => {
+                                pb::animate_request::Kind::Audio(pb::AudioChunk { pcm })
+                            }
+                            Outgoing::End => pb::animate_request::Kind::End(pb::EndOfAudio {}),
+                        };
+                        if tx
+                            .send(pb::AnimateRequest { kind: Some(kind) })
+                            .await
+                            .is_err()
+                        {
+                            return;
+                        }
                     }
-                }
-            });
+                },
+            );
             let mut request = tonic::Request::new(requests);
             if let Some(key) = &config.api_key {
-                request.metadata_mut().insert("authorization", format!("Bearer {key}").parse()?);
+                request
+                    .metadata_mut()
+                    .insert("authorization", format!("Bearer {key}").parse()?);
             }
             let response = client.animate(request).await;
             tokio::spawn(async move {
@@ -229,9 +271,13 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
         Target::WebSocket(url) => {
             let mut request = url.as_str().into_client_request()?;
             if let Some(key) = &config.api_key {
-                request.headers_mut().insert("authorization", format!("Bearer {key}").parse()?);
+                request
+                    .headers_mut()
+                    .insert("authorization", format!("Bearer {key}").parse()?);
             }
-            let (socket, _) = tokio_tungstenite::connect_async(request).await.with_context(|| format!("cannot connect to {target}"))?;
+            let (socket, _) = tokio_tungstenite::connect_async(request)
+                .await
+                .with_context(|| format!("cannot connect to {target}"))?;
             let (mut sink, mut stream) = socket.split();
             let c = config;
             let cfg = serde_json::json!({
@@ -258,27 +304,44 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                     let ev = match msg {
                         Ok(Message::Text(t)) => match from_json(t.as_str()) {
                             Ok(e) => e,
-                            Err(e) => Event::Error { code: "CLIENT".into(), message: e.to_string() },
+                            Err(e) => Event::Error {
+                                code: "CLIENT".into(),
+                                message: e.to_string(),
+                            },
                         },
                         Ok(Message::Binary(b)) => match pb::AnimateResponse::decode(b.as_ref()) {
                             Ok(r) => match from_pb(r) {
                                 Some(e) => e,
                                 None => continue,
                             },
-                            Err(e) => Event::Error { code: "CLIENT".into(), message: format!("bad protobuf frame: {e}") },
+                            Err(e) => Event::Error {
+                                code: "CLIENT".into(),
+                                message: format!("bad protobuf frame: {e}"),
+                            },
                         },
                         Ok(Message::Close(frame)) => {
                             if let Some(f) = frame {
                                 let code = u16::from(f.code);
                                 if code != 1000 && !errored {
-                                    let _ = ev_tx.send((now, Event::Error { code: format!("close {code}"), message: f.reason.to_string() })).await;
+                                    let _ = ev_tx
+                                        .send((
+                                            now,
+                                            Event::Error {
+                                                code: format!("close {code}"),
+                                                message: f.reason.to_string(),
+                                            },
+                                        ))
+                                        .await;
                                 }
                             }
                             break;
                         }
                         Ok(_) => continue,
                         Err(tungstenite::Error::ConnectionClosed) => break,
-                        Err(e) => Event::Error { code: "TRANSPORT".into(), message: e.to_string() },
+                        Err(e) => Event::Error {
+                            code: "TRANSPORT".into(),
+                            message: e.to_string(),
+                        },
                     };
                     errored |= matches!(ev, Event::Error { .. });
                     if ev_tx.send((now, ev)).await.is_err() {
@@ -293,16 +356,23 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
 }
 
 fn status_event(status: &tonic::Status) -> Event {
-    Event::Error { code: format!("{:?}", status.code()), message: status.message().to_owned() }
+    Event::Error {
+        code: format!("{:?}", status.code()),
+        message: status.message().to_owned(),
+    }
 }
 
 /// A request stream that yields `first` and then whatever `fill` sends.
-fn async_stream<F, Fut>(first: pb::AnimateRequest, fill: F) -> impl futures::Stream<Item = pb::AnimateRequest> + Send + 'static
+fn async_stream<F, Fut>(
+    first: pb::AnimateRequest,
+    fill: F,
+) -> impl futures::Stream<Item = pb::AnimateRequest> + Send + 'static
 where
     F: FnOnce(mpsc::Sender<pb::AnimateRequest>) -> Fut + Send + 'static,
     Fut: std::future::Future<Output = ()> + Send + 'static,
 {
     let (tx, rx) = mpsc::channel(64);
     tokio::spawn(fill(tx));
-    futures::stream::once(async move { first }).chain(tokio_stream::wrappers::ReceiverStream::new(rx))
+    futures::stream::once(async move { first })
+        .chain(tokio_stream::wrappers::ReceiverStream::new(rx))
 }

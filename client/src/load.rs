@@ -31,7 +31,11 @@ pub async fn run(opts: &LoadOptions, audio: &Pcm) -> LoadReport {
     let audio = Arc::new(audio.clone());
     let begin = Instant::now();
     let mut tasks = Vec::with_capacity(opts.sessions);
-    let gap = if opts.ramp_per_second > 0.0 { Duration::from_secs_f64(1.0 / opts.ramp_per_second) } else { Duration::ZERO };
+    let gap = if opts.ramp_per_second > 0.0 {
+        Duration::from_secs_f64(1.0 / opts.ramp_per_second)
+    } else {
+        Duration::ZERO
+    };
     let progress = opts.progress.then(|| {
         let live = Arc::clone(&live);
         let n = opts.sessions;
@@ -68,17 +72,39 @@ pub async fn run(opts: &LoadOptions, audio: &Pcm) -> LoadReport {
     }
     let mut results = Vec::with_capacity(tasks.len());
     for t in tasks {
-        results.push(t.await.unwrap_or_else(|e| SessionResult { error: Some(format!("session task failed: {e}")), ..Default::default() }));
+        results.push(t.await.unwrap_or_else(|e| SessionResult {
+            error: Some(format!("session task failed: {e}")),
+            ..Default::default()
+        }));
     }
     if let Some(p) = progress {
         p.abort();
     }
-    summarize(&opts.session.target.to_string(), opts.sessions, &results, begin.elapsed().as_secs_f64())
+    summarize(
+        &opts.session.target.to_string(),
+        opts.sessions,
+        &results,
+        begin.elapsed().as_secs_f64(),
+    )
 }
 
-pub fn summarize(target: &str, sessions: usize, results: &[SessionResult], wall: f64) -> LoadReport {
-    let (mut e2e, mut server, mut first) = (report::histogram(), report::histogram(), report::histogram());
-    let mut rep = LoadReport { target: target.into(), sessions, wall_seconds: wall, ..Default::default() };
+pub fn summarize(
+    target: &str,
+    sessions: usize,
+    results: &[SessionResult],
+    wall: f64,
+) -> LoadReport {
+    let (mut e2e, mut server, mut first) = (
+        report::histogram(),
+        report::histogram(),
+        report::histogram(),
+    );
+    let mut rep = LoadReport {
+        target: target.into(),
+        sessions,
+        wall_seconds: wall,
+        ..Default::default()
+    };
     for r in results {
         if r.refused {
             rep.refused += 1;

@@ -25,7 +25,12 @@ struct Cli {
 #[derive(Debug, Clone, Args)]
 struct Common {
     /// Server: grpc://HOST:PORT or ws://HOST:PORT/v1/animate.
-    #[arg(long, global = true, env = "FACESTREAM_TARGET", default_value = "grpc://127.0.0.1:50051")]
+    #[arg(
+        long,
+        global = true,
+        env = "FACESTREAM_TARGET",
+        default_value = "grpc://127.0.0.1:50051"
+    )]
     target: Target,
     /// Video frames per second to ask for.
     #[arg(long, global = true, default_value_t = 30.0)]
@@ -150,7 +155,12 @@ fn load_audio(a: &LoadArgs) -> anyhow::Result<Pcm> {
 
 fn load_options(c: &Common, a: &LoadArgs, pcm: &Pcm) -> LoadOptions {
     LoadOptions {
-        session: SessionOptions { target: c.target.clone(), config: client_config(c, pcm), chunk_ms: c.chunk_ms, realtime: true },
+        session: SessionOptions {
+            target: c.target.clone(),
+            config: client_config(c, pcm),
+            chunk_ms: c.chunk_ms,
+            realtime: true,
+        },
         sessions: a.sessions,
         ramp_per_second: a.ramp,
         progress: !a.quiet,
@@ -159,13 +169,23 @@ fn load_options(c: &Common, a: &LoadArgs, pcm: &Pcm) -> LoadOptions {
 
 async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
     let pcm = audio::read(&a.file, a.raw_rate.map(|r| (r, a.raw_channels)))?;
-    let opts = SessionOptions { target: c.target.clone(), config: client_config(c, &pcm), chunk_ms: c.chunk_ms, realtime: !a.fast };
+    let opts = SessionOptions {
+        target: c.target.clone(),
+        config: client_config(c, &pcm),
+        chunk_ms: c.chunk_ms,
+        realtime: !a.fast,
+    };
     let mut out: Option<Box<dyn Write>> = match &a.output {
         None => None,
         Some(p) if p.as_os_str() == "-" => Some(Box::new(std::io::stdout())),
-        Some(p) => Some(Box::new(std::io::BufWriter::new(std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?))),
+        Some(p) => Some(Box::new(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?,
+        ))),
     };
-    let csv = a.output.as_ref().is_some_and(|p| p.extension().is_some_and(|e| e == "csv"));
+    let csv = a
+        .output
+        .as_ref()
+        .is_some_and(|p| p.extension().is_some_and(|e| e == "csv"));
     let mut header_done = false;
     let mut write_err = None;
     let r = session::run(&opts, &pcm, |f| {
@@ -202,7 +222,9 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
     }
     let rep = load::summarize(&c.target.to_string(), 1, std::slice::from_ref(&r), 0.0);
     let mut e2e = report::histogram();
-    r.end_to_end.iter().for_each(|v| report::record(&mut e2e, *v));
+    r.end_to_end
+        .iter()
+        .for_each(|v| report::record(&mut e2e, *v));
     let summary = serde_json::json!({
         "session_id": r.session_id, "frames_expected": r.expected, "frames_received": r.indices.len(),
         "frames_missing": r.missing(), "frames_duplicated": r.duplicated(), "audio_seconds": pcm.seconds(),
@@ -230,7 +252,10 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
 
 async fn run(cli: Cli) -> anyhow::Result<bool> {
     let c = &cli.common;
-    anyhow::ensure!(c.chunk_ms > 0.0 && c.chunk_ms <= 10_000.0, "--chunk-ms must be in (0, 10000]");
+    anyhow::ensure!(
+        c.chunk_ms > 0.0 && c.chunk_ms <= 10_000.0,
+        "--chunk-ms must be in (0, 10000]"
+    );
     match &cli.command {
         Command::Stream(a) => stream(c, a).await,
         Command::Load(a) => {
@@ -244,12 +269,19 @@ async fn run(cli: Cli) -> anyhow::Result<bool> {
             let mut ok = rep.error_count() <= a.max_errors;
             if let Some(bound) = a.p99_ms {
                 if rep.server.p99_ms > bound {
-                    eprintln!("server p99 {:.2} ms exceeds the bound of {bound} ms", rep.server.p99_ms);
+                    eprintln!(
+                        "server p99 {:.2} ms exceeds the bound of {bound} ms",
+                        rep.server.p99_ms
+                    );
                     ok = false;
                 }
             }
             if rep.error_count() > a.max_errors {
-                eprintln!("{} errors exceed the allowed {}", rep.error_count(), a.max_errors);
+                eprintln!(
+                    "{} errors exceed the allowed {}",
+                    rep.error_count(),
+                    a.max_errors
+                );
             }
             Ok(ok)
         }
@@ -257,7 +289,14 @@ async fn run(cli: Cli) -> anyhow::Result<bool> {
             let pcm = load_audio(&a.load)?;
             let mut lo = load_options(c, &a.load, &pcm);
             lo.progress = false;
-            let opts = CapacityOptions { load: lo, start: a.start, step: a.step, max: a.max, p99_ms: a.bound_ms, bisect: a.bisect };
+            let opts = CapacityOptions {
+                load: lo,
+                start: a.start,
+                step: a.step,
+                max: a.max,
+                p99_ms: a.bound_ms,
+                bisect: a.bisect,
+            };
             let quiet = a.load.quiet;
             let rep = capacity::run(&opts, &pcm, |p| {
                 if !quiet {
@@ -272,7 +311,8 @@ async fn run(cli: Cli) -> anyhow::Result<bool> {
                 }
             })
             .await;
-            std::fs::write(&a.plot, rep.svg()).with_context(|| format!("cannot write {}", a.plot.display()))?;
+            std::fs::write(&a.plot, rep.svg())
+                .with_context(|| format!("cannot write {}", a.plot.display()))?;
             if c.json {
                 println!("{}", serde_json::to_string_pretty(&rep)?);
             } else {

@@ -10,7 +10,8 @@ pub fn histogram() -> Histogram<u64> {
 
 pub fn record(h: &mut Histogram<u64>, seconds: f64) {
     let us = (seconds * 1e6).round().clamp(1.0, 100_000_000.0) as u64;
-    h.record(us).expect("value is clamped into the histogram's bounds");
+    h.record(us)
+        .expect("value is clamped into the histogram's bounds");
 }
 
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -29,7 +30,14 @@ impl Percentiles {
             return Self::default();
         }
         let ms = |q: f64| h.value_at_quantile(q) as f64 / 1000.0;
-        Self { count: h.len(), p50_ms: ms(0.5), p90_ms: ms(0.9), p99_ms: ms(0.99), p999_ms: ms(0.999), max_ms: h.max() as f64 / 1000.0 }
+        Self {
+            count: h.len(),
+            p50_ms: ms(0.5),
+            p90_ms: ms(0.9),
+            p99_ms: ms(0.99),
+            p999_ms: ms(0.999),
+            max_ms: h.max() as f64 / 1000.0,
+        }
     }
 
     pub fn row(&self) -> String {
@@ -67,7 +75,10 @@ pub struct LoadReport {
 impl LoadReport {
     /// Every error that should fail a gate: refused, failed, missing or duplicated frames.
     pub fn error_count(&self) -> u64 {
-        (self.refused + self.failed) as u64 + self.frames_missing + self.frames_duplicated + self.frames_out_of_order
+        (self.refused + self.failed) as u64
+            + self.frames_missing
+            + self.frames_duplicated
+            + self.frames_out_of_order
     }
 
     pub fn human(&self) -> String {
@@ -81,7 +92,10 @@ impl LoadReport {
             "frames            {} expected, {} received, {} missing, {} duplicated, {} out of order\n",
             self.frames_expected, self.frames_received, self.frames_missing, self.frames_duplicated, self.frames_out_of_order
         );
-        s += &format!("throughput        {:.1} frames/s over {:.1} s\n", self.frames_per_second, self.wall_seconds);
+        s += &format!(
+            "throughput        {:.1} frames/s over {:.1} s\n",
+            self.frames_per_second, self.wall_seconds
+        );
         s += &format!("end-to-end        {}\n", self.end_to_end.row());
         s += &format!("server latency    {}\n", self.server.row());
         s += &format!("first frame       {}\n", self.time_to_first_frame.row());

@@ -60,7 +60,9 @@ impl SessionResult {
 
 /// Frames owed for `samples` at `rate`: the server's rule, `ceil(D x fps)`.
 pub fn frame_count(samples: u64, rate: u32, fps: f64) -> u64 {
-    ((samples as f64 * fps / f64::from(rate)) - 1e-9).ceil().max(0.0) as u64
+    ((samples as f64 * fps / f64::from(rate)) - 1e-9)
+        .ceil()
+        .max(0.0) as u64
 }
 
 /// Input samples the server needs before it can send frame `t`: its timestamp must be
@@ -73,11 +75,26 @@ fn samples_needed(t: u64, rate: u32, fps: f64, resampler_delay_s: f64) -> u64 {
 }
 
 fn refused_code(code: &str) -> bool {
-    matches!(code, "ResourceExhausted" | "RESOURCE_EXHAUSTED" | "close 4429" | "Unavailable" | "UNAVAILABLE" | "close 4503")
+    matches!(
+        code,
+        "ResourceExhausted"
+            | "RESOURCE_EXHAUSTED"
+            | "close 4429"
+            | "Unavailable"
+            | "UNAVAILABLE"
+            | "close 4503"
+    )
 }
 
-pub async fn run(opts: &SessionOptions, pcm: &Pcm, mut on_frame: impl FnMut(&Frame)) -> SessionResult {
-    let mut result = SessionResult { expected: frame_count(pcm.frames(), pcm.rate, opts.config.fps), ..Default::default() };
+pub async fn run(
+    opts: &SessionOptions,
+    pcm: &Pcm,
+    mut on_frame: impl FnMut(&Frame),
+) -> SessionResult {
+    let mut result = SessionResult {
+        expected: frame_count(pcm.frames(), pcm.rate, opts.config.fps),
+        ..Default::default()
+    };
     let conn = match conn::open(&opts.target, &opts.config).await {
         Ok(c) => c,
         Err(e) => {
@@ -95,7 +112,8 @@ pub async fn run(opts: &SessionOptions, pcm: &Pcm, mut on_frame: impl FnMut(&Fra
     let start = Instant::now();
     // Each chunk's cumulative end (in sample frames) and send time.
     let sender = tokio::spawn(async move {
-        let mut sends: Vec<(u64, Instant)> = Vec::with_capacity(bytes.len() / chunk_bytes.max(1) + 1);
+        let mut sends: Vec<(u64, Instant)> =
+            Vec::with_capacity(bytes.len() / chunk_bytes.max(1) + 1);
         let mut sent = 0u64;
         for (k, c) in bytes.chunks(chunk_bytes).enumerate() {
             if realtime {
@@ -114,7 +132,12 @@ pub async fn run(opts: &SessionOptions, pcm: &Pcm, mut on_frame: impl FnMut(&Fra
     let mut delay = 0.0;
     while let Some((at, ev)) = rx.recv().await {
         match ev {
-            Event::Started { session_id, channels, resampler_delay_ms, .. } => {
+            Event::Started {
+                session_id,
+                channels,
+                resampler_delay_ms,
+                ..
+            } => {
                 result.session_id = Some(session_id);
                 result.channels = channels;
                 delay = resampler_delay_ms / 1000.0;
@@ -123,7 +146,10 @@ pub async fn run(opts: &SessionOptions, pcm: &Pcm, mut on_frame: impl FnMut(&Fra
                 on_frame(&f);
                 received.push((f.index, at, f.server_latency));
             }
-            Event::Ended { frames, audio_seconds } => {
+            Event::Ended {
+                frames,
+                audio_seconds,
+            } => {
                 result.ended = Some((frames, audio_seconds));
                 break;
             }
@@ -153,7 +179,9 @@ pub async fn run(opts: &SessionOptions, pcm: &Pcm, mut on_frame: impl FnMut(&Fra
         // The chunk whose end first covers `need` completed this frame's window.
         let pos = sends.partition_point(|(end, _)| *end < need);
         if let Some((_, sent_at)) = sends.get(pos) {
-            result.end_to_end.push(at.saturating_duration_since(*sent_at).as_secs_f64());
+            result
+                .end_to_end
+                .push(at.saturating_duration_since(*sent_at).as_secs_f64());
         }
     }
     if let (Some(first), Some((_, at, _))) = (first_send, received.first()) {

@@ -20,10 +20,21 @@ fn config(pcm: &audio::Pcm, protobuf: bool) -> ClientConfig {
     }
 }
 
-async fn collect(target: &str, pcm: &audio::Pcm, realtime: bool, protobuf: bool, model: &str) -> (session::SessionResult, Vec<Frame>) {
+async fn collect(
+    target: &str,
+    pcm: &audio::Pcm,
+    realtime: bool,
+    protobuf: bool,
+    model: &str,
+) -> (session::SessionResult, Vec<Frame>) {
     let mut cfg = config(pcm, protobuf);
     cfg.model = model.into();
-    let opts = SessionOptions { target: target.parse().unwrap(), config: cfg, chunk_ms: 20.0, realtime };
+    let opts = SessionOptions {
+        target: target.parse().unwrap(),
+        config: cfg,
+        chunk_ms: 20.0,
+        realtime,
+    };
     let mut frames = vec![];
     let r = session::run(&opts, pcm, |f| frames.push(f.clone())).await;
     (r, frames)
@@ -35,15 +46,32 @@ fn check_frames(r: &session::SessionResult, frames: &[Frame], pcm: &audio::Pcm) 
     assert_eq!(r.expected, expected);
     assert_eq!(frames.len() as u64, expected, "frame count");
     assert_eq!(r.ended.unwrap().0, expected, "SessionEnded.frames");
-    assert!((r.ended.unwrap().1 - pcm.seconds()).abs() < 1e-9, "SessionEnded.audio_seconds");
+    assert!(
+        (r.ended.unwrap().1 - pcm.seconds()).abs() < 1e-9,
+        "SessionEnded.audio_seconds"
+    );
     for (i, f) in frames.iter().enumerate() {
         assert_eq!(f.index, i as u64, "indices are contiguous and in order");
-        assert!((f.timestamp - i as f64 / 30.0).abs() < 1e-9, "timestamp of frame {i}");
+        assert!(
+            (f.timestamp - i as f64 / 30.0).abs() < 1e-9,
+            "timestamp of frame {i}"
+        );
         let n: f64 = f.rotation.iter().map(|v| v * v).sum::<f64>().sqrt();
-        assert!((n - 1.0).abs() < 1e-9 && f.rotation[0] >= 0.0, "unit quaternion with w >= 0: {:?}", f.rotation);
+        assert!(
+            (n - 1.0).abs() < 1e-9 && f.rotation[0] >= 0.0,
+            "unit quaternion with w >= 0: {:?}",
+            f.rotation
+        );
         assert_eq!(f.weights.len(), 46);
-        assert!(f.weights.iter().all(|w| (0.0..=1.0).contains(w)), "weights in [0, 1]");
-        assert!(f.server_latency > 0.0 && f.server_latency < 5.0, "server latency is reported: {}", f.server_latency);
+        assert!(
+            f.weights.iter().all(|w| (0.0..=1.0).contains(w)),
+            "weights in [0, 1]"
+        );
+        assert!(
+            f.server_latency > 0.0 && f.server_latency < 5.0,
+            "server latency is reported: {}",
+            f.server_latency
+        );
     }
 }
 
@@ -68,7 +96,10 @@ async fn speech_at_16k_in_20ms_chunks_gives_every_frame_in_real_time() {
     // Speech opens the jaw somewhere; the leading silence keeps it nearly closed.
     let jaw = 19;
     let max_jaw = frames.iter().map(|f| f.weights[jaw]).fold(0.0f32, f32::max);
-    assert!(max_jaw > frames[0].weights[jaw], "jaw never opens beyond the first (silent) frame");
+    assert!(
+        max_jaw > frames[0].weights[jaw],
+        "jaw never opens beyond the first (silent) frame"
+    );
     server.stop().await.unwrap();
 }
 
@@ -85,8 +116,16 @@ async fn grpc_and_websocket_give_the_same_frames() {
         check_frames(r, f, &pcm);
     }
     for ((a, b), c) in fg.iter().zip(&fj).zip(&fp) {
-        assert_eq!(a.weights, b.weights, "gRPC vs WebSocket JSON, frame {}", a.index);
-        assert_eq!(a.weights, c.weights, "gRPC vs WebSocket protobuf, frame {}", a.index);
+        assert_eq!(
+            a.weights, b.weights,
+            "gRPC vs WebSocket JSON, frame {}",
+            a.index
+        );
+        assert_eq!(
+            a.weights, c.weights,
+            "gRPC vs WebSocket protobuf, frame {}",
+            a.index
+        );
         assert_eq!(a.rotation, b.rotation);
         assert_eq!(a.rotation, c.rotation);
     }
@@ -118,7 +157,8 @@ struct Expected {
 }
 
 fn vectors() -> Vectors {
-    let text = std::fs::read_to_string(default_model_dir().join("test_vectors.json")).expect("models/default/test_vectors.json (made by the training pipeline)");
+    let text = std::fs::read_to_string(default_model_dir().join("test_vectors.json"))
+        .expect("models/default/test_vectors.json (made by the training pipeline)");
     serde_json::from_str(&text).unwrap()
 }
 
@@ -128,7 +168,11 @@ fn columns_match_the_training_code() {
     use facestream_server::model::Manifest;
     let manifest = Manifest::read(&default_model_dir()).unwrap();
     for s in vectors().signals {
-        let samples: Vec<f32> = s.samples_s16.iter().map(|&v| f32::from(v) / 32768.0).collect();
+        let samples: Vec<f32> = s
+            .samples_s16
+            .iter()
+            .map(|&v| f32::from(v) / 32768.0)
+            .collect();
         let mut stream = ColumnStream::new(StftPlan::new(manifest.scaling()), s.columns.first);
         stream.push(&samples);
         let last = s.columns.first + s.columns.values.len() as i64 - 1;
@@ -140,7 +184,11 @@ fn columns_match_the_training_code() {
                 worst = worst.max((out[c * 128 + b] - w).abs());
             }
         }
-        assert!(worst < 1e-4, "{}: columns differ from features.py by {worst}", s.name);
+        assert!(
+            worst < 1e-4,
+            "{}: columns differ from features.py by {worst}",
+            s.name
+        );
     }
 }
 
@@ -150,7 +198,11 @@ async fn frames_match_the_training_test_vectors() {
     let server = TestServer::start(&[]).await.unwrap();
     for s in &v.signals {
         let bytes: Vec<u8> = s.samples_s16.iter().flat_map(|x| x.to_le_bytes()).collect();
-        let pcm = audio::Pcm { bytes, rate: 44_100, channels: 1 };
+        let pcm = audio::Pcm {
+            bytes,
+            rate: 44_100,
+            channels: 1,
+        };
         let (r, frames) = collect(&server.grpc_target(), &pcm, false, false, "").await;
         assert_eq!(r.error, None);
         assert_eq!(frames.len() as u64, s.frames, "{}: frame count", s.name);
@@ -163,8 +215,15 @@ async fn frames_match_the_training_test_vectors() {
                 worst = worst.max((got - f64::from(*want)).abs());
             }
         }
-        eprintln!("{}: {} frames at {} fps, worst difference from onnxruntime {worst:.2e}", s.name, s.frames, v.fps);
-        assert!(worst < 1e-4, "{}: frames differ from the reference by {worst}", s.name);
+        eprintln!(
+            "{}: {} frames at {} fps, worst difference from onnxruntime {worst:.2e}",
+            s.name, s.frames, v.fps
+        );
+        assert!(
+            worst < 1e-4,
+            "{}: frames differ from the reference by {worst}",
+            s.name
+        );
     }
     server.stop().await.unwrap();
 }
@@ -187,7 +246,10 @@ async fn split_and_window_models_give_the_same_frames() {
             worst = worst.max((x - y).abs());
         }
     }
-    eprintln!("split vs window: worst weight difference {worst:.2e} over {} frames", fa.len());
+    eprintln!(
+        "split vs window: worst weight difference {worst:.2e} over {} frames",
+        fa.len()
+    );
     assert!(worst < 1e-5, "split and window paths differ by {worst}");
     server.stop().await.unwrap();
 }
@@ -206,14 +268,24 @@ async fn http_endpoints_and_metrics() {
     assert_eq!(st, 200);
     let models: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(models["default_model"], "default");
-    assert_eq!(models["models"][0]["channels"].as_array().unwrap().len(), 46);
+    assert_eq!(
+        models["models"][0]["channels"].as_array().unwrap().len(),
+        46
+    );
     let (st, body) = http_get(server.http, "/metrics").await.unwrap();
     assert_eq!(st, 200);
     // Parse the exposition format: every sample line is `name{labels} value`.
     let mut families: HashMap<String, usize> = HashMap::new();
-    for line in body.lines().filter(|l| !l.starts_with('#') && !l.is_empty()) {
-        let (name, value) = line.rsplit_once(' ').unwrap_or_else(|| panic!("bad metrics line {line:?}"));
-        value.parse::<f64>().unwrap_or_else(|_| panic!("bad value in {line:?}"));
+    for line in body
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+    {
+        let (name, value) = line
+            .rsplit_once(' ')
+            .unwrap_or_else(|| panic!("bad metrics line {line:?}"));
+        value
+            .parse::<f64>()
+            .unwrap_or_else(|_| panic!("bad value in {line:?}"));
         let family = name.split('{').next().unwrap().to_owned();
         *families.entry(family).or_default() += 1;
     }
@@ -227,7 +299,11 @@ async fn http_endpoints_and_metrics() {
         "facestream_audio_seconds_total",
         "facestream_active_sessions",
     ] {
-        assert!(families.contains_key(want), "/metrics lacks {want}; has {:?}", families.keys());
+        assert!(
+            families.contains_key(want),
+            "/metrics lacks {want}; has {:?}",
+            families.keys()
+        );
     }
     assert!(body.contains("transport=\"websocket\""));
     assert!(!body.contains("session_id"), "no per-session labels");
@@ -239,12 +315,28 @@ async fn grpc_health_and_model_list() {
     use facestream_proto::v1 as pb;
     use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
     let server = TestServer::start(&[]).await.unwrap();
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc)).unwrap().connect().await.unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut health = HealthClient::new(channel);
-    let r = health.check(HealthCheckRequest { service: "facestream.v1.FaceAnimation".into() }).await.unwrap();
+    let r = health
+        .check(HealthCheckRequest {
+            service: "facestream.v1.FaceAnimation".into(),
+        })
+        .await
+        .unwrap();
     assert_eq!(r.into_inner().status, 1, "SERVING");
-    let mut c = pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", server.grpc)).await.unwrap();
-    let list = c.list_models(pb::ListModelsRequest {}).await.unwrap().into_inner();
+    let mut c =
+        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", server.grpc))
+            .await
+            .unwrap();
+    let list = c
+        .list_models(pb::ListModelsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(list.default_model, "default");
     assert!(list.models[0].split);
     assert_eq!(list.models[0].state_size, 256);

@@ -1,0 +1,385 @@
+//! Bad input gets a clear INVALID_ARGUMENT (WebSocket: an error message and close code
+//! 4400) that says what was wrong, and hurts no other session; a full server answers
+//! RESOURCE_EXHAUSTED; a client that vanishes frees its place at once.
+
+use std::time::{Duration, Instant};
+
+use facestream_client::audio;
+use facestream_client::conn::ClientConfig;
+use facestream_client::session::{self, SessionOptions};
+use facestream_proto::v1 as pb;
+use facestream_tests::*;
+use tokio_tungstenite::tungstenite::Message;
+
+fn cfg(f: impl FnOnce(&mut pb::SessionConfig)) -> pb::AnimateRequest {
+    let mut c = pb::SessionConfig {
+        sample_rate: 16_000,
+        encoding: pb::AudioEncoding::PcmS16le as i32,
+        ..Default::default()
+    };
+    f(&mut c);
+    pb::AnimateRequest {
+        kind: Some(pb::animate_request::Kind::Config(c)),
+    }
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// (name, gRPC requests, WebSocket messages, expected substring of the message)
+fn cases() -> Vec<(
+    &'static str,
+    Vec<pb::AnimateRequest>,
+    Vec<Message>,
+    &'static str,
+)> {
+    let ws_cfg = |extra: &str| {
+        Message::text(format!(
+            r#"{{"type":"config","sample_rate":16000,"encoding":"pcm_s16le"{extra}}}"#
+        ))
+    };
+    let end = || Message::text(r#"{"type":"end"}"#);
+    vec![
+        (
+            "audio before config",
+            vec![audio_request(vec![0; 640])],
+            vec![Message::binary(vec![0u8; 640])],
+            "audio before config",
+        ),
+        (
+            "end before config",
+            vec![end_request()],
+            vec![end()],
+            "end before config",
+        ),
+        (
+            "second config",
+            vec![cfg(|_| {}), cfg(|_| {})],
+            vec![ws_cfg(""), ws_cfg("")],
+            "second config",
+        ),
+        (
+            "unknown model",
+            vec![cfg(|c| c.model = "nope".into())],
+            vec![ws_cfg(r#","model":"nope""#)],
+            "unknown model \"nope\"",
+        ),
+        (
+            "missing sample rate",
+            vec![cfg(|c| c.sample_rate = 0)],
+            vec![Message::text(r#"{"type":"config","encoding":"pcm_s16le"}"#)],
+            "sample_rate is required",
+        ),
+        (
+            "rate too low",
+            vec![cfg(|c| c.sample_rate = 7_999)],
+            vec![Message::text(
+                r#"{"type":"config","sample_rate":7999,"encoding":"pcm_s16le"}"#,
+            )],
+            "out of range",
+        ),
+        (
+            "rate too high",
+            vec![cfg(|c| c.sample_rate = 200_000)],
+            vec![Message::text(
+                r#"{"type":"config","sample_rate":200000,"encoding":"pcm_s16le"}"#,
+            )],
+            "out of range",
+        ),
+        (
+            "fps out of range",
+            vec![cfg(|c| c.fps = 500.0)],
+            vec![ws_cfg(r#","fps":500"#)],
+            "fps 500",
+        ),
+        (
+            "missing encoding",
+            vec![cfg(|c| c.encoding = 0)],
+            vec![Message::text(r#"{"type":"config","sample_rate":16000}"#)],
+            "encoding is required",
+        ),
+        (
+            "too many channels",
+            vec![cfg(|c| c.channels = 9)],
+            vec![ws_cfg(r#","channels":9"#)],
+            "channels 9",
+        ),
+        (
+            "smoothing out of range",
+            vec![cfg(|c| c.smoothing = 2.0)],
+            vec![ws_cfg(r#","smoothing":2.0"#)],
+            "smoothing",
+        ),
+        (
+            "arkit not served yet",
+            vec![cfg(|c| c.rig = pb::OutputRig::Arkit52 as i32)],
+            vec![ws_cfg(r#","rig":"arkit_52""#)],
+            "ARKIT_52",
+        ),
+        (
+            "odd byte count",
+            vec![cfg(|_| {}), audio_request(vec![0; 3])],
+            vec![ws_cfg(""), Message::binary(vec![0u8; 3])],
+            "not a whole number of 2-byte sample frames",
+        ),
+        (
+            "NaN sample",
+            vec![
+                cfg(|c| c.encoding = pb::AudioEncoding::PcmF32le as i32),
+                audio_request(f32_bytes(&[0.1, f32::NAN])),
+            ],
+            vec![
+                Message::text(r#"{"type":"config","sample_rate":16000,"encoding":"pcm_f32le"}"#),
+                Message::binary(f32_bytes(&[0.1, f32::NAN])),
+            ],
+            "must be finite",
+        ),
+        (
+            "infinite sample",
+            vec![
+                cfg(|c| c.encoding = pb::AudioEncoding::PcmF32le as i32),
+                audio_request(f32_bytes(&[f32::INFINITY])),
+            ],
+            vec![
+                Message::text(r#"{"type":"config","sample_rate":16000,"encoding":"pcm_f32le"}"#),
+                Message::binary(f32_bytes(&[f32::NEG_INFINITY])),
+            ],
+            "must be finite",
+        ),
+        (
+            "oversized chunk",
+            vec![cfg(|_| {}), audio_request(vec![0; 8192])],
+            vec![ws_cfg(""), Message::binary(vec![0u8; 8192])],
+            "exceeds the limit of 4096 bytes",
+        ),
+        (
+            "message beyond the transport limit",
+            vec![cfg(|_| {}), audio_request(vec![0; 200_000])],
+            vec![ws_cfg(""), Message::binary(vec![0u8; 200_000])],
+            "message",
+        ),
+    ]
+}
+
+async fn good_session(target: String) -> session::SessionResult {
+    let pcm = audio::speech_like(16_000, 2.0, 1);
+    let config = ClientConfig {
+        sample_rate: 16_000,
+        channels: 1,
+        float: false,
+        fps: 30.0,
+        model: String::new(),
+        smoothing: 0.0,
+        protobuf_frames: false,
+        api_key: None,
+    };
+    let opts = SessionOptions {
+        target: target.parse().unwrap(),
+        config,
+        chunk_ms: 20.0,
+        realtime: true,
+    };
+    session::run(&opts, &pcm, |_| {}).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_bad_input_is_refused_clearly_and_others_keep_their_cadence() {
+    let server = TestServer::start(&["--max-chunk-bytes", "4096"])
+        .await
+        .unwrap();
+    // A well-behaved real-time session runs the whole time.
+    let good = tokio::spawn(good_session(server.grpc_target()));
+    for (name, grpc, ws, want) in cases() {
+        let (_, status) = grpc_raw(server.grpc, grpc).await.unwrap();
+        let status = status.unwrap_or_else(|| panic!("{name}: gRPC session was not refused"));
+        assert_eq!(
+            status.code(),
+            tonic::Code::InvalidArgument,
+            "{name}: {status:?}"
+        );
+        assert!(
+            status.message().contains(want),
+            "{name}: gRPC message {:?} lacks {want:?}",
+            status.message()
+        );
+
+        let (texts, close) = ws_raw(&server.ws_target(), ws).await.unwrap();
+        let err = texts
+            .iter()
+            .rev()
+            .find(|t| t.contains("\"error\""))
+            .unwrap_or_else(|| panic!("{name}: no WebSocket error message in {texts:?}"));
+        let v: serde_json::Value = serde_json::from_str(err).unwrap();
+        assert_eq!(v["code"], "INVALID_ARGUMENT", "{name}");
+        assert!(
+            v["message"].as_str().unwrap().contains(want),
+            "{name}: WebSocket message {v} lacks {want:?}"
+        );
+        // Past the socket's own limit the WebSocket layer has failed the connection: the
+        // error message still goes out, a close frame may not.
+        if name != "message beyond the transport limit" || close.is_some() {
+            assert_eq!(close, Some(4400), "{name}: close code");
+        }
+    }
+    // WebSocket-only: text that is not a control message.
+    for (text, want) in [
+        ("not json", "bad control message"),
+        (
+            r#"{"type":"config","sample_rate":16000,"encodng":"pcm_s16le"}"#,
+            "unknown field",
+        ),
+    ] {
+        let (texts, close) = ws_raw(&server.ws_target(), vec![Message::text(text)])
+            .await
+            .unwrap();
+        assert!(texts.last().unwrap().contains(want), "{text}: {texts:?}");
+        assert_eq!(close, Some(4400));
+    }
+    // gRPC-only: a request with no kind set.
+    let (_, status) = grpc_raw(server.grpc, vec![pb::AnimateRequest { kind: None }])
+        .await
+        .unwrap();
+    assert!(status.unwrap().message().contains("empty AnimateRequest"));
+
+    let r = good.await.unwrap();
+    assert_eq!(r.error, None, "the good session failed");
+    assert_eq!(
+        r.indices.len() as u64,
+        r.expected,
+        "the good session lost frames"
+    );
+    let mut lat = r.server_latency.clone();
+    lat.sort_by(f64::total_cmp);
+    assert!(
+        lat[lat.len() / 2] < 0.05,
+        "the good session lost its cadence: median server latency {} s",
+        lat[lat.len() / 2]
+    );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_server_answers_resource_exhausted() {
+    use futures::SinkExt;
+    let server = TestServer::start(&["--max-sessions", "2"]).await.unwrap();
+    let mut held = vec![];
+    for _ in 0..2 {
+        let (mut ws, _) = tokio_tungstenite::connect_async(server.ws_target())
+            .await
+            .unwrap();
+        ws.send(Message::text(
+            r#"{"type":"config","sample_rate":16000,"encoding":"pcm_s16le"}"#,
+        ))
+        .await
+        .unwrap();
+        held.push(ws);
+    }
+    // Let both sessions be admitted.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let (_, status) = grpc_raw(
+        server.grpc,
+        vec![config_request(16_000, pb::AudioEncoding::PcmS16le)],
+    )
+    .await
+    .unwrap();
+    let status = status.expect("refused");
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert!(status.message().contains("full"), "{}", status.message());
+    let (texts, close) = ws_raw(
+        &server.ws_target(),
+        vec![Message::text(
+            r#"{"type":"config","sample_rate":16000,"encoding":"pcm_s16le"}"#,
+        )],
+    )
+    .await
+    .unwrap();
+    assert_eq!(close, Some(4429));
+    assert!(texts.last().unwrap().contains("RESOURCE_EXHAUSTED"));
+    drop(held);
+    // Places come back as soon as the held sessions' connections close.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let (resp, status) = grpc_raw(
+            server.grpc,
+            vec![
+                config_request(16_000, pb::AudioEncoding::PcmS16le),
+                end_request(),
+            ],
+        )
+        .await
+        .unwrap();
+        if status.is_none() {
+            assert!(matches!(
+                resp.last().unwrap().kind,
+                Some(pb::animate_response::Kind::Ended(_))
+            ));
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "places were not freed: {status:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_vanishes_frees_its_session_at_once() {
+    use facestream_proto::v1::face_animation_client::FaceAnimationClient;
+    let server = TestServer::start(&["--max-sessions", "1"]).await.unwrap();
+    {
+        let mut client = FaceAnimationClient::connect(format!("http://{}", server.grpc))
+            .await
+            .unwrap();
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
+            .await
+            .unwrap();
+        tx.send(audio_request(vec![0; 3200])).await.unwrap();
+        let mut resp = client
+            .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        let first = resp.message().await.unwrap().unwrap();
+        assert!(matches!(
+            first.kind,
+            Some(pb::animate_response::Kind::Started(_))
+        ));
+        // The client goes away mid-session: no end, no close, the connection just drops.
+        drop(resp);
+        drop(tx);
+        drop(client);
+    }
+    let begin = Instant::now();
+    loop {
+        let (_, status) = grpc_raw(
+            server.grpc,
+            vec![
+                config_request(16_000, pb::AudioEncoding::PcmS16le),
+                end_request(),
+            ],
+        )
+        .await
+        .unwrap();
+        if status.is_none() {
+            break;
+        }
+        assert_eq!(
+            status.as_ref().unwrap().code(),
+            tonic::Code::ResourceExhausted
+        );
+        assert!(
+            begin.elapsed() < Duration::from_secs(2),
+            "the vanished client's session still holds its place"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    eprintln!(
+        "place freed {:.0} ms after the client vanished",
+        begin.elapsed().as_secs_f64() * 1e3
+    );
+    server.stop().await.unwrap();
+}

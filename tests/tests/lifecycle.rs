@@ -1,0 +1,208 @@
+//! The server as an operator runs it: the real binaries, graceful shutdown, the offline
+//! file mode, and the bundled client's load mode, including a server killed mid-run.
+
+use std::process::Command;
+use std::time::Duration;
+
+use facestream_client::audio;
+use facestream_client::conn::ClientConfig;
+use facestream_client::load::{self, LoadOptions};
+use facestream_client::session::{self, SessionOptions};
+use facestream_tests::*;
+
+fn client_config(rate: u32) -> ClientConfig {
+    ClientConfig {
+        sample_rate: rate,
+        channels: 1,
+        float: false,
+        fps: 30.0,
+        model: String::new(),
+        smoothing: 0.0,
+        protobuf_frames: false,
+        api_key: None,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_flushes_live_sessions_and_ends_them() {
+    let server = TestServer::start(&[]).await.unwrap();
+    let pcm = audio::speech_like(16_000, 5.0, 2);
+    let opts = SessionOptions {
+        target: server.grpc_target().parse().unwrap(),
+        config: client_config(16_000),
+        chunk_ms: 20.0,
+        realtime: true,
+    };
+    let live = tokio::spawn(async move { session::run(&opts, &pcm, |_| {}).await });
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    server.stop().await.unwrap();
+    let r = live.await.unwrap();
+    let (frames, seconds) = r
+        .ended
+        .expect("the live session was ended with SessionEnded, not cut off");
+    assert!(
+        seconds > 0.9 && seconds < 4.0,
+        "audio received before the drain: {seconds}"
+    );
+    assert_eq!(
+        frames,
+        ((seconds * 30.0) - 1e-9).ceil() as u64,
+        "every frame owed for the audio received was sent"
+    );
+    assert_eq!(r.indices.len() as u64, frames);
+}
+
+#[test]
+fn the_binary_logs_its_addresses_and_serves() {
+    let server = ChildServer::spawn(&[]).unwrap();
+    let out = Command::new(binary("facestream-client"))
+        .args([
+            "--target",
+            &format!("grpc://{}", server.grpc),
+            "--json",
+            "load",
+            "--sessions",
+            "3",
+            "--duration",
+            "2",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "load failed: {}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(rep["started"], 3);
+    assert_eq!(rep["completed"], 3);
+    assert_eq!(rep["frames_expected"], 180);
+    assert_eq!(rep["frames_received"], 180);
+    assert_eq!(rep["frames_missing"], 0);
+    assert!(rep["server"]["p99_ms"].as_f64().unwrap() > 0.0);
+    assert!(rep["end_to_end"]["p99_ms"].as_f64().unwrap() > 0.0);
+    eprintln!("load of 3 sessions: {}", rep["end_to_end"]);
+    // The WebSocket side of the same binary.
+    let out = Command::new(binary("facestream-client"))
+        .args([
+            "--target",
+            &format!("ws://{}/v1/animate", server.http),
+            "--json",
+            "load",
+            "--sessions",
+            "2",
+            "--duration",
+            "1",
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn a_server_killed_mid_run_is_reported_as_failures() {
+    let mut server = ChildServer::spawn(&[]).unwrap();
+    let target = format!("grpc://{}", server.grpc);
+    let client = std::thread::spawn(move || {
+        Command::new(binary("facestream-client"))
+            .args([
+                "--target",
+                &target,
+                "--json",
+                "load",
+                "--sessions",
+                "4",
+                "--duration",
+                "4",
+                "--quiet",
+            ])
+            .output()
+            .unwrap()
+    });
+    std::thread::sleep(Duration::from_millis(1500));
+    server.child.kill().unwrap();
+    let out = client.join().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "the load must fail: {}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(rep["failed"], 4, "{rep}");
+    assert!(rep["frames_missing"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn animate_writes_every_frame_of_a_file() {
+    let dir = tempdir("animate");
+    let wav = espeak_wav(&dir, "Open the window, please.", 16_000).unwrap();
+    let pcm = audio::read(&wav, None).unwrap();
+    let expected = ((pcm.frames() as f64 * 30.0 / 16_000.0) - 1e-9).ceil() as usize;
+    let json = dir.join("frames.json");
+    let st = Command::new(binary("facestream-server"))
+        .arg("animate")
+        .arg(&wav)
+        .arg("-o")
+        .arg(&json)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["frames"].as_array().unwrap().len(), expected);
+    assert_eq!(v["channels"].as_array().unwrap().len(), 46);
+    let csv = dir.join("frames.csv");
+    let st = Command::new(binary("facestream-server"))
+        .arg("animate")
+        .arg(&wav)
+        .arg("-o")
+        .arg(&csv)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(
+        text.lines().count(),
+        expected + 1,
+        "header + one line per frame"
+    );
+    assert!(text.starts_with("index,timestamp,qw,qx,qy,qz,EyeBlink_L"));
+    let st = Command::new(binary("facestream-server"))
+        .arg("animate")
+        .arg(dir.join("missing.wav"))
+        .arg("-o")
+        .arg(&csv)
+        .output()
+        .unwrap();
+    assert!(!st.status.success());
+    assert!(String::from_utf8_lossy(&st.stderr).contains("missing.wav"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn load_of_a_few_sessions_in_process_has_no_errors() {
+    let server = TestServer::start(&[]).await.unwrap();
+    let pcm = audio::speech_like(16_000, 2.0, 5);
+    let opts = LoadOptions {
+        session: SessionOptions {
+            target: server.ws_target().parse().unwrap(),
+            config: client_config(16_000),
+            chunk_ms: 20.0,
+            realtime: true,
+        },
+        sessions: 5,
+        ramp_per_second: 20.0,
+        progress: false,
+    };
+    let rep = load::run(&opts, &pcm).await;
+    assert_eq!(rep.error_count(), 0, "{}", rep.human());
+    assert_eq!(rep.frames_received, 5 * 60);
+    server.stop().await.unwrap();
+}

@@ -206,3 +206,23 @@ async fn load_of_a_few_sessions_in_process_has_no_errors() {
     assert_eq!(rep.frames_received, 5 * 60);
     server.stop().await.unwrap();
 }
+
+#[test]
+fn sigterm_drains_and_exits_cleanly() {
+    let mut server = ChildServer::spawn(&["--shutdown-timeout-secs", "5"]).unwrap();
+    let pid = server.child.id().to_string();
+    let st = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    assert!(st.success());
+    let begin = std::time::Instant::now();
+    loop {
+        if let Some(code) = server.child.try_wait().unwrap() {
+            assert!(code.success(), "exit status after SIGTERM: {code}");
+            break;
+        }
+        assert!(
+            begin.elapsed() < Duration::from_secs(15),
+            "the server did not exit within 15 s of SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}

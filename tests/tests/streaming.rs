@@ -342,3 +342,44 @@ async fn grpc_health_and_model_list() {
     assert_eq!(list.models[0].state_size, 256);
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn smoothing_is_an_exponential_average_of_the_raw_frames() {
+    let server = TestServer::start(&[]).await.unwrap();
+    let pcm = audio::speech_like(16_000, 2.0, 9);
+    let run = |smoothing: f32| {
+        let target = server.grpc_target();
+        let pcm = pcm.clone();
+        async move {
+            let mut cfg = config(&pcm, false);
+            cfg.smoothing = smoothing;
+            let opts = SessionOptions {
+                target: target.parse().unwrap(),
+                config: cfg,
+                chunk_ms: 20.0,
+                realtime: false,
+            };
+            let mut frames = vec![];
+            let r = session::run(&opts, &pcm, |f| frames.push(f.clone())).await;
+            assert_eq!(r.error, None);
+            frames
+        }
+    };
+    let raw = run(0.0).await;
+    let smooth = run(0.8).await;
+    assert_eq!(raw.len(), smooth.len());
+    // y0 = x0; y_t = a y_(t-1) + (1 - a) x_t: no look-ahead, nothing but the past.
+    let mut y = raw[0].weights.clone();
+    assert_eq!(smooth[0].weights, y);
+    for (r, s) in raw.iter().zip(&smooth).skip(1) {
+        for (yi, xi) in y.iter_mut().zip(&r.weights) {
+            *yi = 0.8 * *yi + 0.2 * xi;
+        }
+        for (a, b) in s.weights.iter().zip(&y) {
+            assert!((a - b).abs() < 1e-6, "frame {}: {a} vs {b}", s.index);
+        }
+        let n: f64 = s.rotation.iter().map(|v| v * v).sum::<f64>();
+        assert!((n - 1.0).abs() < 1e-9);
+    }
+    server.stop().await.unwrap();
+}

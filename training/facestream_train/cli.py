@@ -45,10 +45,11 @@ def pipeline(args) -> int:
         log(f"corpus: {len(recs)} utterances, {sum(r.seconds for r in recs) / 60:.1f} min of audio in {time.time() - t:.0f} s")
     index, records = corpus.load(cdir)
     epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
+    minutes = {"gru": args.minutes, "static": args.minutes_other, "lstm": args.minutes_other}
     nets, runs = {}, {}
     for arch in args.archs.split(","):
         run = train(arch, cdir, work / "runs" / arch, epochs=epochs[arch], seed=args.seed,
-                    max_utterances=args.max_utterances, progress=log)
+                    max_utterances=args.max_utterances, max_minutes=minutes[arch], progress=log)
         nets[arch], runs[arch] = run["net"], run
     log("evaluating")
     test = evaluate.evaluate(nets, cdir, "test")
@@ -69,6 +70,7 @@ def pipeline(args) -> int:
                 "train_frames": runs[arch]["train_frames"], "corpus_minutes": round(audio_min, 2),
                 "epochs": runs[arch]["state"]["epoch"], "train_seconds": round(runs[arch]["state"]["seconds"], 1),
                 "loss": "squared error + 1.0 x squared error of frame-to-frame differences", "optimizer": "AdamW lr 1e-3 cosine",
+                "batches": "4 crops of 64 frames", "architecture": arch,
                 "held_out_actors": list(corpus.HELD_OUT), "command": " ".join(sys.argv),
             },
             "evaluation": {"held_out": test[arch], "train": {k: trainerr[arch][k] for k in ("expression_mse", "rotation_mse", "jitter")},
@@ -96,6 +98,8 @@ def main(argv=None) -> int:
     pp.add_argument("--archs", default="gru,static,lstm")
     pp.add_argument("--epochs", type=int, default=12, help="epochs of the CNN+GRU model")
     pp.add_argument("--epochs-other", type=int, default=6, help="epochs of CNN-static and CNN+LSTM")
+    pp.add_argument("--minutes", type=float, default=None, help="training time budget of CNN+GRU")
+    pp.add_argument("--minutes-other", type=float, default=None, help="training time budget of the others")
     pp.add_argument("--sentences-per-emotion", type=int, default=4)
     pp.add_argument("--max-utterances", type=int, default=None)
     pp.add_argument("--seed", type=int, default=0)

@@ -5,6 +5,9 @@ and the 32-column windows of its frames are gathered from their output (model.Fa
 sequence), which is how serving computes them too. Recurrent models start every
 utterance from a zero state (as a session does) and cut gradients every `tbptt` frames.
 
+Batches are crops of `crop_frames` frames (a share of them from each utterance's start,
+where sessions start); evaluation runs whole utterances.
+
 Loss: squared error on the 49 outputs (paper eq. 3), plus squared error on their
 frame-to-frame differences (weight `velocity_weight`, 0 disables), which penalises jitter
 the teacher does not have. Adam(W). A checkpoint is written after every epoch and a run
@@ -52,6 +55,34 @@ def collate(items: list[dict]):
     return (torch.from_numpy(cols), torch.from_numpy(index), torch.from_numpy(targets), torch.from_numpy(mask))
 
 
+def crop(it: dict, frames: int, rng: np.random.Generator, from_start: float = 0.3) -> dict:
+    """A run of `frames` consecutive frames with just the columns their windows need.
+
+    Whole utterances cost much more per step than the gradient they give; crops make
+    more, cheaper steps. A share of crops starts at frame 0, where a session starts.
+    """
+    n = len(it["targets"])
+    if n <= frames:
+        return it
+    s = 0 if rng.random() < from_start else int(rng.integers(0, n - frames + 1))
+    index = it["index"][s : s + frames]
+    lo, hi = int(index[0, 0]), int(index[-1, -1]) + 1
+    return {**it, "cols": it["cols"][lo:hi], "index": index - lo, "targets": it["targets"][s : s + frames]}
+
+
+def init_heads(net: FaceNet, items: list[dict]) -> None:
+    """Output biases at the data's mean, so training starts from the mean face and spends
+    its steps on what varies (a sigmoid at 0.5 far from small targets learns slowly)."""
+    all_t = np.concatenate([it["targets"] for it in items])
+    m = all_t[:, 3:].mean(0).clip(1e-3, 1 - 1e-3)
+    r = all_t[:, :3].mean(0).clip(-0.99, 0.99)
+    with torch.no_grad():
+        net.frame.expression.bias.copy_(torch.from_numpy(np.log(m / (1 - m))).float())
+        net.frame.rotation.bias.copy_(torch.from_numpy(np.arctanh(r)).float())
+        net.frame.expression.weight.mul_(0.1)
+        net.frame.rotation.weight.mul_(0.1)
+
+
 def loss_fn(rot, expr, targets, mask, velocity_weight: float):
     pred = torch.cat([rot, expr], dim=2)
     m = mask.unsqueeze(2)
@@ -63,9 +94,10 @@ def loss_fn(rot, expr, targets, mask, velocity_weight: float):
     return se
 
 
-def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 8, lr: float = 1e-3,
+def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, lr: float = 1e-3,
           tbptt: int = 50, seed: int = 0, velocity_weight: float = 1.0, dropout: float = 0.1,
-          max_utterances: int | None = None, progress=print) -> dict:
+          max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
+          progress=print) -> dict:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     index, records = corpus_mod.load(corpus)
@@ -73,6 +105,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 8, 
     items = prepare(corpus, train_recs)
     frames_total = sum(len(it["targets"]) for it in items)
     net = FaceNet(arch, dropout=dropout)
+    init_heads(net, items)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
@@ -86,6 +119,9 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 8, 
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), last_epoch=state["epoch"] - 1) \
         if state["epoch"] else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
     for epoch in range(state["epoch"], epochs):
+        if max_minutes is not None and state["seconds"] > max_minutes * 60:
+            progress(f"train {arch}: time budget of {max_minutes} min used after {epoch} epochs")
+            break
         t0 = time.time()
         net.train()
         # Similar lengths together, so padding stays small; batches in random order.
@@ -94,16 +130,16 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 8, 
         rng.shuffle(batches)
         total, count = 0.0, 0
         for k, bidx in enumerate(batches):
-            cols, idx, targets, mask = collate([items[i] for i in bidx])
+            cols, idx, targets, mask = collate([crop(items[i], crop_frames, rng) for i in bidx])
             rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
             loss = loss_fn(rot, expr, targets, mask, velocity_weight)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
             opt.step()
-            total += float(loss) * len(bidx)
+            total += loss.item() * len(bidx)
             count += len(bidx)
-            if (k + 1) % 20 == 0:
+            if (k + 1) % 50 == 0:
                 progress(f"train {arch}: epoch {epoch + 1}/{epochs} batch {k + 1}/{len(batches)} loss {total / count:.5f}")
         sched.step()
         dt = time.time() - t0
@@ -111,8 +147,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 8, 
         state["seconds"] += dt
         state["history"].append({"epoch": epoch + 1, "loss": total / max(count, 1), "seconds": dt})
         torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
-        progress(f"train {arch}: epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} "
-                 f"({dt:.0f} s, {frames_total / dt:.0f} frames/s)")
+        progress(f"train {arch}: epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} ({dt:.0f} s)")
     (out / "history.json").write_text(json.dumps(state, indent=1))
     return {"net": net.eval(), "state": state, "train_frames": frames_total, "train_utterances": len(items)}
 

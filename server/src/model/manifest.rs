@@ -24,6 +24,9 @@ pub struct Manifest {
     /// Training data, seed, time: shown by `/v1/models`, never interpreted.
     #[serde(default)]
     pub training: Option<serde_json::Value>,
+    /// Multiply-adds per part, for benchmarks.
+    #[serde(default)]
+    pub multiply_adds: Option<serde_json::Value>,
     /// Evaluation figures: shown by `/v1/models`, never interpreted.
     #[serde(default)]
     pub evaluation: Option<serde_json::Value>,

@@ -171,6 +171,17 @@ impl Model {
         })
     }
 
+    /// Multiply-adds of a part of the network from the manifest's `multiply_adds`
+    /// (`column_per_column`, `frame`, `window`), or 0 when the manifest does not say.
+    pub fn manifest_macs(&self, part: &str) -> f64 {
+        self.manifest
+            .multiply_adds
+            .as_ref()
+            .and_then(|m| m.get(part))
+            .and_then(|v| v.as_f64())
+            .unwrap_or(0.0)
+    }
+
     pub fn expression_channels(&self) -> usize {
         self.channels.len()
     }

@@ -1,0 +1,269 @@
+//! `facestream-bench`: the engine's speed, side by side in one run, against the
+//! onnxruntime baseline a user would write (window.onnx, batch 1, one thread) and this
+//! CPU's fp32 peak. See BENCHMARKS.md.
+//!
+//! Each engine row runs N simulated sessions in a closed loop on one inference thread:
+//! every session submits a frame's step (12 new columns of spectrogram, its ring and its
+//! state), waits for it, and submits the next. µs per session-frame is wall time divided
+//! by frames made; the p99 is of one frame's round trip (which includes its batch).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use facestream_server::engine::{BatchPolicy, Engine, EngineOptions};
+use facestream_server::model::{Layout, Model, PlanOptions};
+
+/// Benchmark the inference engine against onnxruntime and the CPU's fp32 peak.
+#[derive(Debug, Parser)]
+struct Args {
+    /// Model folder (or a folder of them: the first is used).
+    #[arg(long, default_value = facestream_server::config::DEFAULT_MODELS_DIR)]
+    models: PathBuf,
+    /// Seconds per row.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Session counts for the batched split rows.
+    #[arg(long, value_delimiter = ',', default_value = "1,8,32,64")]
+    sessions: Vec<usize>,
+    /// Skip the onnxruntime baseline (no Python).
+    #[arg(long)]
+    no_baseline: bool,
+    /// Python interpreter for the baseline.
+    #[arg(long, default_value = "python3")]
+    python: String,
+}
+
+struct Row {
+    name: String,
+    per_frame_us: f64,
+    p99_us: f64,
+    frames_per_s: f64,
+    macs_per_frame: f64,
+}
+
+fn percentile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Columns a 30 fps frame brings: 44100 / 30 / 128 = 11.5, so 12 (the heavier case).
+const NEW_COLUMNS: usize = 12;
+
+fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -> Row {
+    let engine = Engine::start(
+        vec![Arc::clone(model)],
+        EngineOptions {
+            workers: 1,
+            policy: BatchPolicy {
+                max_batch: 64,
+                max_wait: Duration::ZERO,
+            },
+            queue_capacity: 1 << 16,
+        },
+    )
+    .expect("engine starts");
+    let handle = engine.handle();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let (mut lat, wall) = rt.block_on(async {
+        let start = Instant::now();
+        let deadline = start + Duration::from_secs_f64(seconds);
+        let mut tasks = Vec::new();
+        for s in 0..sessions {
+            let handle = handle.clone();
+            tasks.push(tokio::spawn(async move {
+                let mut step = handle.new_step(0);
+                let mut lat = Vec::new();
+                let mut k = s as u32 + 1;
+                while Instant::now() < deadline {
+                    step.new_columns.clear();
+                    for _ in 0..NEW_COLUMNS * 128 {
+                        k = k.wrapping_mul(1664525).wrapping_add(1013904223);
+                        step.new_columns.push((k >> 8) as f32 / (1u32 << 24) as f32);
+                    }
+                    let t = Instant::now();
+                    step = handle.step(step).await.expect("step");
+                    lat.push(t.elapsed().as_secs_f64() * 1e6);
+                }
+                lat
+            }));
+        }
+        let mut all = Vec::new();
+        for t in tasks {
+            all.extend(t.await.expect("task"));
+        }
+        (all, start.elapsed().as_secs_f64())
+    });
+    engine.shutdown();
+    let frames = lat.len() as f64;
+    let col = model.manifest_macs("column_per_column");
+    let macs_per_frame = match model.layout {
+        Layout::Split => NEW_COLUMNS as f64 * col + model.manifest_macs("frame"),
+        Layout::Window => model.manifest_macs("window"),
+    };
+    Row {
+        name,
+        per_frame_us: wall / frames * 1e6,
+        p99_us: percentile(&mut lat, 0.99),
+        frames_per_s: frames / wall,
+        macs_per_frame,
+    }
+}
+
+/// fp32 FMA throughput of one core, GFLOP/s (2 flops per FMA).
+fn fma_peak() -> (f64, &'static str) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU reports avx512f, which the function requires.
+            #[allow(unsafe_code)]
+            let g = unsafe { peak::avx512() };
+            return (g, "avx512f");
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU reports avx2 and fma, which the function requires.
+            #[allow(unsafe_code)]
+            let g = unsafe { peak::avx2() };
+            return (g, "avx2+fma");
+        }
+    }
+    (0.0, "unknown")
+}
+
+/// FMA loops with 12 independent accumulators (enough to hide FMA latency). Intrinsics
+/// need `unsafe`; this benchmark is the only place in the workspace that allows it.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod peak {
+    use std::arch::x86_64::*;
+    use std::time::Instant;
+
+    const ROUNDS: u64 = 20_000_000;
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn avx512() -> f64 {
+        let b = _mm512_set1_ps(0.999_999);
+        let c = _mm512_set1_ps(1e-7);
+        let mut acc = [_mm512_set1_ps(1.0); 12];
+        let t = Instant::now();
+        for _ in 0..ROUNDS {
+            for a in acc.iter_mut() {
+                *a = _mm512_fmadd_ps(*a, b, c);
+            }
+        }
+        let dt = t.elapsed().as_secs_f64();
+        std::hint::black_box(acc);
+        (ROUNDS * 12) as f64 * 16.0 * 2.0 / dt / 1e9
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn avx2() -> f64 {
+        let b = _mm256_set1_ps(0.999_999);
+        let c = _mm256_set1_ps(1e-7);
+        let mut acc = [_mm256_set1_ps(1.0); 12];
+        let t = Instant::now();
+        for _ in 0..ROUNDS {
+            for a in acc.iter_mut() {
+                *a = _mm256_fmadd_ps(*a, b, c);
+            }
+        }
+        let dt = t.elapsed().as_secs_f64();
+        std::hint::black_box(acc);
+        (ROUNDS * 12) as f64 * 8.0 * 2.0 / dt / 1e9
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let folder = facestream_server::model::discover(&args.models)?
+        .into_iter()
+        .next()
+        .expect("discover returns at least one");
+    let split = Arc::new(Model::load(&folder, &PlanOptions::default())?);
+    let window = Arc::new(Model::load(
+        &folder,
+        &PlanOptions {
+            force_window: true,
+            ..PlanOptions::default()
+        },
+    )?);
+    let (peak, isa) = fma_peak();
+    println!(
+        "model {} ({}), one inference thread; fp32 peak of one core: {peak:.1} GFLOP/s ({isa})",
+        split.name,
+        folder.display()
+    );
+
+    let mut rows: Vec<Row> = Vec::new();
+    if !args.no_baseline {
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/ort_baseline.py");
+        let out = std::process::Command::new(&args.python)
+            .arg(script)
+            .arg(&folder)
+            .args(["--seconds", &args.seconds.to_string()])
+            .output()?;
+        anyhow::ensure!(
+            out.status.success(),
+            "onnxruntime baseline failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let line = String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .find(|l| l.starts_with('{'))
+            .unwrap_or("{}")
+            .to_owned();
+        let v: serde_json::Value = serde_json::from_str(&line)?;
+        let median = v["median_us"].as_f64().unwrap_or(f64::NAN);
+        rows.push(Row {
+            name: format!(
+                "onnxruntime {} window.onnx, batch 1",
+                v["onnxruntime"].as_str().unwrap_or("?")
+            ),
+            per_frame_us: median,
+            p99_us: v["p99_us"].as_f64().unwrap_or(f64::NAN),
+            frames_per_s: 1e6 / median,
+            macs_per_frame: split.manifest_macs("window"),
+        });
+    }
+    rows.push(engine_row(
+        &window,
+        1,
+        args.seconds,
+        "facestream window path, 1 session".into(),
+    ));
+    for &n in &args.sessions {
+        rows.push(engine_row(
+            &split,
+            n,
+            args.seconds,
+            format!("facestream split path, {n} session(s)"),
+        ));
+    }
+    let base = (!args.no_baseline).then(|| rows[0].frames_per_s);
+    println!("\n| configuration | µs per session-frame | p99 frame round trip, µs | session-frames/s per core | M mult-adds per frame | % of fp32 peak | vs onnxruntime |");
+    println!("|---|---|---|---|---|---|---|");
+    for r in &rows {
+        let gflops = 2.0 * r.macs_per_frame * r.frames_per_s / 1e9;
+        let ratio = base.map_or("-".into(), |b| format!("{:.2}x", r.frames_per_s / b));
+        println!(
+            "| {} | {:.0} | {:.0} | {:.0} | {:.2} | {:.1}% | {} |",
+            r.name,
+            r.per_frame_us,
+            r.p99_us,
+            r.frames_per_s,
+            r.macs_per_frame / 1e6,
+            if peak > 0.0 {
+                100.0 * gflops / peak
+            } else {
+                f64::NAN
+            },
+            ratio
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,65 @@
+"""A real facestream-server (the debug binary of this checkout) on 127.0.0.1 port 0."""
+
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = Path(os.environ.get("FACESTREAM_SERVER_BIN", ROOT / "target" / "debug" / "facestream-server"))
+
+
+@pytest.fixture(scope="session")
+def server():
+    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--max-sessions", "8"],
+                            stderr=subprocess.PIPE, text=True)
+    found = {}
+    def read():
+        for line in proc.stderr:
+            m = re.search(r"(grpc|http) listening on (\S+)", line)
+            if m:
+                found[m.group(1)] = m.group(2)
+    threading.Thread(target=read, daemon=True).start()
+    deadline = time.time() + 60
+    while len(found) < 2:
+        if time.time() > deadline or proc.poll() is not None:
+            proc.kill()
+            pytest.fail(f"server did not start: {found}")
+        time.sleep(0.05)
+    yield found
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+@pytest.fixture(scope="session")
+def pb(tmp_path_factory):
+    """facestream.v1 compiled by grpc_tools.protoc (no system protoc needed)."""
+    from grpc_tools import protoc
+    out = tmp_path_factory.mktemp("pb")
+    proto_dir = ROOT / "proto" / "proto"
+    rc = protoc.main(["protoc", f"-I{proto_dir}", f"--python_out={out}", f"--grpc_python_out={out}",
+                      str(proto_dir / "facestream" / "v1" / "facestream.proto")])
+    assert rc == 0
+    sys.path.insert(0, str(out))
+    from facestream.v1 import facestream_pb2, facestream_pb2_grpc
+    return facestream_pb2, facestream_pb2_grpc
+
+
+@pytest.fixture(scope="session")
+def speech16k(tmp_path_factory):
+    d = tmp_path_factory.mktemp("speech")
+    raw, out = d / "raw.wav", d / "speech16k.wav"
+    subprocess.run(["espeak-ng", "-w", str(raw), "Where were you when the lights went out?"], check=True)
+    subprocess.run(["sox", str(raw), "-r", "16000", "-b", "16", str(out)], check=True)
+    import wave
+    with wave.open(str(out)) as w:
+        return w.readframes(w.getnframes()), w.getnframes()

@@ -1,0 +1,57 @@
+"""The whole model side, small: corpus -> train -> evaluate -> export -> parity -> vectors,
+and a RAVDESS-layout folder read and trained on."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.io import wavfile
+
+from facestream_train import cli, corpus, train
+
+
+def test_small_pipeline_end_to_end(tmp_path):
+    rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--models-out", str(tmp_path / "models"),
+                   "--small", "--epochs", "1", "--epochs-other", "1", "--threads", "2"])
+    assert rc == 0
+    m = json.loads((tmp_path / "models" / "default" / "manifest.json").read_text())
+    assert m["architecture"] == "gru" and m["state_size"] == 256
+    assert len(m["outputs"]["expression"]["channels"]) == 46
+    parity = m["evaluation"]["parity"]
+    assert parity["split_vs_window_max_abs"] <= 1e-5 and parity["onnxruntime_vs_torch_max_abs"] <= 1e-4
+    for g in ("column.onnx", "frame.onnx", "window.onnx", "test_vectors.json"):
+        assert (tmp_path / "models" / "default" / g).exists()
+    for arch in ("static", "lstm"):
+        assert (tmp_path / "work" / "export" / f"default-{arch}" / "window.onnx").exists()
+    tables = (tmp_path / "work" / "EVALUATION.md").read_text()
+    assert "Table II" in tables and "CNN+GRU" in tables and "CNN-static" in tables
+    v = json.loads((tmp_path / "models" / "default" / "test_vectors.json").read_text())
+    assert {s["name"] for s in v["signals"]} >= {"chirp", "bursts"}
+
+
+def test_ravdess_layout_is_read_and_trains(tmp_path):
+    root = tmp_path / "ravdess"
+    rng = np.random.default_rng(0)
+    for actor in (1, 21):
+        d = root / f"Actor_{actor:02d}"
+        d.mkdir(parents=True)
+        for emotion in (1, 3):
+            stem = f"03-01-{emotion:02d}-01-01-01-{actor:02d}"
+            audio = (rng.standard_normal(48000) * 3000).astype(np.int16)
+            wavfile.write(d / f"{stem}.wav", 48000, audio)
+            np.save(d / f"{stem}.targets.npy", rng.uniform(0, 1, (30, 49)).astype(np.float32))
+    out = tmp_path / "converted"
+    recs = corpus.load_ravdess(root, out)
+    assert len(recs) == 4
+    assert {r.split for r in recs} == {"train", "test"}
+    assert {r.emotion for r in recs} == {"neutral", "happy"}
+    run = train.train("gru", out, tmp_path / "run", epochs=1, batch_size=2, progress=lambda m: None)
+    assert run["train_utterances"] == 2 and run["state"]["epoch"] == 1
+
+
+def test_ravdess_layout_errors_name_the_file(tmp_path):
+    d = tmp_path / "r" / "Actor_01"
+    d.mkdir(parents=True)
+    wavfile.write(d / "03-01-01-01-01-01-01.wav", 16000, np.zeros(1600, np.int16))
+    with pytest.raises(FileNotFoundError, match="03-01-01-01-01-01-01.targets.npy"):
+        corpus.load_ravdess(tmp_path / "r", tmp_path / "o")

@@ -346,3 +346,17 @@ pub fn end_request() -> facestream_proto::v1::AnimateRequest {
         kind: Some(pb::animate_request::Kind::End(pb::EndOfAudio {})),
     }
 }
+
+/// The bundled client's config for s16 mono at `rate`, 30 fps, default model.
+pub fn client_config(rate: u32) -> facestream_client::conn::ClientConfig {
+    facestream_client::conn::ClientConfig {
+        sample_rate: rate,
+        channels: 1,
+        float: false,
+        fps: 30.0,
+        model: String::new(),
+        smoothing: 0.0,
+        protobuf_frames: false,
+        api_key: None,
+    }
+}

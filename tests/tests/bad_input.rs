@@ -5,7 +5,6 @@
 use std::time::{Duration, Instant};
 
 use facestream_client::audio;
-use facestream_client::conn::ClientConfig;
 use facestream_client::session::{self, SessionOptions};
 use facestream_proto::v1 as pb;
 use facestream_tests::*;
@@ -164,16 +163,7 @@ fn cases() -> Vec<(
 
 async fn good_session(target: String) -> session::SessionResult {
     let pcm = audio::speech_like(16_000, 2.0, 1);
-    let config = ClientConfig {
-        sample_rate: 16_000,
-        channels: 1,
-        float: false,
-        fps: 30.0,
-        model: String::new(),
-        smoothing: 0.0,
-        protobuf_frames: false,
-        api_key: None,
-    };
+    let config = client_config(16_000);
     let opts = SessionOptions {
         target: target.parse().unwrap(),
         config,

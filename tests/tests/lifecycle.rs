@@ -5,23 +5,10 @@ use std::process::Command;
 use std::time::Duration;
 
 use facestream_client::audio;
-use facestream_client::conn::ClientConfig;
 use facestream_client::load::{self, LoadOptions};
 use facestream_client::session::{self, SessionOptions};
 use facestream_tests::*;
 
-fn client_config(rate: u32) -> ClientConfig {
-    ClientConfig {
-        sample_rate: rate,
-        channels: 1,
-        float: false,
-        fps: 30.0,
-        model: String::new(),
-        smoothing: 0.0,
-        protobuf_frames: false,
-        api_key: None,
-    }
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_flushes_live_sessions_and_ends_them() {

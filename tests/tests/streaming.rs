@@ -3,21 +3,12 @@
 use std::collections::HashMap;
 
 use facestream_client::audio;
-use facestream_client::conn::{ClientConfig, Frame};
+use facestream_client::conn::Frame;
 use facestream_client::session::{self, SessionOptions};
 use facestream_tests::*;
 
-fn config(pcm: &audio::Pcm, protobuf: bool) -> ClientConfig {
-    ClientConfig {
-        sample_rate: pcm.rate,
-        channels: pcm.channels,
-        float: false,
-        fps: 30.0,
-        model: String::new(),
-        smoothing: 0.0,
-        protobuf_frames: protobuf,
-        api_key: None,
-    }
+fn config(pcm: &audio::Pcm, protobuf: bool) -> facestream_client::conn::ClientConfig {
+    facestream_client::conn::ClientConfig { channels: pcm.channels, protobuf_frames: protobuf, ..client_config(pcm.rate) }
 }
 
 async fn collect(

@@ -71,7 +71,7 @@ def pipeline(args) -> int:
                 "epochs": runs[arch]["state"]["epoch"], "train_seconds": round(runs[arch]["state"]["seconds"], 1),
                 "loss": "squared error + 1.0 x squared error of frame-to-frame differences", "optimizer": "AdamW lr 1e-3 cosine",
                 "batches": "4 crops of 64 frames", "architecture": arch,
-                "held_out_actors": list(corpus.HELD_OUT), "command": " ".join(sys.argv),
+                "held_out_actors": list(corpus.HELD_OUT), "command": "PYTHONPATH=training python3 -m facestream_train " + " ".join(sys.argv[1:]),
             },
             "evaluation": {"held_out": test[arch], "train": {k: trainerr[arch][k] for k in ("expression_mse", "rotation_mse", "jitter")},
                            "teacher_jitter": test["teacher_jitter"]},

@@ -55,8 +55,12 @@ pub async fn run(opts: &LoadOptions, audio: &Pcm) -> LoadReport {
             }
         })
     });
+    // Real clients' chunk clocks are not in phase: spread each session's start over one
+    // chunk period (golden-ratio steps), or every session would send at the same instant.
+    let chunk = Duration::from_secs_f64(opts.session.chunk_ms / 1000.0);
     for i in 0..opts.sessions {
-        tokio::time::sleep_until((begin + gap * i as u32).into()).await;
+        let phase = chunk.mul_f64((i as f64 * 0.618_033_988_75).fract());
+        tokio::time::sleep_until((begin + gap * i as u32 + phase).into()).await;
         let live = Arc::clone(&live);
         let audio = Arc::clone(&audio);
         let o = opts.session.clone();

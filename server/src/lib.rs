@@ -224,11 +224,16 @@ impl Server {
             .add_service(reflection)
             .add_service(reflection_alpha)
             .add_service(animation)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), {
+            .serve_with_incoming_shutdown(nodelay(grpc), {
                 let drain = drain.clone();
                 async move { drain.cancelled().await }
             });
         let app = api::http::router(Arc::clone(&service), self.metrics.clone(), tracker.clone());
+        // Frames are small and latency-bound: no Nagle delay on the sockets.
+        use axum::serve::ListenerExt;
+        let http = http.tap_io(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        });
         let http_server = axum::serve(http, app).with_graceful_shutdown({
             let drain = drain.clone();
             async move { drain.cancelled().await }
@@ -260,6 +265,19 @@ impl Server {
         tracing::info!("stopped");
         Ok(())
     }
+}
+
+/// Accepted gRPC connections with Nagle's delay off (tonic sets it only on listeners it
+/// binds itself).
+fn nodelay(
+    listener: TcpListener,
+) -> impl futures::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use futures::StreamExt;
+    TcpListenerStream::new(listener).map(|conn| {
+        conn.inspect(|tcp| {
+            let _ = tcp.set_nodelay(true);
+        })
+    })
 }
 
 /// Runs `fut` to completion, or until `grace` after the drain began, whichever is first.

@@ -9,7 +9,6 @@ use facestream_client::load::{self, LoadOptions};
 use facestream_client::session::{self, SessionOptions};
 use facestream_tests::*;
 
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_flushes_live_sessions_and_ends_them() {
     let server = TestServer::start(&[]).await.unwrap();

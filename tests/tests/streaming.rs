@@ -8,7 +8,11 @@ use facestream_client::session::{self, SessionOptions};
 use facestream_tests::*;
 
 fn config(pcm: &audio::Pcm, protobuf: bool) -> facestream_client::conn::ClientConfig {
-    facestream_client::conn::ClientConfig { channels: pcm.channels, protobuf_frames: protobuf, ..client_config(pcm.rate) }
+    facestream_client::conn::ClientConfig {
+        channels: pcm.channels,
+        protobuf_frames: protobuf,
+        ..client_config(pcm.rate)
+    }
 }
 
 async fn collect(

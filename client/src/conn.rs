@@ -275,7 +275,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                     .headers_mut()
                     .insert("authorization", format!("Bearer {key}").parse()?);
             }
-            let (socket, _) = tokio_tungstenite::connect_async(request)
+            let (socket, _) = tokio_tungstenite::connect_async_with_config(request, None, true)
                 .await
                 .with_context(|| format!("cannot connect to {target}"))?;
             let (mut sink, mut stream) = socket.split();

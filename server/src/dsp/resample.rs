@@ -77,10 +77,6 @@ impl Resampler {
         })
     }
 
-    pub fn input_rate(&self) -> u32 {
-        self.rate
-    }
-
     /// The resampler's delay, in seconds: how much input past a sample must arrive before
     /// that sample leaves the resampler. Compensated, but it is real latency.
     pub fn delay_seconds(&self) -> f64 {

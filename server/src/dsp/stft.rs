@@ -59,10 +59,6 @@ impl StftPlan {
             scaling,
         })
     }
-
-    pub fn scaling(&self) -> Scaling {
-        self.scaling
-    }
 }
 
 /// One stream's column maker: turns the 44.1 kHz signal into scaled columns in order.

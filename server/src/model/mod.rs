@@ -84,8 +84,6 @@ pub trait Backend {
 /// Makes one [`Backend`] per worker thread; shared by all of them.
 pub trait Runtime: Send + Sync {
     fn backend(&self) -> Result<Box<dyn Backend>, ModelError>;
-    /// Batch sizes for which the runtime has a dedicated plan (for metrics and docs).
-    fn frame_buckets(&self) -> Vec<usize>;
 }
 
 /// One loaded model: its manifest, the shared DSP plan, and its runtime.

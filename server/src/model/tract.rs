@@ -223,11 +223,8 @@ impl Runtime for TractRuntime {
                 expression: self.expression,
             },
             staging: Vec::new(),
+            state_staging: Vec::new(),
         }))
-    }
-
-    fn frame_buckets(&self) -> Vec<usize> {
-        self.frame.buckets.iter().map(|(s, _)| *s).collect()
     }
 }
 
@@ -253,8 +250,11 @@ pub struct TractBackend {
     column_states: Vec<TypedSimpleState>,
     frame_states: Vec<TypedSimpleState>,
     runtime: TractRuntimeRef,
-    /// Reused transposition buffer for the column graph's `[1,1,128,K]` input.
+    /// Reused input buffers: the column graph's `[1,1,128,K]` transposition, then the
+    /// frame graph's padded windows (never both at once).
     staging: Vec<f32>,
+    /// Reused padded state input of the frame graph.
+    state_staging: Vec<f32>,
 }
 
 fn infer(e: TractError) -> ModelError {
@@ -324,21 +324,26 @@ impl Backend for TractBackend {
         while done < batch {
             let (ix, bucket) = pick(&rt.frame_sizes, batch - done);
             let n = bucket.min(batch - done);
-            let mut win = vec![0.0f32; bucket * w];
-            win[..n * w].copy_from_slice(&windows[done * w..(done + n) * w]);
+            // Padding rows stay zero; the buffers are reused from call to call.
+            self.staging.clear();
+            self.staging
+                .extend_from_slice(&windows[done * w..(done + n) * w]);
+            self.staging.resize(bucket * w, 0.0);
             let win_shape: [usize; 4] = if rt.width == BINS {
                 [bucket, 1, BINS, WINDOW_COLUMNS]
             } else {
                 [bucket, FEATURE_CHANNELS, 1, WINDOW_COLUMNS]
             };
-            let mut inputs: TVec<TValue> = tvec![Tensor::from_shape(&win_shape, &win)
+            let mut inputs: TVec<TValue> = tvec![Tensor::from_shape(&win_shape, &self.staging)
                 .map_err(infer)?
                 .into_tvalue()];
             if s > 0 {
-                let mut st = vec![0.0f32; bucket * s];
-                st[..n * s].copy_from_slice(&state[done * s..(done + n) * s]);
+                self.state_staging.clear();
+                self.state_staging
+                    .extend_from_slice(&state[done * s..(done + n) * s]);
+                self.state_staging.resize(bucket * s, 0.0);
                 inputs.push(
-                    Tensor::from_shape(&[bucket, s], &st)
+                    Tensor::from_shape(&[bucket, s], &self.state_staging)
                         .map_err(infer)?
                         .into_tvalue(),
                 );

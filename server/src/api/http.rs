@@ -54,7 +54,11 @@ async fn animate(State(s): State<AppState>, upgrade: WebSocketUpgrade) -> Respon
     let max = s.service.limits.max_chunk_bytes + (64 << 10);
     let service = Arc::clone(&s.service);
     let tracker = s.tracker.clone();
+    // Small socket buffers: the default 128 KiB read buffer per socket costs more than
+    // all of a session's own state, and audio chunks are a few KiB.
     upgrade
+        .read_buffer_size(16 << 10)
+        .write_buffer_size(16 << 10)
         .max_message_size(max)
         .max_frame_size(max)
         .on_upgrade(move |socket| tracker.track_future(ws::serve_socket(socket, service, max)))

@@ -122,8 +122,8 @@ fn decode(msg: Message, protobuf: &AtomicBool) -> Option<Result<ClientMessage, E
                 "bad control message ({e}); text messages are JSON with \"type\": \"config\" or \"end\""
             ))),
         }),
-        Message::Ping(_) | Message::Pong(_) => None,
-        Message::Close(_) => Some(Err(Error::invalid("__closed__"))),
+        // Close ends the inbound stream before decoding (see `serve_socket`).
+        Message::Ping(_) | Message::Pong(_) | Message::Close(_) => None,
     }
 }
 
@@ -154,6 +154,8 @@ pub async fn serve_socket(socket: WebSocket, service: Arc<Service>, max_message:
     let protobuf = Arc::new(AtomicBool::new(false));
     let flag = Arc::clone(&protobuf);
     let inbound = stream
+        // A close frame ends the session's input, as the end of a gRPC stream does.
+        .take_while(|m| std::future::ready(!matches!(m, Ok(Message::Close(_)))))
         .map(move |m| match m {
             Ok(msg) => decode(msg, &flag),
             Err(e) => {
@@ -166,7 +168,6 @@ pub async fn serve_socket(socket: WebSocket, service: Arc<Service>, max_message:
                 })
             }
         })
-        .take_while(|m| std::future::ready(!matches!(m, Some(Err(e)) if e.message == "__closed__")))
         .filter_map(std::future::ready);
     let (tx, mut rx) = mpsc::channel(64);
     let driver = session::drive(service, Transport::WebSocket, Box::pin(inbound), tx);

@@ -332,16 +332,22 @@ impl Worker {
             };
             match decision {
                 Decision::Run(n) => {
-                    let mut batch = Vec::with_capacity(n);
-                    let mut rest = VecDeque::with_capacity(q.jobs.len());
-                    for job in q.jobs.drain(..) {
-                        if batch.len() < n && job.step.model == model {
-                            batch.push(job);
-                        } else {
-                            rest.push_back(job);
+                    let batch: Vec<Job> = if same == q.jobs.len() {
+                        // One model queued (the usual case): the batch is the head.
+                        q.jobs.drain(..n).collect()
+                    } else {
+                        let mut batch = Vec::with_capacity(n);
+                        let mut rest = VecDeque::with_capacity(q.jobs.len());
+                        for job in q.jobs.drain(..) {
+                            if batch.len() < n && job.step.model == model {
+                                batch.push(job);
+                            } else {
+                                rest.push_back(job);
+                            }
                         }
-                    }
-                    q.jobs = rest;
+                        q.jobs = rest;
+                        batch
+                    };
                     ::metrics::gauge!(m::QUEUE_DEPTH).set(q.jobs.len() as f64);
                     if !q.jobs.is_empty() {
                         // Another worker may take the rest while this one computes.

@@ -360,3 +360,62 @@ pub fn client_config(rate: u32) -> facestream_client::conn::ClientConfig {
         api_key: None,
     }
 }
+
+/// A TLS terminator in front of one of the server's ports, as a load balancer stands in
+/// front of it in production: a self-signed certificate for 127.0.0.1 and localhost,
+/// ALPN h2 and http/1.1, bytes copied both ways. It stops when dropped.
+pub struct TlsProxy {
+    pub addr: std::net::SocketAddr,
+    /// The certificate, PEM, for the client's `--ca-cert`.
+    pub cert_pem: PathBuf,
+    accept: tokio::task::JoinHandle<()>,
+}
+
+impl TlsProxy {
+    pub async fn start(upstream: std::net::SocketAddr, dir: &Path) -> anyhow::Result<Self> {
+        let certified = rcgen::generate_simple_self_signed(vec![
+            "127.0.0.1".to_string(),
+            "localhost".to_string(),
+        ])?;
+        let cert_pem = dir.join(format!("proxy-{}.pem", upstream.port()));
+        std::fs::write(&cert_pem, certified.cert.pem())?;
+        let key =
+            rustls::pki_types::PrivateKeyDer::Pkcs8(certified.key_pair.serialize_der().into());
+        #[allow(deprecated)]
+        let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+        let mut config = rustls::ServerConfig::builder_with_provider(provider)
+            .with_safe_default_protocol_versions()?
+            .with_no_client_auth()
+            .with_single_cert(vec![certified.cert.der().clone()], key)?;
+        config.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
+        let acceptor = tokio_rustls::TlsAcceptor::from(std::sync::Arc::new(config));
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let accept = tokio::spawn(async move {
+            while let Ok((tcp, _)) = listener.accept().await {
+                let acceptor = acceptor.clone();
+                tokio::spawn(async move {
+                    // A client that rejects the certificate ends here, as it should.
+                    let Ok(mut tls) = acceptor.accept(tcp).await else {
+                        return;
+                    };
+                    let Ok(mut up) = tokio::net::TcpStream::connect(upstream).await else {
+                        return;
+                    };
+                    let _ = tokio::io::copy_bidirectional(&mut tls, &mut up).await;
+                });
+            }
+        });
+        Ok(TlsProxy {
+            addr,
+            cert_pem,
+            accept,
+        })
+    }
+}
+
+impl Drop for TlsProxy {
+    fn drop(&mut self) {
+        self.accept.abort();
+    }
+}

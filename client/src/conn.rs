@@ -10,43 +10,96 @@ use prost::Message as _;
 use tokio::sync::mpsc;
 use tokio_tungstenite::tungstenite::{self, client::IntoClientRequest, Message};
 
-/// Where to connect: `grpc://HOST:PORT` or `ws://HOST:PORT/v1/animate`.
+pub use crate::tls::Tls;
+
+/// Where to connect: `grpc://HOST:PORT`, `ws://HOST:PORT/v1/animate`, or their TLS forms
+/// `grpcs://` and `wss://`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Target {
-    Grpc(String),
-    WebSocket(String),
+    Grpc {
+        /// As tonic takes it: `http://HOST:PORT` or `https://HOST:PORT`.
+        uri: String,
+        /// Set for `grpcs://`: the roots the server's certificate is checked against.
+        tls: Option<Tls>,
+    },
+    WebSocket {
+        url: String,
+        /// Set for `wss://`.
+        tls: Option<Tls>,
+    },
 }
+
+/// gRPC's conventional port when the URL gives none; TLS forms default to 443, where
+/// TLS terminators listen.
+const GRPC_PORT: u16 = 50051;
 
 impl std::str::FromStr for Target {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> anyhow::Result<Self> {
         let url = url::Url::parse(s).with_context(|| format!("--target {s:?} is not a URL"))?;
+        let host = || -> anyhow::Result<String> {
+            let h = url.host_str().context("--target needs a host")?;
+            // An IPv6 literal keeps its brackets in a URI.
+            Ok(if h.contains(':') && !h.starts_with('[') {
+                format!("[{h}]")
+            } else {
+                h.to_owned()
+            })
+        };
         match url.scheme() {
-            "grpc" | "http" => Ok(Target::Grpc(format!(
-                "http://{}:{}",
-                url.host_str().context("--target needs a host")?,
-                url.port().unwrap_or(50051)
-            ))),
-            "ws" => {
+            "grpc" | "http" => Ok(Target::Grpc {
+                uri: format!("http://{}:{}", host()?, url.port().unwrap_or(GRPC_PORT)),
+                tls: None,
+            }),
+            "grpcs" | "https" => Ok(Target::Grpc {
+                uri: format!("https://{}:{}", host()?, url.port().unwrap_or(443)),
+                tls: Some(Tls::load(None)?),
+            }),
+            "ws" | "wss" => {
                 let mut u = url.clone();
                 if u.path() == "/" || u.path().is_empty() {
                     u.set_path("/v1/animate");
                 }
-                Ok(Target::WebSocket(u.to_string()))
+                let tls = if url.scheme() == "wss" {
+                    Some(Tls::load(None)?)
+                } else {
+                    None
+                };
+                Ok(Target::WebSocket {
+                    url: u.to_string(),
+                    tls,
+                })
             }
-            "grpcs" | "https" | "wss" => {
-                bail!("TLS targets ({s}) are not supported by this build yet; use grpc:// or ws://")
-            }
-            other => bail!("--target scheme {other:?} is not grpc:// or ws://"),
+            other => bail!("--target scheme {other:?} is not grpc://, grpcs://, ws:// or wss://"),
         }
+    }
+}
+
+impl Target {
+    /// Also trust the PEM certificates in `ca_cert` (a private CA, a self-signed server).
+    pub fn with_ca_cert(self, ca_cert: Option<&std::path::Path>) -> anyhow::Result<Self> {
+        let Some(path) = ca_cert else {
+            return Ok(self);
+        };
+        let tls = Some(Tls::load(Some(path))?);
+        Ok(match self {
+            Target::Grpc { uri, tls: Some(_) } => Target::Grpc { uri, tls },
+            Target::WebSocket { url, tls: Some(_) } => Target::WebSocket { url, tls },
+            plain => bail!("--ca-cert is for grpcs:// and wss:// targets, not {plain}"),
+        })
     }
 }
 
 impl std::fmt::Display for Target {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Target::Grpc(u) => write!(f, "{}", u.replacen("http://", "grpc://", 1)),
-            Target::WebSocket(u) => write!(f, "{u}"),
+            Target::Grpc { uri, .. } => write!(
+                f,
+                "{}",
+                uri.replacen("https://", "grpcs://", 1)
+                    .replacen("http://", "grpc://", 1)
+            ),
+            Target::WebSocket { url, .. } => write!(f, "{url}"),
         }
     }
 }
@@ -201,8 +254,12 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
     let (tx, mut out_rx) = mpsc::channel::<Outgoing>(64);
     let (ev_tx, rx) = mpsc::channel::<(Instant, Event)>(1024);
     match target {
-        Target::Grpc(uri) => {
-            let channel = tonic::transport::Endpoint::from_shared(uri.clone())?
+        Target::Grpc { uri, tls } => {
+            let mut endpoint = tonic::transport::Endpoint::from_shared(uri.clone())?;
+            if let Some(tls) = tls {
+                endpoint = endpoint.tls_config(tls.tonic_config())?;
+            }
+            let channel = endpoint
                 .connect()
                 .await
                 .with_context(|| format!("cannot connect to {target}"))?;
@@ -268,16 +325,20 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                 }
             });
         }
-        Target::WebSocket(url) => {
+        Target::WebSocket { url, tls } => {
             let mut request = url.as_str().into_client_request()?;
             if let Some(key) = &config.api_key {
                 request
                     .headers_mut()
                     .insert("authorization", format!("Bearer {key}").parse()?);
             }
-            let (socket, _) = tokio_tungstenite::connect_async_with_config(request, None, true)
-                .await
-                .with_context(|| format!("cannot connect to {target}"))?;
+            let connector = tls
+                .as_ref()
+                .map(|t| tokio_tungstenite::Connector::Rustls(t.rustls_config()));
+            let (socket, _) =
+                tokio_tungstenite::connect_async_tls_with_config(request, None, true, connector)
+                    .await
+                    .with_context(|| format!("cannot connect to {target}"))?;
             let (mut sink, mut stream) = socket.split();
             let c = config;
             let cfg = serde_json::json!({
@@ -375,4 +436,35 @@ where
     tokio::spawn(fill(tx));
     futures::stream::once(async move { first })
         .chain(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Target;
+
+    #[test]
+    fn targets_parse_with_their_default_ports_and_paths() {
+        let t: Target = "grpc://127.0.0.1".parse().unwrap();
+        assert!(matches!(&t, Target::Grpc { uri, tls: None } if uri == "http://127.0.0.1:50051"));
+        assert_eq!(t.to_string(), "grpc://127.0.0.1:50051");
+        let t: Target = "grpcs://example.org".parse().unwrap();
+        assert!(
+            matches!(&t, Target::Grpc { uri, tls: Some(_) } if uri == "https://example.org:443")
+        );
+        assert_eq!(t.to_string(), "grpcs://example.org:443");
+        let t: Target = "wss://example.org:8443".parse().unwrap();
+        assert!(matches!(&t, Target::WebSocket { tls: Some(_), .. }));
+        assert_eq!(t.to_string(), "wss://example.org:8443/v1/animate");
+        let t: Target = "grpc://[::1]:9000".parse().unwrap();
+        assert_eq!(t.to_string(), "grpc://[::1]:9000");
+        let e = "tcp://x:1".parse::<Target>().unwrap_err().to_string();
+        assert!(e.contains("is not grpc://"), "{e}");
+        let e = "ws://x:1"
+            .parse::<Target>()
+            .unwrap()
+            .with_ca_cert(Some("/nonexistent.pem".as_ref()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot read --ca-cert"), "{e}");
+    }
 }

@@ -6,7 +6,8 @@
 //! - [`session`]: one session run to its end, with send and receive times;
 //! - [`report`]: latency histograms and the load report;
 //! - [`load`], [`capacity`]: many real-time sessions, and the search for how many fit;
-//! - [`audio`]: WAV/raw input and the generated speech-like signal.
+//! - [`audio`]: WAV/raw input and the generated speech-like signal;
+//! - [`tls`]: the roots `grpcs://` and `wss://` targets are verified against.
 
 pub mod audio;
 pub mod capacity;
@@ -14,5 +15,6 @@ pub mod conn;
 pub mod load;
 pub mod report;
 pub mod session;
+pub mod tls;
 
 pub use conn::Target;

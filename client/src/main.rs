@@ -24,7 +24,8 @@ struct Cli {
 
 #[derive(Debug, Clone, Args)]
 struct Common {
-    /// Server: grpc://HOST:PORT or ws://HOST:PORT/v1/animate.
+    /// Server: grpc://HOST:PORT or ws://HOST:PORT/v1/animate; grpcs:// and wss:// for TLS
+    /// (checked against the system's roots and --ca-cert; port 443 when none is given).
     #[arg(
         long,
         global = true,
@@ -44,6 +45,10 @@ struct Common {
     /// API key, sent as `authorization: Bearer KEY`.
     #[arg(long, global = true, env = "FACESTREAM_API_KEY")]
     api_key: Option<String>,
+    /// TLS targets: also trust the PEM certificate(s) in this file (a private CA or a
+    /// self-signed server).
+    #[arg(long, global = true, env = "FACESTREAM_CA_CERT")]
+    ca_cert: Option<PathBuf>,
     /// WebSocket: ask for binary protobuf frames instead of JSON.
     #[arg(long, global = true)]
     protobuf_frames: bool,
@@ -250,7 +255,12 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
     Ok(r.error.is_none() && r.missing() == 0 && r.duplicated() == 0)
 }
 
-async fn run(cli: Cli) -> anyhow::Result<bool> {
+async fn run(mut cli: Cli) -> anyhow::Result<bool> {
+    cli.common.target = cli
+        .common
+        .target
+        .clone()
+        .with_ca_cert(cli.common.ca_cert.as_deref())?;
     let c = &cli.common;
     anyhow::ensure!(
         c.chunk_ms > 0.0 && c.chunk_ms <= 10_000.0,

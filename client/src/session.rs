@@ -98,7 +98,7 @@ pub async fn run(
     let conn = match conn::open(&opts.target, &opts.config).await {
         Ok(c) => c,
         Err(e) => {
-            result.error = Some(format!("{e:#}"));
+            result.error = Some(error_chain(&e));
             return result;
         }
     };
@@ -188,4 +188,17 @@ pub async fn run(
         result.first_frame = Some(at.saturating_duration_since(first).as_secs_f64());
     }
     result
+}
+
+/// `e` and its causes on one line, leaving out a cause its parent already quotes (tonic
+/// and rustls both repeat their source in their own message).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if !parts.last().is_some_and(|p| p.contains(&text)) {
+            parts.push(text);
+        }
+    }
+    parts.join(": ")
 }

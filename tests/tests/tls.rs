@@ -1,0 +1,190 @@
+//! The bundled client over TLS (`grpcs://`, `wss://`), against the real server behind a
+//! TLS terminator with a self-signed certificate, the way it is deployed behind a load
+//! balancer: the certificate given with `--ca-cert` is trusted, an unknown one refused;
+//! and the API key each transport carries.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+use facestream_tests::*;
+
+/// One second of speech-like audio at 16 kHz: 30 frames at 30 fps.
+fn wav(dir: &std::path::Path) -> PathBuf {
+    let pcm = facestream_client::audio::speech_like(16_000, 1.0, 3);
+    let path = dir.join("one-second.wav");
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: 16_000,
+        bits_per_sample: 16,
+        sample_format: hound::SampleFormat::Int,
+    };
+    let mut w = hound::WavWriter::create(&path, spec).unwrap();
+    for s in pcm.bytes.chunks_exact(2) {
+        w.write_sample(i16::from_le_bytes([s[0], s[1]])).unwrap();
+    }
+    w.finalize().unwrap();
+    path
+}
+
+async fn client(args: Vec<String>) -> Output {
+    tokio::task::spawn_blocking(move || {
+        Command::new(binary("facestream-client"))
+            .args(&args)
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap()
+}
+
+fn args(target: &str, ca: Option<&PathBuf>, file: &std::path::Path) -> Vec<String> {
+    let mut a = vec!["--target".to_string(), target.to_string(), "--json".into()];
+    if let Some(ca) = ca {
+        a.extend(["--ca-cert".to_string(), ca.display().to_string()]);
+    }
+    a.extend([
+        "stream".to_string(),
+        "--fast".into(),
+        file.display().to_string(),
+    ]);
+    a
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grpcs_and_wss_stream_every_frame_through_a_tls_terminator() {
+    let dir = tempdir("tls");
+    let file = wav(&dir);
+    let server = TestServer::start(&[]).await.unwrap();
+    let grpc = TlsProxy::start(server.grpc, &dir).await.unwrap();
+    let http = TlsProxy::start(server.http, &dir).await.unwrap();
+    for target in [
+        format!("grpcs://{}", grpc.addr),
+        format!("wss://{}/v1/animate", http.addr),
+    ] {
+        let ca = if target.starts_with("grpcs") {
+            &grpc.cert_pem
+        } else {
+            &http.cert_pem
+        };
+        let out = client(args(&target, Some(ca), &file)).await;
+        assert!(
+            out.status.success(),
+            "{target}: {}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(s["frames_expected"], 30, "{target}: {s}");
+        assert_eq!(s["frames_received"], 30, "{target}: {s}");
+        assert_eq!(s["frames_missing"], 0, "{target}: {s}");
+        assert!(s["error"].is_null(), "{target}: {s}");
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_untrusted_certificate_is_refused_with_a_clear_error() {
+    let dir = tempdir("tls-untrusted");
+    let file = wav(&dir);
+    let server = TestServer::start(&[]).await.unwrap();
+    let grpc = TlsProxy::start(server.grpc, &dir).await.unwrap();
+    let http = TlsProxy::start(server.http, &dir).await.unwrap();
+    // Each proxy's certificate is its own: trusting the other one must not help.
+    for (target, wrong_ca) in [
+        (format!("grpcs://{}", grpc.addr), &http.cert_pem),
+        (format!("wss://{}/v1/animate", http.addr), &grpc.cert_pem),
+    ] {
+        for ca in [None, Some(wrong_ca)] {
+            let out = client(args(&target, ca, &file)).await;
+            assert_eq!(out.status.code(), Some(1), "{target} must fail");
+            let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            let error = s["error"].as_str().unwrap_or_default().to_lowercase();
+            eprintln!("{target}, --ca-cert {ca:?}: {error}");
+            assert!(
+                error.contains("invalid peer certificate"),
+                "{target} with {ca:?}: the error names the certificate problem: {error}"
+            );
+            assert_eq!(s["frames_received"], 0);
+        }
+    }
+    // --ca-cert on a plain target is a mistake worth saying.
+    let out = client(args(
+        &format!("grpc://{}", server.grpc),
+        Some(&grpc.cert_pem),
+        &file,
+    ))
+    .await;
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--ca-cert is for grpcs:// and wss://"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_api_key_is_sent_as_a_bearer_token_on_both_transports() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let dir = tempdir("api-key");
+    let file = wav(&dir);
+    // gRPC: a server that answers every call with the authorization header it saw.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let grpc = listener.local_addr().unwrap();
+    let echo = tonic::service::InterceptorLayer::new(|r: tonic::Request<()>| {
+        let seen = r
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("none")
+            .to_owned();
+        Err::<tonic::Request<()>, _>(tonic::Status::unauthenticated(format!("saw [{seen}]")))
+    });
+    let (_, health) = tonic_health::server::health_reporter();
+    let grpc_server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .layer(echo)
+            .add_service(health)
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    // WebSocket: a peer that reads the upgrade request and refuses it.
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let ws = listener.local_addr().unwrap();
+    let ws_peer = tokio::spawn(async move {
+        let (mut s, _) = listener.accept().await.unwrap();
+        let mut head = Vec::new();
+        let mut buf = [0u8; 1024];
+        while !head.windows(4).any(|w| w == b"\r\n\r\n") {
+            let n = s.read(&mut buf).await.unwrap();
+            assert!(n > 0, "request head cut short");
+            head.extend_from_slice(&buf[..n]);
+        }
+        s.write_all(b"HTTP/1.1 401 Unauthorized\r\ncontent-length: 0\r\n\r\n")
+            .await
+            .unwrap();
+        String::from_utf8(head).unwrap().to_lowercase()
+    });
+    let key = ["--api-key".to_string(), "s3cret-key".into()];
+    let mut a = args(&format!("grpc://{grpc}"), None, &file);
+    a.splice(0..0, key.clone());
+    let out = client(a).await;
+    assert_eq!(out.status.code(), Some(1));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        s["error"]
+            .as_str()
+            .unwrap()
+            .contains("saw [Bearer s3cret-key]"),
+        "{s}"
+    );
+    let mut a = args(&format!("ws://{ws}/v1/animate"), None, &file);
+    a.splice(0..0, key);
+    let out = client(a).await;
+    assert_eq!(out.status.code(), Some(1));
+    let head = ws_peer.await.unwrap();
+    assert!(
+        head.contains("\r\nauthorization: bearer s3cret-key\r\n"),
+        "{head}"
+    );
+    grpc_server.abort();
+}

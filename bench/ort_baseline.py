@@ -37,7 +37,15 @@ def main():
             state = out[2]
     us = np.array(times[5:]) * 1e6
     print(json.dumps({"frames": len(us), "median_us": float(np.median(us)), "p99_us": float(np.percentile(us, 99)),
-                      "onnxruntime": ort.__version__}))
+                      "onnxruntime": ort.__version__, "dylib": dylib()}))
+
+
+def dylib() -> str | None:
+    """The libonnxruntime.so this wheel runs, for facestream's own ort backend rows."""
+    import glob
+    import os
+    found = sorted(glob.glob(os.path.join(os.path.dirname(ort.__file__), "capi", "libonnxruntime.so*")))
+    return found[0] if found else None
 
 
 if __name__ == "__main__":

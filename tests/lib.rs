@@ -419,3 +419,23 @@ impl Drop for TlsProxy {
         self.accept.abort();
     }
 }
+
+/// The libonnxruntime.so the `onnxruntime` Python wheel ships (or `FACESTREAM_ORT_DYLIB`).
+pub fn ort_dylib() -> anyhow::Result<PathBuf> {
+    if let Some(p) = std::env::var_os("FACESTREAM_ORT_DYLIB") {
+        return Ok(PathBuf::from(p));
+    }
+    let out = Command::new("python3")
+        .args([
+            "-c",
+            "import glob, os, onnxruntime; print(sorted(glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), 'capi', 'libonnxruntime.so*')))[0])",
+        ])
+        .output()
+        .context("python3 is needed to find onnxruntime's library")?;
+    anyhow::ensure!(
+        out.status.success(),
+        "the onnxruntime wheel is needed (pip install onnxruntime): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Ok(PathBuf::from(String::from_utf8(out.stdout)?.trim()))
+}

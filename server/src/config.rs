@@ -77,6 +77,14 @@ pub struct EngineConfig {
     /// is queued as soon as a worker is free (lowest latency; batches still form under load).
     #[arg(long, env = "FACESTREAM_MAX_WAIT_US", default_value_t = 0)]
     pub max_wait_us: u64,
+    /// Inference library: tract (pure Rust, always built) or ort (onnxruntime, in builds
+    /// with `--features ort`; needs --ort-dylib).
+    #[arg(long, env = "FACESTREAM_BACKEND", value_enum, default_value_t = Backend::Tract)]
+    pub backend: Backend,
+    /// The libonnxruntime.so the ort backend loads, e.g. the one the `onnxruntime` Python
+    /// wheel ships in site-packages/onnxruntime/capi/.
+    #[arg(long, env = "FACESTREAM_ORT_DYLIB")]
+    pub ort_dylib: Option<PathBuf>,
     /// Frames that may wait for a worker before new ones are refused as overload.
     #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192)]
     pub queue_capacity: usize,
@@ -96,6 +104,13 @@ pub struct EngineConfig {
         default_value = "1,2,4,8,16,32,64"
     )]
     pub frame_buckets: Vec<usize>,
+}
+
+/// The `--backend` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Backend {
+    Tract,
+    Ort,
 }
 
 #[derive(Debug, Clone, Args)]

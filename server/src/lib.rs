@@ -36,12 +36,22 @@ use tokio_util::task::TaskTracker;
 
 use crate::config::{EngineConfig, LimitsConfig, ModelConfig, ServeConfig};
 use crate::engine::{BatchPolicy, Engine, EngineOptions};
-use crate::model::{Model, PlanOptions};
+use crate::model::{BackendChoice, Model, PlanOptions};
 use crate::service::{Limits, Service};
 
 /// Loads every model folder the config names, in order, failing on the first bad one.
 pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Result<Vec<Arc<Model>>> {
+    let backend = match (engine.backend, &engine.ort_dylib) {
+        (config::Backend::Tract, _) => BackendChoice::Tract,
+        (config::Backend::Ort, Some(dylib)) => BackendChoice::Onnxruntime {
+            dylib: dylib.clone(),
+        },
+        (config::Backend::Ort, None) => {
+            anyhow::bail!("--backend ort needs --ort-dylib (the path of libonnxruntime.so)")
+        }
+    };
     let options = PlanOptions {
+        backend,
         column_buckets: engine.column_buckets.clone(),
         frame_buckets: engine.frame_buckets.clone(),
         force_window: config.force_window,
@@ -59,7 +69,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         for folder in model::discover(path)? {
             let t = Instant::now();
             let m = Model::load(&folder, &options)?;
-            tracing::info!(model = %m.name, folder = %folder.display(), layout = ?m.layout,
+            tracing::info!(model = %m.name, folder = %folder.display(), layout = ?m.layout, backend = ?options.backend,
                 architecture = m.manifest.architecture.name(), ms = t.elapsed().as_millis() as u64, "model loaded");
             anyhow::ensure!(
                 !models.iter().any(|o: &Arc<Model>| o.name == m.name),

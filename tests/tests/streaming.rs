@@ -378,3 +378,71 @@ async fn smoothing_is_an_exponential_average_of_the_raw_frames() {
     }
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_onnxruntime_backend_gives_the_same_frames_as_tract() {
+    let dir = tempdir("ort");
+    let dylib = ort_dylib().unwrap();
+    let dylib = dylib.to_str().unwrap();
+    let tract = TestServer::start(&[]).await.unwrap();
+    let ort = TestServer::start(&["--backend", "ort", "--ort-dylib", dylib])
+        .await
+        .unwrap();
+    let ort_window =
+        TestServer::start(&["--backend", "ort", "--ort-dylib", dylib, "--force-window"])
+            .await
+            .unwrap();
+    let wav = espeak_wav(&dir, "The birch canoe slid on the smooth planks.", 22_050).unwrap();
+    let pcm = audio::read(&wav, None).unwrap();
+    let (ra, fa) = collect(&tract.grpc_target(), &pcm, false, false, "").await;
+    check_frames(&ra, &fa, &pcm);
+    for (what, server) in [("split", &ort), ("window", &ort_window)] {
+        let (rb, fb) = collect(&server.grpc_target(), &pcm, false, false, "").await;
+        check_frames(&rb, &fb, &pcm);
+        let mut worst = 0.0f64;
+        for (a, b) in fa.iter().zip(&fb) {
+            for (x, y) in a.weights.iter().zip(&b.weights) {
+                worst = worst.max(f64::from((x - y).abs()));
+            }
+            for (x, y) in a.rotation.iter().zip(&b.rotation) {
+                worst = worst.max((x - y).abs());
+            }
+        }
+        eprintln!(
+            "tract vs onnxruntime ({what}): worst difference {worst:.2e} over {} frames",
+            fa.len()
+        );
+        assert!(
+            worst < 1e-5,
+            "onnxruntime ({what}) differs from tract by {worst}"
+        );
+    }
+    for s in [tract, ort, ort_window] {
+        s.stop().await.unwrap();
+    }
+}
+
+#[tokio::test]
+async fn a_missing_onnxruntime_library_is_a_clear_start_up_error() {
+    let e = TestServer::start(&["--backend", "ort"])
+        .await
+        .err()
+        .unwrap();
+    assert!(
+        format!("{e:#}").contains("--backend ort needs --ort-dylib"),
+        "{e:#}"
+    );
+    let e = TestServer::start(&[
+        "--backend",
+        "ort",
+        "--ort-dylib",
+        "/nonexistent/libonnxruntime.so",
+    ])
+    .await
+    .err()
+    .unwrap();
+    assert!(
+        format!("{e:#}").contains("/nonexistent/libonnxruntime.so is not a file"),
+        "{e:#}"
+    );
+}

@@ -2,8 +2,11 @@
 
 - Table II: expression-weight MSE by emotion, per architecture;
 - Table III: expression-weight MSE by held-out actor, per architecture;
-- Table IV: training error, held-out error and smoothness (mean absolute frame-to-frame
-  change of the predicted weights; the teacher's own figure is shown beside it).
+- Table IV: training error, held-out error and smoothness: jitter, the mean absolute
+  frame-to-frame change of the predicted weights (the teacher's own figure beside it),
+  and excess jitter, the mean absolute difference between the predicted and the
+  teacher's frame-to-frame changes, which counts only motion the teacher does not make
+  (a model can have less jitter than the teacher just by moving too little).
 Landmark RMSE is not reported: it needs a 3D face basis, and none is built here.
 """
 
@@ -37,12 +40,13 @@ def evaluate(nets: dict, corpus, split: str = "test") -> dict:
         preds = predict(net, items)
         by_emotion: dict[str, list] = {}
         by_actor: dict[int, list] = {}
-        mses, rot_mses, jitters = [], [], []
+        mses, rot_mses, jitters, excess = [], [], [], []
         for it, (rot, expr) in zip(items, preds):
             mse = float(np.mean((expr - it["targets"][:, 3:]) ** 2))
             mses.append(mse)
             rot_mses.append(float(np.mean((rot - it["targets"][:, :3]) ** 2)))
             jitters.append(float(np.abs(np.diff(expr, axis=0)).mean()))
+            excess.append(float(np.abs(np.diff(expr, axis=0) - np.diff(it["targets"][:, 3:], axis=0)).mean()))
             if it["actor"] >= 0:
                 by_emotion.setdefault(it["emotion"], []).append(mse)
                 by_actor.setdefault(it["actor"], []).append(mse)
@@ -50,6 +54,7 @@ def evaluate(nets: dict, corpus, split: str = "test") -> dict:
             "expression_mse": float(np.mean(mses)),
             "rotation_mse": float(np.mean(rot_mses)),
             "jitter": float(np.mean(jitters)),
+            "excess_jitter": float(np.mean(excess)),
             "by_emotion": {e: float(np.mean(v)) for e, v in sorted(by_emotion.items(), key=lambda kv: EMOTIONS.index(kv[0]))},
             "by_actor": {str(a): float(np.mean(v)) for a, v in sorted(by_actor.items())},
         }
@@ -72,10 +77,10 @@ def tables(test: dict, train: dict) -> str:
         voice = corpus_mod.ACTORS[int(actor)][1]
         lines.append(f"| {actor} | {voice} | " + " | ".join(f"{test[a]['by_actor'][actor]:.5f}" for a in archs) + " |")
     lines += ["", "Table IV - training error, held-out error, smoothness", "",
-              "| model | train expr MSE | held-out expr MSE | held-out rotation MSE | jitter (mean abs dw/frame) |",
-              "|---|---|---|---|---|"]
+              "| model | train expr MSE | held-out expr MSE | held-out rotation MSE | jitter (mean abs dw/frame) | excess jitter |",
+              "|---|---|---|---|---|---|"]
     for a in archs:
         lines.append(f"| {names[a]} | {train[a]['expression_mse']:.5f} | {test[a]['expression_mse']:.5f} | "
-                     f"{test[a]['rotation_mse']:.6f} | {test[a]['jitter']:.5f} |")
-    lines.append(f"| teacher (targets) | | | | {test['teacher_jitter']:.5f} |")
+                     f"{test[a]['rotation_mse']:.6f} | {test[a]['jitter']:.5f} | {test[a]['excess_jitter']:.5f} |")
+    lines.append(f"| teacher (targets) | | | | {test['teacher_jitter']:.5f} | 0 |")
     return "\n".join(lines)

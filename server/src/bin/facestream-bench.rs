@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use clap::Parser;
 use facestream_server::engine::{BatchPolicy, Engine, EngineOptions};
-use facestream_server::model::{Layout, Model, PlanOptions};
+use facestream_server::model::{BackendChoice, Layout, Model, PlanOptions};
 
 /// Benchmark the inference engine against onnxruntime and the CPU's fp32 peak.
 #[derive(Debug, Parser)]
@@ -33,6 +33,10 @@ struct Args {
     /// Python interpreter for the baseline.
     #[arg(long, default_value = "python3")]
     python: String,
+    /// libonnxruntime.so for the rows of facestream's ort backend (builds with
+    /// `--features ort`); default: the one the baseline's onnxruntime wheel runs.
+    #[arg(long, env = "FACESTREAM_ORT_DYLIB")]
+    ort_dylib: Option<PathBuf>,
 }
 
 struct Row {
@@ -200,6 +204,7 @@ fn main() -> anyhow::Result<()> {
     );
 
     let mut rows: Vec<Row> = Vec::new();
+    let mut baseline_dylib: Option<PathBuf> = None;
     if !args.no_baseline {
         let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/ort_baseline.py");
         let out = std::process::Command::new(&args.python)
@@ -219,6 +224,7 @@ fn main() -> anyhow::Result<()> {
             .to_owned();
         let v: serde_json::Value = serde_json::from_str(&line)?;
         let median = v["median_us"].as_f64().unwrap_or(f64::NAN);
+        baseline_dylib = v["dylib"].as_str().map(PathBuf::from);
         rows.push(Row {
             name: format!(
                 "onnxruntime {} window.onnx, batch 1",
@@ -243,6 +249,43 @@ fn main() -> anyhow::Result<()> {
             args.seconds,
             format!("facestream split path, {n} session(s)"),
         ));
+    }
+    let ort_dylib = args.ort_dylib.clone().or(baseline_dylib);
+    match (cfg!(feature = "ort"), &ort_dylib) {
+        (true, Some(dylib)) => {
+            let ort = |force_window| {
+                Model::load(
+                    &folder,
+                    &PlanOptions {
+                        backend: BackendChoice::Onnxruntime {
+                            dylib: dylib.clone(),
+                        },
+                        force_window,
+                        ..PlanOptions::default()
+                    },
+                )
+                .map(Arc::new)
+            };
+            rows.push(engine_row(
+                &ort(true)?,
+                1,
+                args.seconds,
+                "facestream + onnxruntime backend, window path, 1 session".into(),
+            ));
+            let split = ort(false)?;
+            for &n in &args.sessions {
+                rows.push(engine_row(
+                    &split,
+                    n,
+                    args.seconds,
+                    format!("facestream + onnxruntime backend, split path, {n} session(s)"),
+                ));
+            }
+        }
+        (true, None) => {
+            eprintln!("no libonnxruntime.so known (--ort-dylib): ort backend rows skipped")
+        }
+        (false, _) => eprintln!("built without `--features ort`: ort backend rows skipped"),
     }
     let base = (!args.no_baseline).then(|| rows[0].frames_per_s);
     println!("\n| configuration | µs per session-frame | p99 frame round trip, µs | session-frames/s per core | M mult-adds per frame | % of fp32 peak | vs onnxruntime |");

@@ -12,6 +12,8 @@
 //! spectrogram) and calls [`Backend::frames`] on windows assembled from it.
 
 pub mod manifest;
+#[cfg(feature = "ort")]
+pub mod onnxruntime;
 pub mod tract;
 
 use std::path::{Path, PathBuf};
@@ -110,9 +112,20 @@ impl std::fmt::Debug for Model {
     }
 }
 
-/// Plan choices for a runtime: the fixed batch shapes it prepares.
+/// Which inference library runs the graphs.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum BackendChoice {
+    /// tract, pure Rust, always built.
+    #[default]
+    Tract,
+    /// onnxruntime, loaded from this `libonnxruntime.so` (cargo feature `ort`).
+    Onnxruntime { dylib: PathBuf },
+}
+
+/// Load choices for a runtime: which library, and the fixed batch shapes tract prepares.
 #[derive(Debug, Clone)]
 pub struct PlanOptions {
+    pub backend: BackendChoice,
     /// Column counts with a dedicated column-graph plan.
     pub column_buckets: Vec<usize>,
     /// Batch sizes with a dedicated frame-graph plan; the largest caps a batch.
@@ -124,6 +137,7 @@ pub struct PlanOptions {
 impl Default for PlanOptions {
     fn default() -> Self {
         Self {
+            backend: BackendChoice::Tract,
             column_buckets: vec![12, 24, 48, 96, 192, 384],
             frame_buckets: vec![1, 2, 4, 8, 16, 32, 64],
             force_window: false,
@@ -145,9 +159,22 @@ impl Model {
                 "window serving was asked for but the manifest lists no window graph",
             ));
         }
-        let runtime: Arc<dyn Runtime> = Arc::new(tract::TractRuntime::load(
-            folder, &manifest, layout, options,
-        )?);
+        let runtime: Arc<dyn Runtime> = match &options.backend {
+            BackendChoice::Tract => Arc::new(tract::TractRuntime::load(
+                folder, &manifest, layout, options,
+            )?),
+            #[cfg(feature = "ort")]
+            BackendChoice::Onnxruntime { dylib } => Arc::new(onnxruntime::OrtRuntime::load(
+                folder, &manifest, layout, dylib,
+            )?),
+            #[cfg(not(feature = "ort"))]
+            BackendChoice::Onnxruntime { .. } => {
+                return Err(ModelError::invalid(
+                    folder,
+                    "this build has no onnxruntime backend; build with `--features ort`",
+                ))
+            }
+        };
         let silent_column = match layout {
             Layout::Window => vec![0.0; dsp::BINS],
             Layout::Split => {

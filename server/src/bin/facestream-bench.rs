@@ -118,6 +118,47 @@ fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -
     }
 }
 
+/// Median µs of one `Backend::columns` call on `columns` columns and of one
+/// `Backend::frames` call on `batch` windows: where a frame's time goes, without the engine.
+fn graph_times(model: &Model, columns: usize, batch: usize, seconds: f64) -> (f64, f64) {
+    let mut backend = model.runtime.backend().expect("backend");
+    let input: Vec<f32> = (0..columns * 128).map(|i| (i % 97) as f32 / 97.0).collect();
+    let mut feats = vec![0.0; columns * model.layout.column_width()];
+    let width = model.layout.column_width() * 32;
+    let windows: Vec<f32> = (0..batch * width).map(|i| (i % 89) as f32 / 89.0).collect();
+    let mut state = vec![0.0; batch * model.state_size];
+    let (mut rot, mut expr) = (
+        vec![0.0; batch * 3],
+        vec![0.0; batch * model.expression_channels()],
+    );
+    let time = |f: &mut dyn FnMut()| {
+        let end = Instant::now() + Duration::from_secs_f64(seconds / 2.0);
+        let mut v = Vec::new();
+        while Instant::now() < end || v.len() < 20 {
+            let t = Instant::now();
+            f();
+            v.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        percentile(&mut v, 0.5)
+    };
+    let col = if model.layout == Layout::Split {
+        time(&mut || {
+            backend
+                .columns(&input, columns, &mut feats)
+                .expect("columns")
+        })
+    } else {
+        0.0
+    };
+    let mut backend = model.runtime.backend().expect("backend");
+    let frame = time(&mut || {
+        backend
+            .frames(&windows, &mut state, batch, &mut rot, &mut expr)
+            .expect("frames")
+    });
+    (col, frame)
+}
+
 /// fp32 FMA throughput of one core, GFLOP/s (2 flops per FMA).
 fn fma_peak() -> (f64, &'static str) {
     #[cfg(target_arch = "x86_64")]
@@ -242,6 +283,19 @@ fn main() -> anyhow::Result<()> {
         args.seconds,
         "facestream window path, 1 session".into(),
     ));
+    let tract_conv1 = Arc::new(Model::load(
+        &folder,
+        &PlanOptions {
+            own_first_conv: false,
+            ..PlanOptions::default()
+        },
+    )?);
+    rows.push(engine_row(
+        &tract_conv1,
+        1,
+        args.seconds,
+        "facestream split path, 1 session, Conv1 left in tract".into(),
+    ));
     for &n in &args.sessions {
         rows.push(engine_row(
             &split,
@@ -286,6 +340,37 @@ fn main() -> anyhow::Result<()> {
             eprintln!("no libonnxruntime.so known (--ort-dylib): ort backend rows skipped")
         }
         (false, _) => eprintln!("built without `--features ort`: ort backend rows skipped"),
+    }
+    // Where the split path's time goes, each graph called directly (no engine, no queue).
+    let mut profile = vec![
+        ("tract, Conv1 in facestream", Arc::clone(&split)),
+        ("tract, Conv1 left in tract", Arc::clone(&tract_conv1)),
+    ];
+    if let (true, Some(dylib)) = (cfg!(feature = "ort"), &ort_dylib) {
+        profile.push((
+            "onnxruntime",
+            Arc::new(Model::load(
+                &folder,
+                &PlanOptions {
+                    backend: BackendChoice::Onnxruntime {
+                        dylib: dylib.clone(),
+                    },
+                    ..PlanOptions::default()
+                },
+            )?),
+        ));
+    }
+    println!("\nSplit path, each graph alone (median µs per call; per frame = column graph on 12·B columns / B + frame graph on B / B):\n");
+    println!("| backend | B | column graph, 12·B columns | frame graph, batch B | per frame |");
+    println!("|---|---|---|---|---|");
+    for (name, model) in &profile {
+        for b in [1usize, 8, 32] {
+            let (c, f) = graph_times(model, NEW_COLUMNS * b, b, args.seconds.min(2.0));
+            println!(
+                "| {name} | {b} | {c:.0} | {f:.0} | {:.0} |",
+                (c + f) / b as f64
+            );
+        }
     }
     let base = (!args.no_baseline).then(|| rows[0].frames_per_s);
     println!("\n| configuration | µs per session-frame | p99 frame round trip, µs | session-frames/s per core | M mult-adds per frame | % of fp32 peak | vs onnxruntime |");

@@ -12,6 +12,7 @@ use std::sync::Arc;
 
 use tract_onnx::prelude::*;
 
+use super::first_conv::FirstConv;
 use super::{
     manifest::GraphSpec, Backend, Layout, Manifest, ModelError, Runtime, FEATURE_CHANNELS,
     ROTATION_PARAMS,
@@ -28,6 +29,8 @@ struct PlanSet {
 pub struct TractRuntime {
     /// Present for split models only.
     column: Option<PlanSet>,
+    /// Conv1 when it was taken out of the column graph (see `first_conv`).
+    first_conv: Option<FirstConv>,
     /// frame.onnx for split models, window.onnx for window models.
     frame: PlanSet,
     /// Floats per column in a window: 256 features or 128 bins.
@@ -41,27 +44,51 @@ fn tract_err<'a>(folder: &'a Path, what: &str) -> impl Fn(TractError) -> ModelEr
     move |e| ModelError::invalid(folder, format!("{what}: {e:#}"))
 }
 
-fn build_plans(
+/// A graph file as tract's inference model, with the manifest's input and output names
+/// selected; `inputs` overrides the input names (after [`FirstConv::split_off`]).
+fn load_graph(
     folder: &Path,
     graph: &GraphSpec,
-    buckets: &[usize],
-    shapes: impl Fn(usize) -> Vec<Vec<usize>> + Sync,
-    expect_out: impl Fn(usize) -> Vec<Vec<usize>> + Sync,
-) -> Result<PlanSet, ModelError> {
+    first_conv: Option<&mut Option<FirstConv>>,
+) -> Result<InferenceModel, ModelError> {
     let path = folder.join(&graph.file);
-    let mut proto = tract_onnx::onnx()
-        .model_for_path(&path)
+    let onnx = tract_onnx::onnx();
+    let mut proto = onnx
+        .proto_model_for_path(&path)
         .map_err(tract_err(folder, &format!("cannot load {}", graph.file)))?;
-    proto.set_input_names(&graph.inputs).map_err(tract_err(
+    let mut inputs = graph.inputs.clone();
+    if let (Some(slot), Some(g)) = (first_conv, proto.graph.as_mut()) {
+        if g.input.first().map(|i| &i.name) == inputs.first() {
+            *slot = FirstConv::split_off(g, BINS);
+            if slot.is_some() {
+                inputs[0] = g.input[0].name.clone();
+            }
+        }
+    }
+    let mut model = onnx
+        .model_for_proto_model(&proto)
+        .map_err(tract_err(folder, &format!("cannot load {}", graph.file)))?;
+    model.set_input_names(&inputs).map_err(tract_err(
         folder,
-        &format!("{}: inputs {:?}", graph.file, graph.inputs),
+        &format!("{}: inputs {:?}", graph.file, inputs),
     ))?;
-    proto
+    model
         .select_outputs_by_name(&graph.outputs)
         .map_err(tract_err(
             folder,
             &format!("{}: outputs {:?}", graph.file, graph.outputs),
         ))?;
+    Ok(model)
+}
+
+fn build_plans(
+    folder: &Path,
+    graph: &GraphSpec,
+    proto: InferenceModel,
+    buckets: &[usize],
+    shapes: impl Fn(usize) -> Vec<Vec<usize>> + Sync,
+    expect_out: impl Fn(usize) -> Vec<Vec<usize>> + Sync,
+) -> Result<PlanSet, ModelError> {
     let build = |size: usize| -> Result<(usize, Plan), ModelError> {
         let mut m = proto.clone();
         for (i, shape) in shapes(size).into_iter().enumerate() {
@@ -139,6 +166,7 @@ impl TractRuntime {
             }
             v
         };
+        let mut first_conv = None;
         let (column, frame) = match layout {
             Layout::Split => {
                 let cg = manifest
@@ -151,16 +179,24 @@ impl TractRuntime {
                     .frame
                     .as_ref()
                     .expect("split layout implies a frame graph; this is a bug");
+                let mut first = None;
+                let model = load_graph(folder, cg, options.own_first_conv.then_some(&mut first))?;
                 let column = build_plans(
                     folder,
                     cg,
+                    model,
                     &options.column_buckets,
-                    |k| vec![vec![1, 1, BINS, k]],
+                    |k| match &first {
+                        Some(f) => vec![f.output_shape(k).to_vec()],
+                        None => vec![vec![1, 1, BINS, k]],
+                    },
                     |k| vec![vec![1, FEATURE_CHANNELS, 1, k]],
                 )?;
+                first_conv = first;
                 let frame = build_plans(
                     folder,
                     fg,
+                    load_graph(folder, fg, None)?,
                     &options.frame_buckets,
                     |b| frame_in(b, FEATURE_CHANNELS),
                     frame_out,
@@ -178,6 +214,7 @@ impl TractRuntime {
                     build_plans(
                         folder,
                         wg,
+                        load_graph(folder, wg, None)?,
                         &options.frame_buckets,
                         |b| frame_in(b, BINS),
                         frame_out,
@@ -187,6 +224,7 @@ impl TractRuntime {
         };
         Ok(Self {
             column,
+            first_conv,
             frame,
             width,
             state_size: s,
@@ -222,8 +260,10 @@ impl Runtime for TractRuntime {
                 state_size: self.state_size,
                 expression: self.expression,
             },
+            first_conv: self.first_conv.clone(),
             staging: Vec::new(),
             state_staging: Vec::new(),
+            first_conv_out: Vec::new(),
         }))
     }
 }
@@ -255,6 +295,9 @@ pub struct TractBackend {
     staging: Vec<f32>,
     /// Reused padded state input of the frame graph.
     state_staging: Vec<f32>,
+    /// Conv1, when facestream runs it, and its reused output buffer.
+    first_conv: Option<FirstConv>,
+    first_conv_out: Vec<f32>,
 }
 
 fn infer(e: TractError) -> ModelError {
@@ -292,7 +335,15 @@ impl Backend for TractBackend {
                     self.staging[f * bucket + c] = *v;
                 }
             }
-            let tensor = Tensor::from_shape(&[1, 1, BINS, bucket], &self.staging).map_err(infer)?;
+            let tensor = match &self.first_conv {
+                Some(first) => {
+                    let shape = first.output_shape(bucket);
+                    self.first_conv_out.resize(shape.iter().product(), 0.0);
+                    first.run(&self.staging, bucket, &mut self.first_conv_out);
+                    Tensor::from_shape(&shape, &self.first_conv_out).map_err(infer)?
+                }
+                None => Tensor::from_shape(&[1, 1, BINS, bucket], &self.staging).map_err(infer)?,
+            };
             let outputs = self.column_states[ix]
                 .run(tvec![tensor.into_tvalue()])
                 .map_err(infer)?;

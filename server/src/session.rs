@@ -239,7 +239,10 @@ pub struct Session {
     resampler: Resampler,
     columns: ColumnStream,
     /// The engine step, present between frames (it travels to the engine and back).
+    /// Made at the first frame: an idle session holds no ring (32 KiB for a split model).
     step: Option<Step>,
+    /// Whether `step` was made yet.
+    step_made: bool,
     next_frame: u64,
     /// 44.1 kHz samples emitted by the resampler so far.
     resampled: u64,
@@ -261,7 +264,7 @@ impl std::fmt::Debug for Session {
 }
 
 impl Session {
-    fn new(settings: Settings, model: Arc<Model>, step: Step) -> Result<Self, Error> {
+    fn new(settings: Settings, model: Arc<Model>) -> Result<Self, Error> {
         let resampler =
             Resampler::new(settings.sample_rate).map_err(|e| Error::invalid(e.to_string()))?;
         Ok(Self {
@@ -269,7 +272,8 @@ impl Session {
             resampler,
             // Columns up to 0 are silence and already in the step's ring.
             columns: ColumnStream::new(Arc::clone(&model.stft), 1),
-            step: Some(step),
+            step: None,
+            step_made: false,
             next_frame: 0,
             resampled: 0,
             mono: Vec::new(),
@@ -330,6 +334,10 @@ impl Session {
 
     /// Takes the step for the next frame, with the new columns its window needs.
     pub fn begin_frame(&mut self) -> Step {
+        if !self.step_made {
+            self.step_made = true;
+            self.step = Some(Step::new(self.settings.model, &self.model));
+        }
         let mut step = self
             .step
             .take()
@@ -483,8 +491,7 @@ where
     };
     let model = Arc::clone(&service.models()[settings.model]);
     let _admission = Admission::new(permit, transport, &model.name);
-    let step = service.engine().new_step(settings.model);
-    let mut session = match Session::new(settings, Arc::clone(&model), step) {
+    let mut session = match Session::new(settings, Arc::clone(&model)) {
         Ok(s) => s,
         Err(e) => return Ok(Err(e)),
     };

@@ -156,6 +156,11 @@ impl ColumnStream {
             let drop = ((keep - self.base) as usize).min(self.signal.len());
             self.signal.drain(..drop);
             self.base += drop as i64;
+            // A burst of audio (a long chunk, a client ahead of real time) leaves a large
+            // buffer behind; a live session needs about two FFT frames of it.
+            if self.signal.capacity() > 8 * FFT_SIZE && self.signal.len() < 2 * FFT_SIZE {
+                self.signal.shrink_to(2 * FFT_SIZE);
+            }
         }
         written
     }

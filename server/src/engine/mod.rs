@@ -76,7 +76,7 @@ impl ColumnRing {
 /// One frame's worth of work for one session, moved to the engine and back.
 #[derive(Debug)]
 pub struct Step {
-    /// Index of the model in the engine's list.
+    /// Index of the model in the engine's list (`model`'s place in it).
     pub model: usize,
     /// Spectrogram columns that became complete since the last frame, oldest first,
     /// `BINS` floats each; at most 32 (older ones cannot reach the window).
@@ -88,6 +88,22 @@ pub struct Step {
     pub rotation: [f32; ROTATION_PARAMS],
     /// Out: expression weights in the model's channel order.
     pub expression: Vec<f32>,
+}
+
+impl Step {
+    /// A session's first step: a window of silence and a zero state. `new_columns`
+    /// starts empty and grows to what a frame brings (about 12 columns at 30 fps), not
+    /// to the 32 it may hold.
+    pub fn new(index: usize, model: &Model) -> Self {
+        Step {
+            model: index,
+            new_columns: Vec::new(),
+            ring: ColumnRing::new(&model.silent_column),
+            state: vec![0.0; model.state_size],
+            rotation: [0.0; ROTATION_PARAMS],
+            expression: vec![0.0; model.expression_channels()],
+        }
+    }
 }
 
 struct Job {
@@ -238,15 +254,7 @@ impl EngineHandle {
 
     /// A fresh step for a session of model `model`: silent ring, zero state.
     pub fn new_step(&self, model: usize) -> Step {
-        let m = &self.shared.models[model];
-        Step {
-            model,
-            new_columns: Vec::with_capacity(WINDOW_COLUMNS * BINS),
-            ring: ColumnRing::new(&m.silent_column),
-            state: vec![0.0; m.state_size],
-            rotation: [0.0; ROTATION_PARAMS],
-            expression: vec![0.0; m.expression_channels()],
-        }
+        Step::new(model, &self.shared.models[model])
     }
 
     /// Queues one frame and waits for it to be computed.

@@ -15,22 +15,21 @@ fn init_tracing(log: &LogConfig) {
     }
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
+/// Resolves on SIGINT or SIGTERM. The handlers are installed when this is called, not
+/// when the future is first polled: a SIGTERM that arrives just after the listeners are
+/// bound (an orchestrator stopping a pod that has only just started) must drain the
+/// server, not kill it with the default action.
+fn shutdown_signal() -> std::io::Result<impl std::future::Future<Output = ()>> {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    #[cfg(unix)]
+    let mut int = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())?;
+    Ok(async move {
+        #[cfg(unix)]
+        tokio::select! { _ = term.recv() => {}, _ = int.recv() => {} }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+    })
 }
 
 #[tokio::main]
@@ -49,8 +48,9 @@ async fn main() -> anyhow::Result<()> {
         None => cli.serve,
     };
     init_tracing(&config.log);
+    let shutdown = shutdown_signal()?;
     let server = facestream_server::Server::build(&config)?;
     let (grpc, http) = facestream_server::bind(&config).await?;
     tracing::info!(ms = started.elapsed().as_millis() as u64, "ready");
-    server.run(grpc, http, shutdown_signal()).await
+    server.run(grpc, http, shutdown).await
 }

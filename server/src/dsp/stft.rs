@@ -158,8 +158,9 @@ impl ColumnStream {
             self.base += drop as i64;
             // A burst of audio (a long chunk, a client ahead of real time) leaves a large
             // buffer behind; a live session needs about two FFT frames of it.
-            if self.signal.capacity() > 8 * FFT_SIZE && self.signal.len() < 2 * FFT_SIZE {
-                self.signal.shrink_to(2 * FFT_SIZE);
+            let want = 2 * self.signal.len().max(FFT_SIZE);
+            if self.signal.capacity() > 2 * want {
+                self.signal.shrink_to(want);
             }
         }
         written

@@ -55,10 +55,12 @@ async fn animate(State(s): State<AppState>, upgrade: WebSocketUpgrade) -> Respon
     let service = Arc::clone(&s.service);
     let tracker = s.tracker.clone();
     // Small socket buffers: the default 128 KiB read buffer per socket costs more than
-    // all of a session's own state, and audio chunks are a few KiB.
+    // all of a session's own state, and a 20 ms chunk is under 4 KiB (a larger message is
+    // read in several reads; --max-chunk-bytes bounds it). 16 -> 4 KiB took 14 KiB off
+    // an idle session (bench/memory.py).
     upgrade
-        .read_buffer_size(16 << 10)
-        .write_buffer_size(16 << 10)
+        .read_buffer_size(4 << 10)
+        .write_buffer_size(4 << 10)
         .max_message_size(max)
         .max_frame_size(max)
         .on_upgrade(move |socket| tracker.track_future(ws::serve_socket(socket, service, max)))

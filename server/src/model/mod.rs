@@ -84,6 +84,28 @@ pub trait Backend {
     ) -> Result<(), ModelError>;
 }
 
+/// Lays columns (`BINS` floats each, one after another) side by side for the column
+/// graph's `[1,1,128,K]` input: frequency-major, `k` wide, columns past the input zero.
+fn stage_columns(input: &[f32], k: usize, staging: &mut Vec<f32>) {
+    staging.clear();
+    staging.resize(dsp::BINS * k, 0.0);
+    for (c, col) in input.chunks_exact(dsp::BINS).enumerate() {
+        for (f, v) in col.iter().enumerate() {
+            staging[f * k + c] = *v;
+        }
+    }
+}
+
+/// The column graph's `[1,256,1,K]` output back to one feature column after another,
+/// for as many columns as `out` holds.
+fn unstage_features(feats: &[f32], k: usize, out: &mut [f32]) {
+    for (c, dst) in out.chunks_exact_mut(FEATURE_CHANNELS).enumerate() {
+        for (ch, d) in dst.iter_mut().enumerate() {
+            *d = feats[ch * k + c];
+        }
+    }
+}
+
 /// Makes one [`Backend`] per worker thread; shared by all of them.
 pub trait Runtime: Send + Sync {
     fn backend(&self) -> Result<Box<dyn Backend>, ModelError>;

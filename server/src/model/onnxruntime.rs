@@ -173,14 +173,7 @@ impl Backend for OrtBackend {
             .column
             .as_mut()
             .expect("columns() on a window model; this is a bug");
-        // [1,1,128,K]: frequency-major, the columns side by side, as in training.
-        self.staging.clear();
-        self.staging.resize(BINS * count, 0.0);
-        for (c, col) in input.chunks_exact(BINS).enumerate() {
-            for (f, v) in col.iter().enumerate() {
-                self.staging[f * count + c] = *v;
-            }
-        }
+        super::stage_columns(input, count, &mut self.staging);
         let spectrogram = TensorRef::from_array_view(([1usize, 1, BINS, count], &self.staging[..]))
             .map_err(infer)?;
         let outputs = session
@@ -192,11 +185,7 @@ impl Backend for OrtBackend {
         let (_, feats) = outputs[graph.outputs[0].as_str()]
             .try_extract_tensor::<f32>()
             .map_err(infer)?;
-        for (c, dst) in out.chunks_exact_mut(FEATURE_CHANNELS).enumerate() {
-            for (ch, d) in dst.iter_mut().enumerate() {
-                *d = feats[ch * count + c];
-            }
-        }
+        super::unstage_features(feats, count, out);
         Ok(())
     }
 

@@ -327,14 +327,11 @@ impl Backend for TractBackend {
             let (ix, bucket) = pick(&self.runtime.column_sizes, count - done);
             let n = bucket.min(count - done);
             // [1,1,128,K]: frequency-major, columns side by side; padding columns are zero.
-            self.staging.clear();
-            self.staging.resize(BINS * bucket, 0.0);
-            for c in 0..n {
-                let col = &input[(done + c) * BINS..(done + c + 1) * BINS];
-                for (f, v) in col.iter().enumerate() {
-                    self.staging[f * bucket + c] = *v;
-                }
-            }
+            super::stage_columns(
+                &input[done * BINS..(done + n) * BINS],
+                bucket,
+                &mut self.staging,
+            );
             let tensor = match &self.first_conv {
                 Some(first) => {
                     let shape = first.output_shape(bucket);
@@ -347,14 +344,11 @@ impl Backend for TractBackend {
             let outputs = self.column_states[ix]
                 .run(tvec![tensor.into_tvalue()])
                 .map_err(infer)?;
-            let feats = slice(&outputs[0])?;
-            for c in 0..n {
-                let dst =
-                    &mut out[(done + c) * FEATURE_CHANNELS..(done + c + 1) * FEATURE_CHANNELS];
-                for (ch, d) in dst.iter_mut().enumerate() {
-                    *d = feats[ch * bucket + c];
-                }
-            }
+            super::unstage_features(
+                slice(&outputs[0])?,
+                bucket,
+                &mut out[done * FEATURE_CHANNELS..(done + n) * FEATURE_CHANNELS],
+            );
             done += n;
         }
         Ok(())

@@ -241,8 +241,6 @@ pub struct Session {
     /// The engine step, present between frames (it travels to the engine and back).
     /// Made at the first frame: an idle session holds no ring (32 KiB for a split model).
     step: Option<Step>,
-    /// Whether `step` was made yet.
-    step_made: bool,
     next_frame: u64,
     /// 44.1 kHz samples emitted by the resampler so far.
     resampled: u64,
@@ -273,7 +271,6 @@ impl Session {
             // Columns up to 0 are silence and already in the step's ring.
             columns: ColumnStream::new(Arc::clone(&model.stft), 1),
             step: None,
-            step_made: false,
             next_frame: 0,
             resampled: 0,
             mono: Vec::new(),
@@ -334,14 +331,13 @@ impl Session {
 
     /// Takes the step for the next frame, with the new columns its window needs.
     pub fn begin_frame(&mut self) -> Step {
-        if !self.step_made {
-            self.step_made = true;
-            self.step = Some(Step::new(self.settings.model, &self.model));
-        }
-        let mut step = self
-            .step
-            .take()
-            .expect("a frame is begun only after the last one finished; this is a bug");
+        let mut step = self.step.take().unwrap_or_else(|| {
+            assert_eq!(
+                self.next_frame, 0,
+                "a frame is begun only after the last one finished; this is a bug"
+            );
+            Step::new(self.settings.model, &self.model)
+        });
         let last = clock::newest_column(self.next_frame, self.settings.fps);
         let keep_from = last - WINDOW_COLUMNS as i64 + 1;
         step.new_columns.clear();

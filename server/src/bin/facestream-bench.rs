@@ -150,7 +150,6 @@ fn graph_times(model: &Model, columns: usize, batch: usize, seconds: f64) -> (f6
     } else {
         0.0
     };
-    let mut backend = model.runtime.backend().expect("backend");
     let frame = time(&mut || {
         backend
             .frames(&windows, &mut state, batch, &mut rot, &mut expr)

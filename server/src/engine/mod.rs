@@ -76,7 +76,7 @@ impl ColumnRing {
 /// One frame's worth of work for one session, moved to the engine and back.
 #[derive(Debug)]
 pub struct Step {
-    /// Index of the model in the engine's list (`model`'s place in it).
+    /// Index of the model in the engine's list.
     pub model: usize,
     /// Spectrogram columns that became complete since the last frame, oldest first,
     /// `BINS` floats each; at most 32 (older ones cannot reach the window).

@@ -84,6 +84,16 @@ pub trait Backend {
     ) -> Result<(), ModelError>;
 }
 
+/// The frame graph's window input for `batch` sessions: `[B,256,1,32]` of cached
+/// features (split), or `[B,1,128,32]` of spectrogram (window), by column `width`.
+fn window_shape(width: usize, batch: usize) -> [usize; 4] {
+    if width == dsp::BINS {
+        [batch, 1, dsp::BINS, dsp::WINDOW_COLUMNS]
+    } else {
+        [batch, FEATURE_CHANNELS, 1, dsp::WINDOW_COLUMNS]
+    }
+}
+
 /// Lays columns (`BINS` floats each, one after another) side by side for the column
 /// graph's `[1,1,128,K]` input: frequency-major, `k` wide, columns past the input zero.
 fn stage_columns(input: &[f32], k: usize, staging: &mut Vec<f32>) {

@@ -204,11 +204,7 @@ impl Backend for OrtBackend {
         );
         assert_eq!(windows.len(), batch * w, "window input size; this is a bug");
         let (session, graph) = &mut self.frame;
-        let shape: [usize; 4] = if self.width == BINS {
-            [batch, 1, BINS, WINDOW_COLUMNS]
-        } else {
-            [batch, FEATURE_CHANNELS, 1, WINDOW_COLUMNS]
-        };
+        let shape = super::window_shape(self.width, batch);
         let mut inputs: Vec<(Cow<str>, SessionInputValue)> = vec![(
             Cow::from(graph.inputs[0].as_str()),
             TensorRef::from_array_view((shape, windows))

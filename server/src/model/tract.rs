@@ -155,12 +155,7 @@ impl TractRuntime {
             v
         };
         let frame_in = move |b: usize, width: usize| {
-            let mut v = vec![vec![
-                b,
-                if width == BINS { 1 } else { FEATURE_CHANNELS },
-                if width == BINS { BINS } else { 1 },
-                WINDOW_COLUMNS,
-            ]];
+            let mut v = vec![super::window_shape(width, b).to_vec()];
             if s > 0 {
                 v.push(vec![b, s]);
             }
@@ -374,11 +369,7 @@ impl Backend for TractBackend {
             self.staging
                 .extend_from_slice(&windows[done * w..(done + n) * w]);
             self.staging.resize(bucket * w, 0.0);
-            let win_shape: [usize; 4] = if rt.width == BINS {
-                [bucket, 1, BINS, WINDOW_COLUMNS]
-            } else {
-                [bucket, FEATURE_CHANNELS, 1, WINDOW_COLUMNS]
-            };
+            let win_shape = super::window_shape(rt.width, bucket);
             let mut inputs: TVec<TValue> = tvec![Tensor::from_shape(&win_shape, &self.staging)
                 .map_err(infer)?
                 .into_tvalue()];

@@ -282,18 +282,18 @@ fn main() -> anyhow::Result<()> {
         args.seconds,
         "facestream window path, 1 session".into(),
     ));
-    let tract_conv1 = Arc::new(Model::load(
+    let tract_columns = Arc::new(Model::load(
         &folder,
         &PlanOptions {
-            own_first_conv: false,
+            own_column_convs: false,
             ..PlanOptions::default()
         },
     )?);
     rows.push(engine_row(
-        &tract_conv1,
+        &tract_columns,
         1,
         args.seconds,
-        "facestream split path, 1 session, Conv1 left in tract".into(),
+        "facestream split path, 1 session, column graph left to tract".into(),
     ));
     for &n in &args.sessions {
         rows.push(engine_row(
@@ -342,8 +342,8 @@ fn main() -> anyhow::Result<()> {
     }
     // Where the split path's time goes, each graph called directly (no engine, no queue).
     let mut profile = vec![
-        ("tract, Conv1 in facestream", Arc::clone(&split)),
-        ("tract, Conv1 left in tract", Arc::clone(&tract_conv1)),
+        ("tract, column convs in facestream", Arc::clone(&split)),
+        ("tract, column graph in tract", Arc::clone(&tract_columns)),
     ];
     if let (true, Some(dylib)) = (cfg!(feature = "ort"), &ort_dylib) {
         profile.push((

@@ -11,7 +11,7 @@
 //! Either way the engine keeps, per session, a ring of the last 32 columns (features or
 //! spectrogram) and calls [`Backend::frames`] on windows assembled from it.
 
-pub mod first_conv;
+pub mod conv_chain;
 pub mod manifest;
 #[cfg(feature = "ort")]
 pub mod onnxruntime;
@@ -165,9 +165,9 @@ pub struct PlanOptions {
     pub frame_buckets: Vec<usize>,
     /// Serve split models through window.onnx anyway (for comparisons).
     pub force_window: bool,
-    /// tract: run the column graph's Conv1 stage in facestream's own code when the graph
-    /// allows it ([`first_conv`]); off only for comparisons.
-    pub own_first_conv: bool,
+    /// tract backend: run the column graph with facestream's own kernel when the graph
+    /// and the CPU allow it ([`conv_chain`]); off only for comparisons.
+    pub own_column_convs: bool,
 }
 
 impl Default for PlanOptions {
@@ -177,7 +177,7 @@ impl Default for PlanOptions {
             column_buckets: vec![12, 24, 48, 96, 192, 384],
             frame_buckets: vec![1, 2, 4, 8, 16, 32, 64],
             force_window: false,
-            own_first_conv: true,
+            own_column_convs: true,
         }
     }
 }

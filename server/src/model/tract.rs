@@ -6,13 +6,15 @@
 //! discarded. Column work is laid out as all sessions' new columns side by side on the
 //! time axis, `[1, 1, 128, K]`: Conv1-5 never mix columns, so one convolution over K
 //! columns equals K separate ones, and it is one large product instead of K small ones.
+//! On CPUs with AVX-512F the column graph does not reach tract at all: facestream's own
+//! kernel runs it (`conv_chain`), and tract plans the frame graph only.
 
 use std::path::Path;
 use std::sync::Arc;
 
 use tract_onnx::prelude::*;
 
-use super::first_conv::FirstConv;
+use super::conv_chain::{ChainScratch, ConvChain};
 use super::{
     manifest::GraphSpec, Backend, Layout, Manifest, ModelError, Runtime, FEATURE_CHANNELS,
     ROTATION_PARAMS,
@@ -26,11 +28,16 @@ struct PlanSet {
     buckets: Vec<(usize, Plan)>,
 }
 
+/// Who runs a split model's column graph.
+enum ColumnRunner {
+    Tract(PlanSet),
+    /// facestream's own kernel (see `conv_chain`), shared by every worker.
+    Chain(Arc<ConvChain>),
+}
+
 pub struct TractRuntime {
     /// Present for split models only.
-    column: Option<PlanSet>,
-    /// Conv1 when it was taken out of the column graph (see `first_conv`).
-    first_conv: Option<FirstConv>,
+    column: Option<ColumnRunner>,
     /// frame.onnx for split models, window.onnx for window models.
     frame: PlanSet,
     /// Floats per column in a window: 256 features or 128 bins.
@@ -44,33 +51,22 @@ fn tract_err<'a>(folder: &'a Path, what: &str) -> impl Fn(TractError) -> ModelEr
     move |e| ModelError::invalid(folder, format!("{what}: {e:#}"))
 }
 
+fn read_proto(folder: &Path, graph: &GraphSpec) -> Result<tract_onnx::pb::ModelProto, ModelError> {
+    tract_onnx::onnx()
+        .proto_model_for_path(folder.join(&graph.file))
+        .map_err(tract_err(folder, &format!("cannot load {}", graph.file)))
+}
+
 /// A graph file as tract's inference model, with the manifest's input and output names
-/// selected; `inputs` overrides the input names (after [`FirstConv::split_off`]).
-fn load_graph(
-    folder: &Path,
-    graph: &GraphSpec,
-    first_conv: Option<&mut Option<FirstConv>>,
-) -> Result<InferenceModel, ModelError> {
-    let path = folder.join(&graph.file);
-    let onnx = tract_onnx::onnx();
-    let mut proto = onnx
-        .proto_model_for_path(&path)
-        .map_err(tract_err(folder, &format!("cannot load {}", graph.file)))?;
-    let mut inputs = graph.inputs.clone();
-    if let (Some(slot), Some(g)) = (first_conv, proto.graph.as_mut()) {
-        if g.input.first().map(|i| &i.name) == inputs.first() {
-            *slot = FirstConv::split_off(g, BINS);
-            if slot.is_some() {
-                inputs[0] = g.input[0].name.clone();
-            }
-        }
-    }
-    let mut model = onnx
+/// selected.
+fn load_graph(folder: &Path, graph: &GraphSpec) -> Result<InferenceModel, ModelError> {
+    let proto = read_proto(folder, graph)?;
+    let mut model = tract_onnx::onnx()
         .model_for_proto_model(&proto)
         .map_err(tract_err(folder, &format!("cannot load {}", graph.file)))?;
-    model.set_input_names(&inputs).map_err(tract_err(
+    model.set_input_names(&graph.inputs).map_err(tract_err(
         folder,
-        &format!("{}: inputs {:?}", graph.file, inputs),
+        &format!("{}: inputs {:?}", graph.file, graph.inputs),
     ))?;
     model
         .select_outputs_by_name(&graph.outputs)
@@ -79,6 +75,20 @@ fn load_graph(
             &format!("{}: outputs {:?}", graph.file, graph.outputs),
         ))?;
     Ok(model)
+}
+
+/// The column graph as a [`ConvChain`], when it is one whose input and output are the
+/// ones the manifest names.
+fn column_chain(folder: &Path, graph: &GraphSpec) -> Result<Option<ConvChain>, ModelError> {
+    let proto = read_proto(folder, graph)?;
+    let Some(g) = proto.graph.as_ref() else {
+        return Ok(None);
+    };
+    let named = g.input.first().map(|i| &i.name) == graph.inputs.first()
+        && g.output.iter().map(|o| &o.name).eq(graph.outputs.iter());
+    Ok(named
+        .then(|| ConvChain::from_graph(g, BINS, FEATURE_CHANNELS))
+        .flatten())
 }
 
 fn build_plans(
@@ -161,7 +171,6 @@ impl TractRuntime {
             }
             v
         };
-        let mut first_conv = None;
         let (column, frame) = match layout {
             Layout::Split => {
                 let cg = manifest
@@ -174,24 +183,25 @@ impl TractRuntime {
                     .frame
                     .as_ref()
                     .expect("split layout implies a frame graph; this is a bug");
-                let mut first = None;
-                let model = load_graph(folder, cg, options.own_first_conv.then_some(&mut first))?;
-                let column = build_plans(
-                    folder,
-                    cg,
-                    model,
-                    &options.column_buckets,
-                    |k| match &first {
-                        Some(f) => vec![f.output_shape(k).to_vec()],
-                        None => vec![vec![1, 1, BINS, k]],
-                    },
-                    |k| vec![vec![1, FEATURE_CHANNELS, 1, k]],
-                )?;
-                first_conv = first;
+                let chain = match options.own_column_convs && ConvChain::supported() {
+                    true => column_chain(folder, cg)?,
+                    false => None,
+                };
+                let column = match chain {
+                    Some(chain) => ColumnRunner::Chain(Arc::new(chain)),
+                    None => ColumnRunner::Tract(build_plans(
+                        folder,
+                        cg,
+                        load_graph(folder, cg)?,
+                        &options.column_buckets,
+                        |k| vec![vec![1, 1, BINS, k]],
+                        |k| vec![vec![1, FEATURE_CHANNELS, 1, k]],
+                    )?),
+                };
                 let frame = build_plans(
                     folder,
                     fg,
-                    load_graph(folder, fg, None)?,
+                    load_graph(folder, fg)?,
                     &options.frame_buckets,
                     |b| frame_in(b, FEATURE_CHANNELS),
                     frame_out,
@@ -209,7 +219,7 @@ impl TractRuntime {
                     build_plans(
                         folder,
                         wg,
-                        load_graph(folder, wg, None)?,
+                        load_graph(folder, wg)?,
                         &options.frame_buckets,
                         |b| frame_in(b, BINS),
                         frame_out,
@@ -219,7 +229,6 @@ impl TractRuntime {
         };
         Ok(Self {
             column,
-            first_conv,
             frame,
             width,
             state_size: s,
@@ -238,34 +247,47 @@ impl Runtime for TractRuntime {
                 })
                 .collect()
         };
+        let column = match &self.column {
+            Some(ColumnRunner::Tract(set)) => Some(ColumnWorker::Tract {
+                states: states(set)?,
+                sizes: set.buckets.iter().map(|(s, _)| *s).collect(),
+            }),
+            Some(ColumnRunner::Chain(chain)) => Some(ColumnWorker::Chain {
+                chain: Arc::clone(chain),
+                scratch: ChainScratch::default(),
+            }),
+            None => None,
+        };
         Ok(Box::new(TractBackend {
-            column_states: match &self.column {
-                Some(set) => states(set)?,
-                None => vec![],
-            },
+            column,
             frame_states: states(&self.frame)?,
             runtime: TractRuntimeRef {
-                column_sizes: self
-                    .column
-                    .as_ref()
-                    .map(|c| c.buckets.iter().map(|(s, _)| *s).collect())
-                    .unwrap_or_default(),
                 frame_sizes: self.frame.buckets.iter().map(|(s, _)| *s).collect(),
                 width: self.width,
                 state_size: self.state_size,
                 expression: self.expression,
             },
-            first_conv: self.first_conv.clone(),
             staging: Vec::new(),
             state_staging: Vec::new(),
-            first_conv_out: Vec::new(),
         }))
     }
 }
 
+/// A worker's share of its runtime's [`ColumnRunner`].
+enum ColumnWorker {
+    Tract {
+        states: Vec<TypedSimpleState>,
+        /// The plans' column counts, ascending, index for index with `states`.
+        sizes: Vec<usize>,
+    },
+    Chain {
+        chain: Arc<ConvChain>,
+        scratch: ChainScratch,
+    },
+}
+
 /// What a backend needs to know of its runtime, without holding it.
 struct TractRuntimeRef {
-    column_sizes: Vec<usize>,
     frame_sizes: Vec<usize>,
     width: usize,
     state_size: usize,
@@ -282,7 +304,8 @@ fn pick(sizes: &[usize], n: usize) -> (usize, usize) {
 }
 
 pub struct TractBackend {
-    column_states: Vec<TypedSimpleState>,
+    /// Present for split models only.
+    column: Option<ColumnWorker>,
     frame_states: Vec<TypedSimpleState>,
     runtime: TractRuntimeRef,
     /// Reused input buffers: the column graph's `[1,1,128,K]` transposition, then the
@@ -290,9 +313,6 @@ pub struct TractBackend {
     staging: Vec<f32>,
     /// Reused padded state input of the frame graph.
     state_staging: Vec<f32>,
-    /// Conv1, when facestream runs it, and its reused output buffer.
-    first_conv: Option<FirstConv>,
-    first_conv_out: Vec<f32>,
 }
 
 fn infer(e: TractError) -> ModelError {
@@ -317,9 +337,17 @@ impl Backend for TractBackend {
             count * FEATURE_CHANNELS,
             "column output size; this is a bug"
         );
+        let (states, sizes) = match &mut self.column {
+            Some(ColumnWorker::Chain { chain, scratch }) => {
+                chain.run(input, count, out, scratch);
+                return Ok(());
+            }
+            Some(ColumnWorker::Tract { states, sizes }) => (states, sizes),
+            None => panic!("columns asked of a window model; this is a bug"),
+        };
         let mut done = 0;
         while done < count {
-            let (ix, bucket) = pick(&self.runtime.column_sizes, count - done);
+            let (ix, bucket) = pick(sizes, count - done);
             let n = bucket.min(count - done);
             // [1,1,128,K]: frequency-major, columns side by side; padding columns are zero.
             super::stage_columns(
@@ -327,18 +355,8 @@ impl Backend for TractBackend {
                 bucket,
                 &mut self.staging,
             );
-            let tensor = match &self.first_conv {
-                Some(first) => {
-                    let shape = first.output_shape(bucket);
-                    self.first_conv_out.resize(shape.iter().product(), 0.0);
-                    first.run(&self.staging, bucket, &mut self.first_conv_out);
-                    Tensor::from_shape(&shape, &self.first_conv_out).map_err(infer)?
-                }
-                None => Tensor::from_shape(&[1, 1, BINS, bucket], &self.staging).map_err(infer)?,
-            };
-            let outputs = self.column_states[ix]
-                .run(tvec![tensor.into_tvalue()])
-                .map_err(infer)?;
+            let tensor = Tensor::from_shape(&[1, 1, BINS, bucket], &self.staging).map_err(infer)?;
+            let outputs = states[ix].run(tvec![tensor.into_tvalue()]).map_err(infer)?;
             super::unstage_features(
                 slice(&outputs[0])?,
                 bucket,

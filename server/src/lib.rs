@@ -55,7 +55,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         column_buckets: engine.column_buckets.clone(),
         frame_buckets: engine.frame_buckets.clone(),
         force_window: config.force_window,
-        own_column_convs: true,
+        own_convolutions: true,
     };
     anyhow::ensure!(
         !options.column_buckets.is_empty() && !options.column_buckets.contains(&0),

@@ -285,7 +285,7 @@ fn main() -> anyhow::Result<()> {
     let tract_columns = Arc::new(Model::load(
         &folder,
         &PlanOptions {
-            own_column_convs: false,
+            own_convolutions: false,
             ..PlanOptions::default()
         },
     )?);

@@ -29,8 +29,9 @@ use tract_onnx::pb;
 
 /// Output channels per weight block: two 16-float registers.
 const BLOCK: usize = 32;
-/// Outputs (column, position pairs) per kernel call.
-const TILE: usize = 12;
+/// Outputs (sequence, position pairs) per kernel call: 32x12 outputs fill 24 of the 32
+/// vector registers. Remainders take 8 or 4.
+const WIDE: usize = 12;
 /// Columns taken through the whole chain at a time: Conv1's output for 32 columns is
 /// 512 KiB, which stays in this CPU's L2; 384 at once ran 12% slower per column.
 const CHUNK: usize = 32;
@@ -79,6 +80,9 @@ impl Shape {
 /// Conv1..Conv5 as facestream runs them; see the module docs.
 #[derive(Debug)]
 pub struct ConvChain {
+    /// Kept for the docs and tests: the layout is the same along either axis.
+    #[allow(dead_code)]
+    axis: Axis,
     stages: Vec<Stage>,
     /// `shapes[i]` is stage `i`'s input; the last is the chain's output.
     shapes: Vec<Shape>,
@@ -121,12 +125,45 @@ fn floats(t: &pb::TensorProto) -> Option<Vec<f32>> {
     )
 }
 
-/// A `(k,1)` convolution node with its weights, if it is one this chain runs.
-fn conv_of(graph: &pb::GraphProto, node: &pb::NodeProto, inputs: usize) -> Option<Conv> {
+/// The one spatial axis a chain's kernels run along; the other has extent 1 (time in
+/// the frame graph) or holds independent columns side by side (the column graph).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Axis {
+    /// Kernels `(k,1)`: frequency, in the column graph.
+    Height,
+    /// Kernels `(1,k)`: time, in the frame graph.
+    Width,
+}
+
+impl Axis {
+    /// A 2-D attribute (kernel, stride) with `along` on this axis and `across` on the other.
+    fn pair(self, along: i64, across: i64) -> [i64; 2] {
+        match self {
+            Axis::Height => [along, across],
+            Axis::Width => [across, along],
+        }
+    }
+    /// ONNX pads `[h0, w0, h1, w1]` with `p` on both ends of this axis, 0 on the other.
+    fn pads(self, p: i64) -> [i64; 4] {
+        match self {
+            Axis::Height => [p, 0, p, 0],
+            Axis::Width => [0, p, 0, p],
+        }
+    }
+}
+
+/// A convolution node along `axis` with its weights, if it is one this chain runs.
+fn conv_of(
+    graph: &pb::GraphProto,
+    node: &pb::NodeProto,
+    axis: Axis,
+    inputs: usize,
+) -> Option<Conv> {
     let init = |name: &String| graph.initializer.iter().find(|t| &t.name == name);
     let w = init(node.input.get(1)?)?;
-    let [outputs, cin, kernel, 1] = w.dims[..] else {
-        return None;
+    let (outputs, cin, kernel) = match (axis, &w.dims[..]) {
+        (Axis::Height, &[o, i, k, 1]) | (Axis::Width, &[o, i, 1, k]) => (o, i, k),
+        _ => return None,
     };
     let (outputs, kernel) = (outputs as usize, kernel as usize);
     let weights = floats(w)?;
@@ -134,23 +171,35 @@ fn conv_of(graph: &pb::GraphProto, node: &pb::NodeProto, inputs: usize) -> Optio
         Some(b) => floats(init(b)?)?,
         None => vec![0.0; outputs],
     };
-    let strides = ints(node, "strides").unwrap_or(vec![1, 1]);
-    let pads = ints(node, "pads").unwrap_or(vec![0, 0, 0, 0]);
-    let dilations = ints(node, "dilations").unwrap_or(vec![1, 1]);
+    let stride = match (axis, ints(node, "strides").as_deref()) {
+        (_, None) => 1,
+        (Axis::Height, Some(&[h, 1])) => h,
+        (Axis::Width, Some(&[1, w])) => w,
+        _ => return None,
+    };
+    let pad = match ints(node, "pads").as_deref() {
+        None => 0,
+        Some(p) => {
+            let along = if axis == Axis::Height {
+                p.first()
+            } else {
+                p.get(1)
+            };
+            let along = *along?;
+            if p != axis.pads(along) {
+                return None;
+            }
+            along
+        }
+    };
     if cin as usize != inputs
+        || stride < 1
         || outputs % BLOCK != 0
         || weights.len() != outputs * inputs * kernel
         || bias.len() != outputs
         || int(node, "group").unwrap_or(1) != 1
-        || dilations != [1, 1]
-        || strides.len() != 2
-        || strides[0] < 1
-        || strides[1] != 1
-        || pads.len() != 4
-        || pads[0] != pads[2]
-        || pads[1] != 0
-        || pads[3] != 0
-        || ints(node, "kernel_shape").is_some_and(|k| k != [kernel as i64, 1])
+        || ints(node, "dilations").is_some_and(|d| d != [1, 1])
+        || ints(node, "kernel_shape").is_some_and(|k| k != axis.pair(kernel as i64, 1))
     {
         return None;
     }
@@ -169,20 +218,95 @@ fn conv_of(graph: &pb::GraphProto, node: &pb::NodeProto, inputs: usize) -> Optio
         inputs,
         outputs,
         kernel,
-        stride: strides[0] as usize,
-        pad: pads[0] as usize,
+        stride: stride as usize,
+        pad: pad as usize,
         relu: false,
         packed,
         bias,
     })
 }
 
-fn is_pair_pool(node: &pb::NodeProto) -> bool {
-    ints(node, "kernel_shape").as_deref() == Some(&[2, 1])
-        && ints(node, "strides").unwrap_or(vec![1, 1]) == [2, 1]
-        && !ints(node, "pads").is_some_and(|p| p.iter().any(|v| *v != 0))
+fn is_pair_pool(node: &pb::NodeProto, axis: Axis) -> bool {
+    ints(node, "kernel_shape").as_deref() == Some(&axis.pair(2, 1))
+        && ints(node, "strides").unwrap_or(vec![1, 1]) == axis.pair(2, 1)
+        && ints(node, "pads").is_none_or(|p| p.iter().all(|v| *v == 0))
         && ints(node, "dilations").is_none_or(|d| d == [1, 1])
         && int(node, "ceil_mode").unwrap_or(0) == 0
+}
+
+/// The chain at the start of `graph`: its stages and shapes, how many nodes it takes,
+/// and the name of its output. `positions` and `channels` describe the graph's input.
+fn leading_chain(
+    graph: &pb::GraphProto,
+    axis: Axis,
+    positions: usize,
+    channels: usize,
+) -> Option<(ConvChain, usize, String)> {
+    let mut current = graph.input.first()?.name.clone();
+    let mut stages = Vec::new();
+    let mut shapes = vec![Shape {
+        positions,
+        channels,
+        lead: 0,
+        trail: 0,
+    }];
+    let mut taken = 0;
+    for node in &graph.node {
+        if node.input.first() != Some(&current) || node.output.len() != 1 {
+            break;
+        }
+        let here = *shapes.last()?;
+        match node.op_type.as_str() {
+            "Conv" => {
+                let Some(conv) = conv_of(graph, node, axis, here.channels) else {
+                    break;
+                };
+                let Some(span) = (here.positions + 2 * conv.pad).checked_sub(conv.kernel) else {
+                    break;
+                };
+                let positions = span / conv.stride + 1;
+                // The input keeps the padding this convolution reads.
+                let reach = (positions - 1) * conv.stride + conv.kernel;
+                *shapes.last_mut()? = Shape {
+                    lead: conv.pad,
+                    trail: reach.saturating_sub(conv.pad + here.positions),
+                    ..here
+                };
+                shapes.push(Shape {
+                    positions,
+                    channels: conv.outputs,
+                    lead: 0,
+                    trail: 0,
+                });
+                stages.push(Stage::Conv(conv));
+            }
+            "Relu" => match stages.last_mut() {
+                Some(Stage::Conv(c)) if !c.relu => c.relu = true,
+                _ => break,
+            },
+            "MaxPool" if is_pair_pool(node, axis) && here.positions >= 2 => {
+                shapes.push(Shape {
+                    positions: here.positions / 2,
+                    ..here
+                });
+                stages.push(Stage::Pool);
+            }
+            _ => break,
+        }
+        taken += 1;
+        current = node.output[0].clone();
+    }
+    // A chain ends on a whole stage: a trailing Relu was folded into its convolution.
+    let out = shapes.last()?;
+    (out.positions == 1 && stages.iter().any(|s| matches!(s, Stage::Conv(_)))).then_some((
+        ConvChain {
+            axis,
+            stages,
+            shapes,
+        },
+        taken,
+        current,
+    ))
 }
 
 impl ConvChain {
@@ -198,109 +322,92 @@ impl ConvChain {
         }
     }
 
-    /// The chain that `graph` is, on columns of `bins` frequency bins, when it is one
-    /// ending in `channels` features at one position; None leaves the graph to tract.
+    /// The chain that all of `graph` is, on columns of `bins` frequency bins, when it is
+    /// one ending in `channels` features at one position; None leaves it to tract.
     pub fn from_graph(graph: &pb::GraphProto, bins: usize, channels: usize) -> Option<Self> {
-        let mut current = graph.input.first()?.name.clone();
-        let mut stages = Vec::new();
-        let mut shapes = vec![Shape {
-            positions: bins,
-            channels: 1,
-            lead: 0,
-            trail: 0,
-        }];
-        for node in &graph.node {
-            if node.input.first() != Some(&current) || node.output.len() != 1 {
-                return None;
-            }
-            let here = *shapes.last()?;
-            match node.op_type.as_str() {
-                "Conv" => {
-                    let conv = conv_of(graph, node, here.channels)?;
-                    let span = (here.positions + 2 * conv.pad).checked_sub(conv.kernel)?;
-                    let positions = span / conv.stride + 1;
-                    // The input keeps the padding this convolution reads.
-                    let last = *shapes.last()?;
-                    let reach = (positions - 1) * conv.stride + conv.kernel;
-                    *shapes.last_mut()? = Shape {
-                        lead: conv.pad,
-                        trail: reach.saturating_sub(conv.pad + last.positions),
-                        ..last
-                    };
-                    shapes.push(Shape {
-                        positions,
-                        channels: conv.outputs,
-                        lead: 0,
-                        trail: 0,
-                    });
-                    stages.push(Stage::Conv(conv));
-                }
-                "Relu" => match stages.last_mut() {
-                    Some(Stage::Conv(c)) if !c.relu => c.relu = true,
-                    _ => return None,
-                },
-                "MaxPool" if is_pair_pool(node) && here.positions >= 2 => {
-                    shapes.push(Shape {
-                        positions: here.positions / 2,
-                        ..here
-                    });
-                    stages.push(Stage::Pool);
-                }
-                _ => return None,
-            }
-            current = node.output[0].clone();
-        }
-        let out = shapes.last()?;
-        let is_output = graph.output.len() == 1 && graph.output[0].name == current;
-        (is_output && out.positions == 1 && out.channels == channels && !stages.is_empty())
-            .then_some(Self { stages, shapes })
+        let (chain, taken, output) = leading_chain(graph, Axis::Height, bins, 1)?;
+        let whole =
+            taken == graph.node.len() && graph.output.len() == 1 && graph.output[0].name == output;
+        (whole && chain.output_channels() == channels).then_some(chain)
     }
 
-    /// Features of `count` columns: `input` is `count x bins` (one column after
-    /// another), `out` gets `count x channels` the same way.
+    /// Takes the chain that `graph` starts with, on `positions x channels` of input along
+    /// `axis`, out of it: the graph's first input becomes the chain's output,
+    /// `[N, C, 1, 1]`, and its name is returned with the chain. None (graph untouched)
+    /// when there is no such chain, or something else reads inside it.
+    pub fn split_off(
+        graph: &mut pb::GraphProto,
+        axis: Axis,
+        positions: usize,
+        channels: usize,
+    ) -> Option<(Self, String)> {
+        let (chain, taken, output) = leading_chain(graph, axis, positions, channels)?;
+        let input = graph.input.first()?.name.clone();
+        let mut private = vec![input];
+        private.extend(graph.node[..taken].iter().map(|n| n.output[0].clone()));
+        private.pop();
+        let read_inside = graph.node[taken..]
+            .iter()
+            .any(|n| n.input.iter().any(|i| private.contains(i)))
+            || graph
+                .output
+                .iter()
+                .any(|o| private.contains(&o.name) || o.name == output);
+        if taken == graph.node.len() || read_inside {
+            return None;
+        }
+        graph.node.drain(..taken);
+        let first = &mut graph.input[0];
+        first.name = output.clone();
+        // The caller sets the shape; the element type stays float.
+        if let Some(pb::type_proto::Value::TensorType(t)) =
+            first.r#type.as_mut().and_then(|t| t.value.as_mut())
+        {
+            t.shape = None;
+        }
+        Some((chain, output))
+    }
+
+    /// Channels of the chain's output (at one position).
+    pub fn output_channels(&self) -> usize {
+        self.shapes.last().map_or(0, |s| s.channels)
+    }
+
+    /// Floats of one sequence's input (`channels x positions`).
+    pub fn input_len(&self) -> usize {
+        self.shapes[0].positions * self.shapes[0].channels
+    }
+
+    /// The chain on `count` independent sequences (columns of the column graph, frames
+    /// of the frame graph): `input` holds one after another, each `channels x positions`
+    /// as in ONNX's layout; `out` gets each one's output channels the same way.
     pub fn run(&self, input: &[f32], count: usize, out: &mut [f32], scratch: &mut ChainScratch) {
-        let first = self.shapes[0];
-        let last = *self.shapes.last().expect("a chain has shapes");
-        assert_eq!(
-            input.len(),
-            count * first.positions,
-            "chain input; this is a bug"
-        );
-        assert_eq!(
-            out.len(),
-            count * last.channels,
-            "chain output; this is a bug"
-        );
+        let (each_in, each_out) = (self.input_len(), self.output_channels());
+        assert_eq!(input.len(), count * each_in, "chain input; this is a bug");
+        assert_eq!(out.len(), count * each_out, "chain output; this is a bug");
         assert!(
             Self::supported(),
             "conv chain without AVX-512F; this is a bug"
         );
-        let (bins, channels) = (first.positions, last.channels);
-        for (cols, feats) in input
-            .chunks(CHUNK * bins)
-            .zip(out.chunks_mut(CHUNK * channels))
+        for (part, dst) in input
+            .chunks(CHUNK * each_in)
+            .zip(out.chunks_mut(CHUNK * each_out))
         {
-            self.run_chunk(cols, cols.len() / bins, feats, scratch);
+            self.run_chunk(part, part.len() / each_in, dst, scratch);
         }
     }
 
     fn run_chunk(&self, input: &[f32], count: usize, out: &mut [f32], scratch: &mut ChainScratch) {
-        let (first, last) = (
-            self.shapes[0],
-            *self.shapes.last().expect("a chain has shapes"),
-        );
         let (mut src, mut dst) = (&mut scratch.a, &mut scratch.b);
-        place(src, first, count, |k| {
-            &input[k * first.positions..(k + 1) * first.positions]
-        });
+        place(src, self.shapes[0], input);
         for (i, stage) in self.stages.iter().enumerate() {
             let (from, to) = (self.shapes[i], self.shapes[i + 1]);
             dst.clear();
             dst.resize(count * to.column(), 0.0);
             match stage {
                 Stage::Conv(c) => {
-                    // SAFETY: `supported()` was checked above; the buffers have the
-                    // sizes `from` and `to` describe for `count` columns.
+                    // SAFETY: `run` checked `supported()`; the buffers have the sizes
+                    // `from` and `to` describe for `count` sequences.
                     #[cfg(target_arch = "x86_64")]
                     unsafe {
                         conv_avx512(c, src, from, dst, to, count)
@@ -310,17 +417,29 @@ impl ConvChain {
             }
             std::mem::swap(&mut src, &mut dst);
         }
-        out.copy_from_slice(&src[..count * last.channels]);
+        out.copy_from_slice(&src[..out.len()]);
     }
 }
 
-/// Writes each column's values into `buf` with `shape`'s zero padding around them.
-fn place<'a>(buf: &mut Vec<f32>, shape: Shape, count: usize, column: impl Fn(usize) -> &'a [f32]) {
+/// Lays sequences (`channels x positions` each, one after another) out as the chain
+/// works on them: `[sequence][position][channel]` with `shape`'s zero padding.
+fn place(buf: &mut Vec<f32>, shape: Shape, input: &[f32]) {
+    let (c, p) = (shape.channels, shape.positions);
+    let count = input.len() / (c * p);
     buf.clear();
     buf.resize(count * shape.column(), 0.0);
-    for k in 0..count {
-        let start = k * shape.column() + shape.lead * shape.channels;
-        buf[start..start + shape.positions * shape.channels].copy_from_slice(column(k));
+    for (k, seq) in input.chunks_exact(c * p).enumerate() {
+        let start = k * shape.column() + shape.lead * c;
+        let dst = &mut buf[start..start + p * c];
+        if c == 1 {
+            dst.copy_from_slice(seq);
+            continue;
+        }
+        for (ch, row) in seq.chunks_exact(p).enumerate() {
+            for (q, v) in row.iter().enumerate() {
+                dst[q * c + ch] = *v;
+            }
+        }
     }
 }
 
@@ -365,44 +484,65 @@ unsafe fn conv_avx512(
     };
     // Every read stays inside `src`: the stored padding covers the kernel's reach.
     debug_assert!(total == 0 || source(total - 1) + depth <= src.len());
-    let mut n = 0;
-    while n < total {
-        let valid = (total - n).min(TILE);
-        let mut b = [src.as_ptr(); TILE];
-        let mut d = [0usize; TILE];
-        for i in 0..TILE {
-            // A short tile repeats its last output; only `valid` are stored.
-            let m = n + i.min(valid - 1);
-            b[i] = src.as_ptr().add(source(m));
-            d[i] = target(m);
+    // Weight blocks outside, outputs inside: each block (up to 128 KiB) is read from
+    // memory once per call and then from cache, which is what bounds a frame graph at
+    // batch 1, where every weight serves one output or a few.
+    for block in 0..c.outputs / BLOCK {
+        let a = c.packed.as_ptr().add(block * depth * BLOCK);
+        let bias = c.bias.as_ptr().add(block * BLOCK);
+        let out = dst.as_mut_ptr().add(block * BLOCK);
+        let mut n = 0;
+        while n < total {
+            // Tiles of 12; the rest (a frame graph at batch 1 has 8, 4 and 1 outputs in
+            // its layers) in tiles of 8 or 4, so little is computed only to be discarded.
+            let left = total - n;
+            let width = match left {
+                l if l > 8 => WIDE,
+                l if l > 4 => 8,
+                _ => 4,
+            };
+            let valid = left.min(width);
+            let mut b = [src.as_ptr(); WIDE];
+            let mut d = [0usize; WIDE];
+            for i in 0..width {
+                // A short tile repeats its last output; only `valid` are stored.
+                let m = n + i.min(valid - 1);
+                b[i] = src.as_ptr().add(source(m));
+                d[i] = target(m);
+            }
+            let d = &d[..valid];
+            match width {
+                WIDE => tile::<WIDE>(depth, a, &b, bias, c.relu, out, d),
+                8 => tile::<8>(depth, a, first(&b), bias, c.relu, out, d),
+                _ => tile::<4>(depth, a, first(&b), bias, c.relu, out, d),
+            }
+            n += valid;
         }
-        for block in 0..c.outputs / BLOCK {
-            let a = c.packed.as_ptr().add(block * depth * BLOCK);
-            let bias = c.bias.as_ptr().add(block * BLOCK);
-            let out = dst.as_mut_ptr().add(block * BLOCK);
-            tile(depth, a, &b, bias, c.relu, out, &d[..valid]);
-        }
-        n += TILE;
     }
 }
 
-/// A 32x12 block of outputs: `a` is the packed weight block, `b` the 12 right-hand
+/// The first `N` of a tile's pointers.
+fn first<const N: usize>(b: &[*const f32; WIDE]) -> &[*const f32; N] {
+    b[..N].try_into().expect("N <= WIDE")
+}
+
+/// A 32xT block of outputs: `a` is the packed weight block, `b` the T right-hand
 /// columns; output `i` goes to `out + d[i]` (32 channels) for the `d` given.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn tile(
+unsafe fn tile<const T: usize>(
     depth: usize,
     a: *const f32,
-    b: &[*const f32; TILE],
+    b: &[*const f32; T],
     bias: *const f32,
     relu: bool,
     out: *mut f32,
     d: &[usize],
 ) {
     use std::arch::x86_64::*;
-    let mut lo = [_mm512_setzero_ps(); TILE];
-    let mut hi = [_mm512_setzero_ps(); TILE];
+    let mut lo = [_mm512_setzero_ps(); T];
+    let mut hi = [_mm512_setzero_ps(); T];
     // Pointers advance rather than being recomputed, so the loop carries no
     // multiplications (and no overflow checks in test builds).
     let mut a = a;
@@ -411,7 +551,7 @@ unsafe fn tile(
         let a0 = _mm512_loadu_ps(a);
         let a1 = _mm512_loadu_ps(a.add(16));
         a = a.add(BLOCK);
-        for i in 0..TILE {
+        for i in 0..T {
             let x = _mm512_set1_ps(*b[i]);
             b[i] = b[i].add(1);
             lo[i] = _mm512_fmadd_ps(a0, x, lo[i]);
@@ -678,5 +818,90 @@ mod tests {
             }
         }
         assert!(worst < 1e-5, "off by {worst}");
+    }
+
+    #[test]
+    fn the_shipped_frame_graph_gives_what_tract_gives_with_its_convolutions_split_off() {
+        use tract_onnx::prelude::*;
+        if !ConvChain::supported() {
+            eprintln!("skipped: no AVX-512F here, the chain is never used");
+            return;
+        }
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default/frame.onnx");
+        let onnx = tract_onnx::onnx();
+        let batch = 3;
+        let plan = |proto: &pb::ModelProto, first: [usize; 4]| {
+            onnx.model_for_proto_model(proto)
+                .unwrap()
+                .with_input_fact(0, f32::fact(first).into())
+                .unwrap()
+                .with_input_fact(1, f32::fact([batch, 256]).into())
+                .unwrap()
+                .into_optimized()
+                .unwrap()
+                .into_runnable()
+                .unwrap()
+        };
+        let whole = onnx.proto_model_for_path(path).unwrap();
+        let mut rest = whole.clone();
+        let g = rest.graph.as_mut().unwrap();
+        let (chain, name) = ConvChain::split_off(g, Axis::Width, 32, 256).expect("Pool5..Conv8");
+        assert_eq!(g.input[0].name, name);
+        assert_eq!(g.node[0].op_type, "Flatten");
+        let convs = chain
+            .stages
+            .iter()
+            .filter(|s| matches!(s, Stage::Conv(_)))
+            .count();
+        assert_eq!((convs, chain.stages.len()), (3, 4));
+
+        let mut rnd = rng(5);
+        // Features as Conv5 gives them: after a ReLU, so non-negative.
+        let feats: Vec<f32> = (0..batch * 256 * 32).map(|_| rnd() + 0.5).collect();
+        let state: Vec<f32> = (0..batch * 256).map(|_| rnd()).collect();
+        let run = |p: &std::sync::Arc<TypedSimplePlan>, x: Tensor| {
+            let s = Tensor::from_shape(&[batch, 256], &state).unwrap();
+            p.run(tvec![x.into_tvalue(), s.into_tvalue()])
+                .unwrap()
+                .iter()
+                .map(|t| {
+                    t.try_as_plain_ram()
+                        .unwrap()
+                        .as_slice::<f32>()
+                        .unwrap()
+                        .to_vec()
+                })
+                .collect::<Vec<_>>()
+        };
+        let want = run(
+            &plan(&whole, [batch, 256, 1, 32]),
+            Tensor::from_shape(&[batch, 256, 1, 32], &feats).unwrap(),
+        );
+        let mut mid = vec![0.0; batch * 256];
+        chain.run(&feats, batch, &mut mid, &mut ChainScratch::default());
+        let got = run(
+            &plan(&rest, [batch, 256, 1, 1]),
+            Tensor::from_shape(&[batch, 256, 1, 1], &mid).unwrap(),
+        );
+        assert_eq!(got.len(), 3, "rotation, expression, state");
+        for (g, w) in got.iter().zip(&want) {
+            let worst = g
+                .iter()
+                .zip(w)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-5, "off by {worst}");
+        }
+        // A graph that reads inside the chain keeps it.
+        let mut peeking = whole.clone();
+        let g = peeking.graph.as_mut().unwrap();
+        let inside = g.node[2].output[0].clone();
+        g.output.push(pb::ValueInfoProto {
+            name: inside,
+            ..Default::default()
+        });
+        let nodes = g.node.len();
+        assert!(ConvChain::split_off(g, Axis::Width, 32, 256).is_none());
+        assert_eq!(g.node.len(), nodes);
     }
 }

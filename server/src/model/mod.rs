@@ -165,9 +165,10 @@ pub struct PlanOptions {
     pub frame_buckets: Vec<usize>,
     /// Serve split models through window.onnx anyway (for comparisons).
     pub force_window: bool,
-    /// tract backend: run the column graph with facestream's own kernel when the graph
-    /// and the CPU allow it ([`conv_chain`]); off only for comparisons.
-    pub own_column_convs: bool,
+    /// tract backend: run the convolutions (the column graph, the frame graph's
+    /// Pool5..Conv8) with facestream's own kernel when the graphs and the CPU allow it
+    /// ([`conv_chain`]); off only for comparisons.
+    pub own_convolutions: bool,
 }
 
 impl Default for PlanOptions {
@@ -177,7 +178,7 @@ impl Default for PlanOptions {
             column_buckets: vec![12, 24, 48, 96, 192, 384],
             frame_buckets: vec![1, 2, 4, 8, 16, 32, 64],
             force_window: false,
-            own_column_convs: true,
+            own_convolutions: true,
         }
     }
 }

@@ -14,7 +14,7 @@ use std::sync::Arc;
 
 use tract_onnx::prelude::*;
 
-use super::conv_chain::{ChainScratch, ConvChain};
+use super::conv_chain::{Axis, ChainScratch, ConvChain};
 use super::{
     manifest::GraphSpec, Backend, Layout, Manifest, ModelError, Runtime, FEATURE_CHANNELS,
     ROTATION_PARAMS,
@@ -38,6 +38,9 @@ enum ColumnRunner {
 pub struct TractRuntime {
     /// Present for split models only.
     column: Option<ColumnRunner>,
+    /// frame.onnx's temporal convolutions, when facestream runs them (see `conv_chain`);
+    /// `frame` then plans the rest of the graph, from Conv8's output.
+    frame_chain: Option<Arc<ConvChain>>,
     /// frame.onnx for split models, window.onnx for window models.
     frame: PlanSet,
     /// Floats per column in a window: 256 features or 128 bins.
@@ -58,15 +61,19 @@ fn read_proto(folder: &Path, graph: &GraphSpec) -> Result<tract_onnx::pb::ModelP
 }
 
 /// A graph file as tract's inference model, with the manifest's input and output names
-/// selected.
-fn load_graph(folder: &Path, graph: &GraphSpec) -> Result<InferenceModel, ModelError> {
-    let proto = read_proto(folder, graph)?;
+/// selected; `inputs` are the manifest's unless a chain was split off the graph.
+fn load_graph(
+    folder: &Path,
+    graph: &GraphSpec,
+    proto: &tract_onnx::pb::ModelProto,
+    inputs: &[String],
+) -> Result<InferenceModel, ModelError> {
     let mut model = tract_onnx::onnx()
-        .model_for_proto_model(&proto)
+        .model_for_proto_model(proto)
         .map_err(tract_err(folder, &format!("cannot load {}", graph.file)))?;
-    model.set_input_names(&graph.inputs).map_err(tract_err(
+    model.set_input_names(inputs).map_err(tract_err(
         folder,
-        &format!("{}: inputs {:?}", graph.file, graph.inputs),
+        &format!("{}: inputs {:?}", graph.file, inputs),
     ))?;
     model
         .select_outputs_by_name(&graph.outputs)
@@ -75,6 +82,29 @@ fn load_graph(folder: &Path, graph: &GraphSpec) -> Result<InferenceModel, ModelE
             &format!("{}: outputs {:?}", graph.file, graph.outputs),
         ))?;
     Ok(model)
+}
+
+/// The frame graph for tract, with its leading temporal convolutions (Pool5..Conv8) split
+/// off into a [`ConvChain`] when `own` and the graph allows it.
+fn frame_graph(
+    folder: &Path,
+    graph: &GraphSpec,
+    own: bool,
+) -> Result<(InferenceModel, Option<ConvChain>), ModelError> {
+    let mut proto = read_proto(folder, graph)?;
+    let mut inputs = graph.inputs.clone();
+    let mut chain = None;
+    if let Some(g) = proto.graph.as_mut().filter(|_| own) {
+        if g.input.first().map(|i| &i.name) == inputs.first() {
+            if let Some((c, name)) =
+                ConvChain::split_off(g, Axis::Width, WINDOW_COLUMNS, FEATURE_CHANNELS)
+            {
+                inputs[0] = name;
+                chain = Some(c);
+            }
+        }
+    }
+    Ok((load_graph(folder, graph, &proto, &inputs)?, chain))
 }
 
 /// The column graph as a [`ConvChain`], when it is one whose input and output are the
@@ -171,6 +201,7 @@ impl TractRuntime {
             }
             v
         };
+        let mut frame_chain = None;
         let (column, frame) = match layout {
             Layout::Split => {
                 let cg = manifest
@@ -183,7 +214,8 @@ impl TractRuntime {
                     .frame
                     .as_ref()
                     .expect("split layout implies a frame graph; this is a bug");
-                let chain = match options.own_column_convs && ConvChain::supported() {
+                let own = options.own_convolutions && ConvChain::supported();
+                let chain = match own {
                     true => column_chain(folder, cg)?,
                     false => None,
                 };
@@ -192,20 +224,30 @@ impl TractRuntime {
                     None => ColumnRunner::Tract(build_plans(
                         folder,
                         cg,
-                        load_graph(folder, cg)?,
+                        load_graph(folder, cg, &read_proto(folder, cg)?, &cg.inputs)?,
                         &options.column_buckets,
                         |k| vec![vec![1, 1, BINS, k]],
                         |k| vec![vec![1, FEATURE_CHANNELS, 1, k]],
                     )?),
                 };
+                let (model, chain) = frame_graph(folder, fg, own)?;
+                let after_chain = chain.as_ref().map(|c| c.output_channels());
                 let frame = build_plans(
                     folder,
                     fg,
-                    load_graph(folder, fg)?,
+                    model,
                     &options.frame_buckets,
-                    |b| frame_in(b, FEATURE_CHANNELS),
+                    |b| match after_chain {
+                        Some(c) => {
+                            let mut v = frame_in(b, FEATURE_CHANNELS);
+                            v[0] = vec![b, c, 1, 1];
+                            v
+                        }
+                        None => frame_in(b, FEATURE_CHANNELS),
+                    },
                     frame_out,
                 )?;
+                frame_chain = chain.map(Arc::new);
                 (Some(column), frame)
             }
             Layout::Window => {
@@ -219,7 +261,7 @@ impl TractRuntime {
                     build_plans(
                         folder,
                         wg,
-                        load_graph(folder, wg)?,
+                        load_graph(folder, wg, &read_proto(folder, wg)?, &wg.inputs)?,
                         &options.frame_buckets,
                         |b| frame_in(b, BINS),
                         frame_out,
@@ -229,6 +271,7 @@ impl TractRuntime {
         };
         Ok(Self {
             column,
+            frame_chain,
             frame,
             width,
             state_size: s,
@@ -252,15 +295,15 @@ impl Runtime for TractRuntime {
                 states: states(set)?,
                 sizes: set.buckets.iter().map(|(s, _)| *s).collect(),
             }),
-            Some(ColumnRunner::Chain(chain)) => Some(ColumnWorker::Chain {
-                chain: Arc::clone(chain),
-                scratch: ChainScratch::default(),
-            }),
+            Some(ColumnRunner::Chain(chain)) => Some(ColumnWorker::Chain(Arc::clone(chain))),
             None => None,
         };
         Ok(Box::new(TractBackend {
             column,
             frame_states: states(&self.frame)?,
+            frame_chain: self.frame_chain.clone(),
+            scratch: ChainScratch::default(),
+            chain_out: Vec::new(),
             runtime: TractRuntimeRef {
                 frame_sizes: self.frame.buckets.iter().map(|(s, _)| *s).collect(),
                 width: self.width,
@@ -280,10 +323,7 @@ enum ColumnWorker {
         /// The plans' column counts, ascending, index for index with `states`.
         sizes: Vec<usize>,
     },
-    Chain {
-        chain: Arc<ConvChain>,
-        scratch: ChainScratch,
-    },
+    Chain(Arc<ConvChain>),
 }
 
 /// What a backend needs to know of its runtime, without holding it.
@@ -306,6 +346,10 @@ fn pick(sizes: &[usize], n: usize) -> (usize, usize) {
 pub struct TractBackend {
     /// Present for split models only.
     column: Option<ColumnWorker>,
+    frame_chain: Option<Arc<ConvChain>>,
+    /// The chains' reused buffers (one chain runs at a time) and the frame chain's output.
+    scratch: ChainScratch,
+    chain_out: Vec<f32>,
     frame_states: Vec<TypedSimpleState>,
     runtime: TractRuntimeRef,
     /// Reused input buffers: the column graph's `[1,1,128,K]` transposition, then the
@@ -338,8 +382,8 @@ impl Backend for TractBackend {
             "column output size; this is a bug"
         );
         let (states, sizes) = match &mut self.column {
-            Some(ColumnWorker::Chain { chain, scratch }) => {
-                chain.run(input, count, out, scratch);
+            Some(ColumnWorker::Chain(chain)) => {
+                chain.run(input, count, out, &mut self.scratch);
                 return Ok(());
             }
             Some(ColumnWorker::Tract { states, sizes }) => (states, sizes),
@@ -383,14 +427,24 @@ impl Backend for TractBackend {
             let (ix, bucket) = pick(&rt.frame_sizes, batch - done);
             let n = bucket.min(batch - done);
             // Padding rows stay zero; the buffers are reused from call to call.
+            let rows = &windows[done * w..(done + n) * w];
             self.staging.clear();
-            self.staging
-                .extend_from_slice(&windows[done * w..(done + n) * w]);
-            self.staging.resize(bucket * w, 0.0);
-            let win_shape = super::window_shape(rt.width, bucket);
-            let mut inputs: TVec<TValue> = tvec![Tensor::from_shape(&win_shape, &self.staging)
-                .map_err(infer)?
-                .into_tvalue()];
+            let first = match &self.frame_chain {
+                Some(chain) => {
+                    let c = chain.output_channels();
+                    self.chain_out.resize(n * c, 0.0);
+                    chain.run(rows, n, &mut self.chain_out, &mut self.scratch);
+                    self.staging.extend_from_slice(&self.chain_out);
+                    self.staging.resize(bucket * c, 0.0);
+                    Tensor::from_shape(&[bucket, c, 1, 1], &self.staging)
+                }
+                None => {
+                    self.staging.extend_from_slice(rows);
+                    self.staging.resize(bucket * w, 0.0);
+                    Tensor::from_shape(&super::window_shape(rt.width, bucket), &self.staging)
+                }
+            };
+            let mut inputs: TVec<TValue> = tvec![first.map_err(infer)?.into_tvalue()];
             if s > 0 {
                 self.state_staging.clear();
                 self.state_staging

@@ -55,7 +55,14 @@ enum Stage {
     Conv(Conv),
     /// Max over positions `2q` and `2q+1` (kernel 2, stride 2, floor).
     Pool,
+    /// A convolution with one input channel and the pool after it, in one pass (Conv1):
+    /// as a matrix product its depth is only the kernel, so the general kernel would
+    /// spend its time storing, and the pool would read it all again.
+    NarrowConvPool(Conv),
 }
+
+/// Taps a [`Stage::NarrowConvPool`] keeps in registers.
+const NARROW_TAPS: usize = 8;
 
 /// Positions, channels and stored padding of one activation buffer.
 #[derive(Debug, Clone, Copy)]
@@ -296,7 +303,21 @@ fn leading_chain(
         taken += 1;
         current = node.output[0].clone();
     }
-    // A chain ends on a whole stage: a trailing Relu was folded into its convolution.
+    // Conv1 and its pool become one stage; the convolution's own output is never stored.
+    let mut i = 0;
+    while i + 1 < stages.len() {
+        let narrow =
+            matches!(&stages[i], Stage::Conv(c) if c.inputs == 1 && c.kernel <= NARROW_TAPS);
+        if narrow && matches!(stages[i + 1], Stage::Pool) {
+            stages.remove(i + 1);
+            let Stage::Conv(c) = stages.remove(i) else {
+                unreachable!("checked above")
+            };
+            stages.insert(i, Stage::NarrowConvPool(c));
+            shapes.remove(i + 1);
+        }
+        i += 1;
+    }
     let out = shapes.last()?;
     (out.positions == 1 && stages.iter().any(|s| matches!(s, Stage::Conv(_)))).then_some((
         ConvChain {
@@ -402,8 +423,14 @@ impl ConvChain {
         place(src, self.shapes[0], input);
         for (i, stage) in self.stages.iter().enumerate() {
             let (from, to) = (self.shapes[i], self.shapes[i + 1]);
-            dst.clear();
+            // Every stored position is written below except the padding: zero only that
+            // (zeroing whole buffers cost a sixth of the chain's time).
             dst.resize(count * to.column(), 0.0);
+            let (c, col) = (to.channels, to.column());
+            for seq in dst[..count * col].chunks_exact_mut(col) {
+                seq[..to.lead * c].fill(0.0);
+                seq[(to.lead + to.positions) * c..].fill(0.0);
+            }
             match stage {
                 Stage::Conv(c) => {
                     // SAFETY: `run` checked `supported()`; the buffers have the sizes
@@ -414,6 +441,11 @@ impl ConvChain {
                     }
                 }
                 Stage::Pool => pool(src, from, dst, to, count),
+                // SAFETY: as for `Conv`.
+                #[cfg(target_arch = "x86_64")]
+                Stage::NarrowConvPool(c) => unsafe {
+                    narrow_conv_pool_avx512(c, src, from, dst, to, count)
+                },
             }
             std::mem::swap(&mut src, &mut dst);
         }
@@ -426,11 +458,12 @@ impl ConvChain {
 fn place(buf: &mut Vec<f32>, shape: Shape, input: &[f32]) {
     let (c, p) = (shape.channels, shape.positions);
     let count = input.len() / (c * p);
-    buf.clear();
     buf.resize(count * shape.column(), 0.0);
     for (k, seq) in input.chunks_exact(c * p).enumerate() {
-        let start = k * shape.column() + shape.lead * c;
-        let dst = &mut buf[start..start + p * c];
+        let stored = &mut buf[k * shape.column()..(k + 1) * shape.column()];
+        stored[..shape.lead * c].fill(0.0);
+        stored[(shape.lead + p) * c..].fill(0.0);
+        let dst = &mut stored[shape.lead * c..(shape.lead + p) * c];
         if c == 1 {
             dst.copy_from_slice(seq);
             continue;
@@ -517,6 +550,64 @@ unsafe fn conv_avx512(
                 _ => tile::<4>(depth, a, first(&b), bias, c.relu, out, d),
             }
             n += valid;
+        }
+    }
+}
+
+/// [`Stage::NarrowConvPool`]: output channels in registers, the input broadcast.
+/// Pooled position `q` is the max of convolution positions `2q` and `2q+1`, each reading
+/// `kernel` stored inputs from `p * stride`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn narrow_conv_pool_avx512(
+    c: &Conv,
+    src: &[f32],
+    from: Shape,
+    dst: &mut [f32],
+    to: Shape,
+    count: usize,
+) {
+    use std::arch::x86_64::*;
+    let floor = if c.relu { 0.0 } else { f32::NEG_INFINITY };
+    let floor = _mm512_set1_ps(floor);
+    // Every read is inside `src`: positions up to 2q+1 < the convolution's, whose reach
+    // the stored padding covers.
+    debug_assert!(
+        count == 0
+            || (count - 1) * from.column() + ((2 * to.positions - 1) * c.stride + c.kernel)
+                <= src.len()
+    );
+    for block in 0..c.outputs / BLOCK {
+        let mut w = [[_mm512_setzero_ps(); 2]; NARROW_TAPS];
+        for (j, wj) in w.iter_mut().enumerate().take(c.kernel) {
+            let at = c.packed.as_ptr().add((block * c.kernel + j) * BLOCK);
+            *wj = [_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16))];
+        }
+        let bias = c.bias.as_ptr().add(block * BLOCK);
+        let bias = [_mm512_loadu_ps(bias), _mm512_loadu_ps(bias.add(16))];
+        for seq in 0..count {
+            let x = src.as_ptr().add(seq * from.column());
+            let out = dst
+                .as_mut_ptr()
+                .add(seq * to.column() + to.lead * c.outputs + block * BLOCK);
+            for q in 0..to.positions {
+                let mut best = [floor; 2];
+                for p in [2 * q, 2 * q + 1] {
+                    let mut acc = bias;
+                    for (j, wj) in w.iter().enumerate().take(c.kernel) {
+                        let v = _mm512_set1_ps(*x.add(p * c.stride + j));
+                        acc[0] = _mm512_fmadd_ps(wj[0], v, acc[0]);
+                        acc[1] = _mm512_fmadd_ps(wj[1], v, acc[1]);
+                    }
+                    best = [
+                        _mm512_max_ps(best[0], acc[0]),
+                        _mm512_max_ps(best[1], acc[1]),
+                    ];
+                }
+                let at = out.add(q * c.outputs);
+                _mm512_storeu_ps(at, best[0]);
+                _mm512_storeu_ps(at.add(16), best[1]);
+            }
         }
     }
 }
@@ -764,15 +855,18 @@ mod tests {
         let proto = tract_onnx::onnx().proto_model_for_path(path).unwrap();
         let g = proto.graph.as_ref().unwrap();
         let chain = ConvChain::from_graph(g, 128, 256).expect("Conv1-5 recognised");
-        let convs = chain
+        let kinds: Vec<&str> = chain
             .stages
             .iter()
-            .filter(|s| matches!(s, Stage::Conv(_)))
-            .count();
-        let pools = chain.stages.len() - convs;
-        assert_eq!((convs, pools), (5, 2));
+            .map(|s| match s {
+                Stage::Conv(_) => "conv",
+                Stage::Pool => "pool",
+                Stage::NarrowConvPool(_) => "conv+pool",
+            })
+            .collect();
+        assert_eq!(kinds, ["conv+pool", "conv", "pool", "conv", "conv", "conv"]);
         let positions: Vec<usize> = chain.shapes.iter().map(|s| s.positions).collect();
-        assert_eq!(positions, [128, 64, 32, 16, 8, 4, 2, 1]);
+        assert_eq!(positions, [128, 32, 16, 8, 4, 2, 1]);
     }
 
     #[test]

@@ -61,15 +61,14 @@ impl ColumnRing {
         self.head = (self.head + 1) % WINDOW_COLUMNS;
     }
 
-    /// Writes the window as the graph reads it: `width x 32`, oldest column first.
+    /// Writes the window as [`Backend::frames`](crate::model::Backend::frames) takes
+    /// it: 32 columns of `width`, oldest first (two copies; the backend lays it out for
+    /// its graph).
     pub fn write_window(&self, out: &mut [f32]) {
-        let w = self.width;
-        for j in 0..WINDOW_COLUMNS {
-            let col = &self.data[((self.head + j) % WINDOW_COLUMNS) * w..][..w];
-            for (ch, v) in col.iter().enumerate() {
-                out[ch * WINDOW_COLUMNS + j] = *v;
-            }
-        }
+        let split = self.head * self.width;
+        let (newer, older) = self.data.split_at(split);
+        out[..older.len()].copy_from_slice(older);
+        out[older.len()..].copy_from_slice(newer);
     }
 }
 

@@ -400,8 +400,9 @@ impl ConvChain {
     }
 
     /// The chain on `count` independent sequences (columns of the column graph, frames
-    /// of the frame graph): `input` holds one after another, each `channels x positions`
-    /// as in ONNX's layout; `out` gets each one's output channels the same way.
+    /// of the frame graph): `input` holds one after another, each `positions x channels`
+    /// (a window's columns of features, oldest first; a column's bins); `out` gets each
+    /// one's output channels the same way.
     pub fn run(&self, input: &[f32], count: usize, out: &mut [f32], scratch: &mut ChainScratch) {
         let (each_in, each_out) = (self.input_len(), self.output_channels());
         assert_eq!(input.len(), count * each_in, "chain input; this is a bug");
@@ -453,26 +454,20 @@ impl ConvChain {
     }
 }
 
-/// Lays sequences (`channels x positions` each, one after another) out as the chain
-/// works on them: `[sequence][position][channel]` with `shape`'s zero padding.
+/// Lays sequences (`positions x channels` each, one after another) out as the chain
+/// works on them, with `shape`'s zero padding around each.
 fn place(buf: &mut Vec<f32>, shape: Shape, input: &[f32]) {
-    let (c, p) = (shape.channels, shape.positions);
-    let count = input.len() / (c * p);
+    let each = shape.positions * shape.channels;
+    let count = input.len() / each;
+    let lead = shape.lead * shape.channels;
     buf.resize(count * shape.column(), 0.0);
-    for (k, seq) in input.chunks_exact(c * p).enumerate() {
-        let stored = &mut buf[k * shape.column()..(k + 1) * shape.column()];
-        stored[..shape.lead * c].fill(0.0);
-        stored[(shape.lead + p) * c..].fill(0.0);
-        let dst = &mut stored[shape.lead * c..(shape.lead + p) * c];
-        if c == 1 {
-            dst.copy_from_slice(seq);
-            continue;
-        }
-        for (ch, row) in seq.chunks_exact(p).enumerate() {
-            for (q, v) in row.iter().enumerate() {
-                dst[q * c + ch] = *v;
-            }
-        }
+    for (seq, stored) in input
+        .chunks_exact(each)
+        .zip(buf.chunks_exact_mut(shape.column()))
+    {
+        stored[..lead].fill(0.0);
+        stored[lead..lead + each].copy_from_slice(seq);
+        stored[lead + each..].fill(0.0);
     }
 }
 
@@ -972,7 +967,16 @@ mod tests {
             Tensor::from_shape(&[batch, 256, 1, 32], &feats).unwrap(),
         );
         let mut mid = vec![0.0; batch * 256];
-        chain.run(&feats, batch, &mut mid, &mut ChainScratch::default());
+        // The chain takes each window column by column.
+        let mut by_column = vec![0.0; feats.len()];
+        for b in 0..batch {
+            for c in 0..256 {
+                for t in 0..32 {
+                    by_column[(b * 32 + t) * 256 + c] = feats[(b * 256 + c) * 32 + t];
+                }
+            }
+        }
+        chain.run(&by_column, batch, &mut mid, &mut ChainScratch::default());
         let got = run(
             &plan(&rest, [batch, 256, 1, 1]),
             Tensor::from_shape(&[batch, 256, 1, 1], &mid).unwrap(),

@@ -71,8 +71,9 @@ pub trait Backend {
     /// (`count x 128`), `out` receives their features the same way (`count x 256`).
     fn columns(&mut self, input: &[f32], count: usize, out: &mut [f32]) -> Result<(), ModelError>;
 
-    /// One step for `batch` sessions. `windows` is `batch x width x 32` (width 256 for a
-    /// split model, 128 for a window model), `state` is `batch x S` and is replaced by the
+    /// One step for `batch` sessions. `windows` is `batch x 32 x width`: each window's
+    /// columns oldest first, `width` floats each (256 features for a split model, 128
+    /// bins for a window model), as the sessions' rings hold them; `state` is `batch x S` and is replaced by the
     /// new state; `rotation` gets `batch x 3`, `expression` gets `batch x E`.
     fn frames(
         &mut self,
@@ -91,6 +92,24 @@ fn window_shape(width: usize, batch: usize) -> [usize; 4] {
         [batch, 1, dsp::BINS, dsp::WINDOW_COLUMNS]
     } else {
         [batch, FEATURE_CHANNELS, 1, dsp::WINDOW_COLUMNS]
+    }
+}
+
+/// Windows (`32 x width` each, as [`Backend::frames`] takes them) in the graphs'
+/// `[B, width, 1, 32]` / `[B, 1, width, 32]` order, appended to `staging`.
+fn stage_windows(windows: &[f32], width: usize, staging: &mut Vec<f32>) {
+    let w = width * dsp::WINDOW_COLUMNS;
+    let start = staging.len();
+    staging.resize(start + windows.len(), 0.0);
+    for (window, dst) in windows
+        .chunks_exact(w)
+        .zip(staging[start..].chunks_exact_mut(w))
+    {
+        for (j, col) in window.chunks_exact(width).enumerate() {
+            for (ch, v) in col.iter().enumerate() {
+                dst[ch * dsp::WINDOW_COLUMNS + j] = *v;
+            }
+        }
     }
 }
 

@@ -149,7 +149,8 @@ pub struct OrtBackend {
     width: usize,
     state_size: usize,
     expression: usize,
-    /// The column graph's `[1,1,128,K]` transposition, reused from call to call.
+    /// The column graph's `[1,1,128,K]` transposition or the frame graph's windows in
+    /// its order (never both at once), reused from call to call.
     staging: Vec<f32>,
 }
 
@@ -205,9 +206,11 @@ impl Backend for OrtBackend {
         assert_eq!(windows.len(), batch * w, "window input size; this is a bug");
         let (session, graph) = &mut self.frame;
         let shape = super::window_shape(self.width, batch);
+        self.staging.clear();
+        super::stage_windows(windows, self.width, &mut self.staging);
         let mut inputs: Vec<(Cow<str>, SessionInputValue)> = vec![(
             Cow::from(graph.inputs[0].as_str()),
-            TensorRef::from_array_view((shape, windows))
+            TensorRef::from_array_view((shape, &self.staging[..]))
                 .map_err(infer)?
                 .into(),
         )];

@@ -439,7 +439,7 @@ impl Backend for TractBackend {
                     Tensor::from_shape(&[bucket, c, 1, 1], &self.staging)
                 }
                 None => {
-                    self.staging.extend_from_slice(rows);
+                    super::stage_windows(rows, rt.width, &mut self.staging);
                     self.staging.resize(bucket * w, 0.0);
                     Tensor::from_shape(&super::window_shape(rt.width, bucket), &self.staging)
                 }

@@ -88,7 +88,9 @@ pub struct EngineConfig {
     /// Frames that may wait for a worker before new ones are refused as overload.
     #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192)]
     pub queue_capacity: usize,
-    /// Column counts that get a dedicated column-graph plan (comma-separated).
+    /// Column counts that get a dedicated column-graph plan (comma-separated; tract
+    /// only, and only where tract runs the column graph: not on AVX-512F CPUs, where
+    /// facestream's kernel takes any count).
     #[arg(
         long,
         env = "FACESTREAM_COLUMN_BUCKETS",
@@ -96,7 +98,7 @@ pub struct EngineConfig {
         default_value = "12,24,48,96,192,384"
     )]
     pub column_buckets: Vec<usize>,
-    /// Batch sizes that get a dedicated frame-graph plan (comma-separated).
+    /// Batch sizes that get a dedicated frame-graph plan (comma-separated; tract only).
     #[arg(
         long,
         env = "FACESTREAM_FRAME_BUCKETS",

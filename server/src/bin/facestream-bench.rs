@@ -180,7 +180,7 @@ fn fma_peak() -> (f64, &'static str) {
 }
 
 /// FMA loops with 12 independent accumulators (enough to hide FMA latency). Intrinsics
-/// need `unsafe`; this benchmark is the only place in the workspace that allows it.
+/// need `unsafe`, allowed here and in the server's convolution kernel (`conv_chain`) only.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod peak {

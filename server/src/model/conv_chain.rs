@@ -1,25 +1,30 @@
-//! The column graph — Conv1..Conv5 with their ReLUs and pools — run by facestream's own
-//! matrix kernel instead of tract, on CPUs with AVX-512F.
+//! The model's convolutions — the column graph's Conv1..Conv5 and the frame graph's
+//! Pool5..Conv8, with their ReLUs and pools — run by facestream's own matrix kernel
+//! instead of tract, on CPUs with AVX-512F.
 //!
-//! Why: these convolutions are 70% of a frame's multiply-adds, and tract reaches about a
-//! quarter of this CPU's peak on them (im2col, then tiles it picks for skinny shapes),
-//! onnxruntime about three quarters. Every kernel is `(k,1)` over frequency, so each
-//! column is an independent 1-D signal, and the whole graph is one matrix product per
-//! layer once the data is laid out for it:
+//! Why: these convolutions are 95% of a frame's multiply-adds, and tract reaches about a
+//! quarter of this CPU's peak on them (im2col, then tiles it picks for skinny shapes).
+//! Every kernel runs along one axis (`(k,1)` over frequency, `(1,k)` over time), so each
+//! column (or frame window) is an independent 1-D signal, and each layer is one matrix
+//! product once the data is laid out for it:
 //!
-//! - activations are `[column][position][channel]`, channels innermost, with the zero
-//!   padding a layer reads stored around each column's positions. An output position then
-//!   reads `kernel x channels` contiguous floats: the product's right-hand column, in
-//!   place, with no im2col copy;
-//! - the product runs over all columns at once (N = columns x positions), so batching
+//! - activations are `[sequence][position][channel]`, channels innermost, with the zero
+//!   padding a layer reads stored around each sequence's positions. An output position
+//!   then reads `kernel x channels` contiguous floats: the product's right-hand column,
+//!   in place, with no im2col copy;
+//! - the product runs over all sequences at once (N = sequences x positions), so batching
 //!   sessions widens it rather than multiplying small calls;
 //! - weights are packed once at load in the order the kernel streams them, 32 output
 //!   channels (two AVX-512 registers) per block; the kernel keeps a 32x12 block of
-//!   outputs in 24 registers and adds bias and ReLU as it stores them.
+//!   outputs in 24 registers and adds bias and ReLU as it stores them. Blocks are the
+//!   outer loop, so a frame graph at batch 1 (bound by reading its 2.6 MB of weights)
+//!   reads each weight once;
+//! - Conv1 (one input channel, so a product of depth 3) and its pool are one pass.
 //!
-//! [`ConvChain::from_graph`] accepts a column graph only when it is exactly such a chain
-//! (BN folded into the convolutions by the export; Conv, optional ReLU, optional 2x1
-//! max-pool, repeated) ending in `[N,256,1,K]`; anything else stays with tract.
+//! [`ConvChain::from_graph`] takes a whole column graph, [`ConvChain::split_off`] the
+//! leading convolutions of a frame graph, and only when they are exactly such a chain
+//! (BN folded into the convolutions by the export; Conv, optional ReLU, optional 2-wide
+//! max-pool, repeated, down to one position); anything else stays with tract.
 
 // The kernel is AVX-512 intrinsics on raw pointers; the only unsafe code in the crate
 // outside the bench's peak loop, and every block says why its reads stay in bounds.

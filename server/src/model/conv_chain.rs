@@ -641,6 +641,10 @@ unsafe fn tile<const T: usize>(
     for _ in 0..depth {
         let a0 = _mm512_loadu_ps(a);
         let a1 = _mm512_loadu_ps(a.add(16));
+        // Weight blocks of the frame graph (96-128 KiB) do not stay in L1 from tile to
+        // tile; fetching 8 rows ahead made its convolutions 10% faster (A/B in one process).
+        _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK + 16) as *const i8);
         a = a.add(BLOCK);
         for i in 0..T {
             let x = _mm512_set1_ps(*b[i]);

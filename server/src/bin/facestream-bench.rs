@@ -33,6 +33,11 @@ struct Args {
     /// Python interpreter for the baseline.
     #[arg(long, default_value = "python3")]
     python: String,
+    /// Rounds of all rows (baseline included); the table gives each row's median over
+    /// rounds, and each ratio is the median of the ratios within a round. On a shared,
+    /// noisy machine 3 rounds give steadier ratios than one long one.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
     /// libonnxruntime.so for the rows of facestream's ort backend (builds with
     /// `--features ort`); default: the one the baseline's onnxruntime wheel runs.
     #[arg(long, env = "FACESTREAM_ORT_DYLIB")]
@@ -222,6 +227,53 @@ mod peak {
     }
 }
 
+fn sessions(n: usize) -> &'static str {
+    if n == 1 {
+        "session"
+    } else {
+        "sessions"
+    }
+}
+
+/// One run of the onnxruntime baseline (`bench/ort_baseline.py`) as a row, with the
+/// `libonnxruntime.so` its wheel runs.
+fn baseline_row(
+    args: &Args,
+    folder: &std::path::Path,
+    split: &Model,
+) -> anyhow::Result<(Row, Option<PathBuf>)> {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/ort_baseline.py");
+    let out = std::process::Command::new(&args.python)
+        .arg(script)
+        .arg(folder)
+        .args(["--seconds", &args.seconds.to_string()])
+        .output()?;
+    anyhow::ensure!(
+        out.status.success(),
+        "onnxruntime baseline failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or("{}")
+        .to_owned();
+    let v: serde_json::Value = serde_json::from_str(&line)?;
+    let median = v["median_us"].as_f64().unwrap_or(f64::NAN);
+    let dylib = v["dylib"].as_str().map(PathBuf::from);
+    let row = Row {
+        name: format!(
+            "onnxruntime {} window.onnx, batch 1",
+            v["onnxruntime"].as_str().unwrap_or("?")
+        ),
+        per_frame_us: median,
+        p99_us: v["p99_us"].as_f64().unwrap_or(f64::NAN),
+        frames_per_s: 1e6 / median,
+        macs_per_frame: split.manifest_macs("window"),
+    };
+    Ok((row, dylib))
+}
+
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let folder = facestream_server::model::discover(&args.models)?
@@ -242,46 +294,7 @@ fn main() -> anyhow::Result<()> {
         split.name,
         folder.display()
     );
-
-    let mut rows: Vec<Row> = Vec::new();
-    let mut baseline_dylib: Option<PathBuf> = None;
-    if !args.no_baseline {
-        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/ort_baseline.py");
-        let out = std::process::Command::new(&args.python)
-            .arg(script)
-            .arg(&folder)
-            .args(["--seconds", &args.seconds.to_string()])
-            .output()?;
-        anyhow::ensure!(
-            out.status.success(),
-            "onnxruntime baseline failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let line = String::from_utf8_lossy(&out.stdout)
-            .lines()
-            .find(|l| l.starts_with('{'))
-            .unwrap_or("{}")
-            .to_owned();
-        let v: serde_json::Value = serde_json::from_str(&line)?;
-        let median = v["median_us"].as_f64().unwrap_or(f64::NAN);
-        baseline_dylib = v["dylib"].as_str().map(PathBuf::from);
-        rows.push(Row {
-            name: format!(
-                "onnxruntime {} window.onnx, batch 1",
-                v["onnxruntime"].as_str().unwrap_or("?")
-            ),
-            per_frame_us: median,
-            p99_us: v["p99_us"].as_f64().unwrap_or(f64::NAN),
-            frames_per_s: 1e6 / median,
-            macs_per_frame: split.manifest_macs("window"),
-        });
-    }
-    rows.push(engine_row(
-        &window,
-        1,
-        args.seconds,
-        "facestream window path, 1 session".into(),
-    ));
+    anyhow::ensure!(args.rounds >= 1, "--rounds must be at least 1");
     let tract_columns = Arc::new(Model::load(
         &folder,
         &PlanOptions {
@@ -289,61 +302,97 @@ fn main() -> anyhow::Result<()> {
             ..PlanOptions::default()
         },
     )?);
-    rows.push(engine_row(
-        &tract_columns,
-        1,
-        args.seconds,
-        "facestream split path, 1 session, column graph left to tract".into(),
-    ));
-    for &n in &args.sessions {
+    let mut baseline_dylib: Option<PathBuf> = None;
+    let mut ort_models: Option<(Arc<Model>, Arc<Model>)> = None;
+    // rounds[r] = (this round's peak, its rows in table order).
+    let mut rounds: Vec<(f64, Vec<Row>)> = Vec::new();
+    for round in 0..args.rounds {
+        if args.rounds > 1 {
+            eprintln!("round {} of {}", round + 1, args.rounds);
+        }
+        let peak = if round == 0 { peak } else { fma_peak().0 };
+        let mut rows: Vec<Row> = Vec::new();
+        if !args.no_baseline {
+            let (row, dylib) = baseline_row(&args, &folder, &split)?;
+            rows.push(row);
+            baseline_dylib = baseline_dylib.or(dylib);
+        }
         rows.push(engine_row(
-            &split,
-            n,
+            &window,
+            1,
             args.seconds,
-            format!("facestream split path, {n} session(s)"),
+            "facestream window path, 1 session".into(),
         ));
+        rows.push(engine_row(
+            &tract_columns,
+            1,
+            args.seconds,
+            "facestream split path, 1 session, graphs in tract".into(),
+        ));
+        for &n in &args.sessions {
+            rows.push(engine_row(
+                &split,
+                n,
+                args.seconds,
+                format!("facestream split path, {n} {}", sessions(n)),
+            ));
+        }
+        let ort_dylib = args.ort_dylib.clone().or(baseline_dylib.clone());
+        match (cfg!(feature = "ort"), &ort_dylib) {
+            (true, Some(dylib)) => {
+                if ort_models.is_none() {
+                    let ort = |force_window| {
+                        Model::load(
+                            &folder,
+                            &PlanOptions {
+                                backend: BackendChoice::Onnxruntime {
+                                    dylib: dylib.clone(),
+                                },
+                                force_window,
+                                ..PlanOptions::default()
+                            },
+                        )
+                        .map(Arc::new)
+                    };
+                    ort_models = Some((ort(true)?, ort(false)?));
+                }
+                let (ort_window, ort_split) = ort_models.as_ref().expect("loaded above");
+                rows.push(engine_row(
+                    ort_window,
+                    1,
+                    args.seconds,
+                    "facestream + onnxruntime backend, window path, 1 session".into(),
+                ));
+                for &n in &args.sessions {
+                    rows.push(engine_row(
+                        ort_split,
+                        n,
+                        args.seconds,
+                        format!(
+                            "facestream + onnxruntime backend, split path, {n} {}",
+                            sessions(n)
+                        ),
+                    ));
+                }
+            }
+            (true, None) if round == 0 => {
+                eprintln!("no libonnxruntime.so known (--ort-dylib): ort backend rows skipped")
+            }
+            (false, _) if round == 0 => {
+                eprintln!("built without `--features ort`: ort backend rows skipped")
+            }
+            _ => {}
+        }
+        rounds.push((peak, rows));
     }
     let ort_dylib = args.ort_dylib.clone().or(baseline_dylib);
-    match (cfg!(feature = "ort"), &ort_dylib) {
-        (true, Some(dylib)) => {
-            let ort = |force_window| {
-                Model::load(
-                    &folder,
-                    &PlanOptions {
-                        backend: BackendChoice::Onnxruntime {
-                            dylib: dylib.clone(),
-                        },
-                        force_window,
-                        ..PlanOptions::default()
-                    },
-                )
-                .map(Arc::new)
-            };
-            rows.push(engine_row(
-                &ort(true)?,
-                1,
-                args.seconds,
-                "facestream + onnxruntime backend, window path, 1 session".into(),
-            ));
-            let split = ort(false)?;
-            for &n in &args.sessions {
-                rows.push(engine_row(
-                    &split,
-                    n,
-                    args.seconds,
-                    format!("facestream + onnxruntime backend, split path, {n} session(s)"),
-                ));
-            }
-        }
-        (true, None) => {
-            eprintln!("no libonnxruntime.so known (--ort-dylib): ort backend rows skipped")
-        }
-        (false, _) => eprintln!("built without `--features ort`: ort backend rows skipped"),
-    }
     // Where the split path's time goes, each graph called directly (no engine, no queue).
     let mut profile = vec![
-        ("tract, column convs in facestream", Arc::clone(&split)),
-        ("tract, column graph in tract", Arc::clone(&tract_columns)),
+        (
+            "tract backend, convolutions in facestream",
+            Arc::clone(&split),
+        ),
+        ("tract backend, graphs in tract", Arc::clone(&tract_columns)),
     ];
     if let (true, Some(dylib)) = (cfg!(feature = "ort"), &ort_dylib) {
         profile.push((
@@ -371,25 +420,42 @@ fn main() -> anyhow::Result<()> {
             );
         }
     }
-    let base = (!args.no_baseline).then(|| rows[0].frames_per_s);
+    let median = |mut v: Vec<f64>| percentile(&mut v, 0.5);
+    let count = rounds[0].1.len();
+    if args.rounds > 1 {
+        println!(
+            "\nMedians over {} rounds (ratios: the median of each round's ratio):",
+            args.rounds
+        );
+    }
     println!("\n| configuration | µs per session-frame | p99 frame round trip, µs | session-frames/s per core | M mult-adds per frame | % of fp32 peak | vs onnxruntime |");
     println!("|---|---|---|---|---|---|---|");
-    for r in &rows {
-        let gflops = 2.0 * r.macs_per_frame * r.frames_per_s / 1e9;
-        let ratio = base.map_or("-".into(), |b| format!("{:.2}x", r.frames_per_s / b));
-        println!(
-            "| {} | {:.0} | {:.0} | {:.0} | {:.2} | {:.1}% | {} |",
-            r.name,
-            r.per_frame_us,
-            r.p99_us,
-            r.frames_per_s,
-            r.macs_per_frame / 1e6,
+    for i in 0..count {
+        let of =
+            |f: &dyn Fn(f64, &[Row]) -> f64| median(rounds.iter().map(|(p, r)| f(*p, r)).collect());
+        let r = &rounds[0].1[i];
+        let per_frame = of(&|_, rows| rows[i].per_frame_us);
+        let p99 = of(&|_, rows| rows[i].p99_us);
+        let fps = of(&|_, rows| rows[i].frames_per_s);
+        let pct = of(&|peak, rows| {
+            let gflops = 2.0 * rows[i].macs_per_frame * rows[i].frames_per_s / 1e9;
             if peak > 0.0 {
                 100.0 * gflops / peak
             } else {
                 f64::NAN
-            },
-            ratio
+            }
+        });
+        let ratio = match args.no_baseline {
+            true => "-".to_owned(),
+            false => format!(
+                "{:.2}x",
+                of(&|_, rows| rows[i].frames_per_s / rows[0].frames_per_s)
+            ),
+        };
+        println!(
+            "| {} | {per_frame:.0} | {p99:.0} | {fps:.0} | {:.2} | {pct:.1}% | {ratio} |",
+            r.name,
+            r.macs_per_frame / 1e6,
         );
     }
     Ok(())

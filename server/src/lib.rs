@@ -71,7 +71,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
             let t = Instant::now();
             let m = Model::load(&folder, &options)?;
             tracing::info!(model = %m.name, folder = %folder.display(), layout = ?m.layout, backend = ?options.backend,
-                architecture = m.manifest.architecture.name(), ms = t.elapsed().as_millis() as u64, "model loaded");
+                convolutions = m.runtime.convolutions(), architecture = m.manifest.architecture.name(), ms = t.elapsed().as_millis() as u64, "model loaded");
             anyhow::ensure!(
                 !models.iter().any(|o: &Arc<Model>| o.name == m.name),
                 "two model folders are both named {:?} (the second is {})",

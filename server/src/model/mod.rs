@@ -138,6 +138,12 @@ fn unstage_features(feats: &[f32], k: usize, out: &mut [f32]) {
 /// Makes one [`Backend`] per worker thread; shared by all of them.
 pub trait Runtime: Send + Sync {
     fn backend(&self) -> Result<Box<dyn Backend>, ModelError>;
+
+    /// Who runs the convolutions, for the start-up log: the library, or facestream's
+    /// own kernel ([`conv_chain`]) and which graphs.
+    fn convolutions(&self) -> &'static str {
+        "library"
+    }
 }
 
 /// One loaded model: its manifest, the shared DSP plan, and its runtime.

@@ -6,8 +6,9 @@
 //! discarded. Column work is laid out as all sessions' new columns side by side on the
 //! time axis, `[1, 1, 128, K]`: Conv1-5 never mix columns, so one convolution over K
 //! columns equals K separate ones, and it is one large product instead of K small ones.
-//! On CPUs with AVX-512F the column graph does not reach tract at all: facestream's own
-//! kernel runs it (`conv_chain`), and tract plans the frame graph only.
+//! On CPUs with AVX-512F the convolutions do not reach tract at all: facestream's own
+//! kernel runs the column graph and the frame graph's Pool5..Conv8 (`conv_chain`), and
+//! tract plans the rest of the frame graph (dense layers, GRU, heads).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -281,6 +282,17 @@ impl TractRuntime {
 }
 
 impl Runtime for TractRuntime {
+    fn convolutions(&self) -> &'static str {
+        match (&self.column, &self.frame_chain) {
+            (Some(ColumnRunner::Chain(_)), Some(_)) => {
+                "facestream avx512 (column and frame graphs)"
+            }
+            (Some(ColumnRunner::Chain(_)), None) => "facestream avx512 (column graph)",
+            (_, Some(_)) => "facestream avx512 (frame graph)",
+            _ => "library",
+        }
+    }
+
     fn backend(&self) -> Result<Box<dyn Backend>, ModelError> {
         let states = |set: &PlanSet| -> Result<Vec<TypedSimpleState>, ModelError> {
             set.buckets

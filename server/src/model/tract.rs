@@ -315,7 +315,6 @@ impl Runtime for TractRuntime {
             frame_states: states(&self.frame)?,
             frame_chain: self.frame_chain.clone(),
             scratch: ChainScratch::default(),
-            chain_out: Vec::new(),
             runtime: TractRuntimeRef {
                 frame_sizes: self.frame.buckets.iter().map(|(s, _)| *s).collect(),
                 width: self.width,
@@ -359,13 +358,12 @@ pub struct TractBackend {
     /// Present for split models only.
     column: Option<ColumnWorker>,
     frame_chain: Option<Arc<ConvChain>>,
-    /// The chains' reused buffers (one chain runs at a time) and the frame chain's output.
+    /// The chains' reused buffers (one chain runs at a time).
     scratch: ChainScratch,
-    chain_out: Vec<f32>,
     frame_states: Vec<TypedSimpleState>,
     runtime: TractRuntimeRef,
     /// Reused input buffers: the column graph's `[1,1,128,K]` transposition, then the
-    /// frame graph's padded windows (never both at once).
+    /// frame graph's padded windows, or the frame chain's output (never two at once).
     staging: Vec<f32>,
     /// Reused padded state input of the frame graph.
     state_staging: Vec<f32>,
@@ -444,10 +442,8 @@ impl Backend for TractBackend {
             let first = match &self.frame_chain {
                 Some(chain) => {
                     let c = chain.output_channels();
-                    self.chain_out.resize(n * c, 0.0);
-                    chain.run(rows, n, &mut self.chain_out, &mut self.scratch);
-                    self.staging.extend_from_slice(&self.chain_out);
                     self.staging.resize(bucket * c, 0.0);
+                    chain.run(rows, n, &mut self.staging[..n * c], &mut self.scratch);
                     Tensor::from_shape(&[bucket, c, 1, 1], &self.staging)
                 }
                 None => {

@@ -476,3 +476,32 @@ impl Backend for TractBackend {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Model, PlanOptions};
+    use super::ConvChain;
+
+    /// The default model takes the fast path wherever the CPU allows it, and the switch
+    /// for comparisons really turns it off: a change to the graphs or to the chain's
+    /// grammar that silently fell back to tract would show here, not only in speed.
+    #[test]
+    fn the_default_model_runs_its_convolutions_on_the_kernel_where_it_can() {
+        let folder =
+            std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default"));
+        let fast = Model::load(folder, &PlanOptions::default()).unwrap();
+        let want = match ConvChain::supported() {
+            true => "facestream avx512 (column and frame graphs)",
+            false => "library",
+        };
+        assert_eq!(fast.runtime.convolutions(), want);
+        let plain = PlanOptions {
+            own_convolutions: false,
+            ..PlanOptions::default()
+        };
+        assert_eq!(
+            Model::load(folder, &plain).unwrap().runtime.convolutions(),
+            "library"
+        );
+    }
+}

@@ -92,9 +92,6 @@ impl Shape {
 /// Conv1..Conv5 as facestream runs them; see the module docs.
 #[derive(Debug)]
 pub struct ConvChain {
-    /// Kept for the docs and tests: the layout is the same along either axis.
-    #[allow(dead_code)]
-    axis: Axis,
     stages: Vec<Stage>,
     /// `shapes[i]` is stage `i`'s input; the last is the chain's output.
     shapes: Vec<Shape>,
@@ -325,11 +322,7 @@ fn leading_chain(
     }
     let out = shapes.last()?;
     (out.positions == 1 && stages.iter().any(|s| matches!(s, Stage::Conv(_)))).then_some((
-        ConvChain {
-            axis,
-            stages,
-            shapes,
-        },
+        ConvChain { stages, shapes },
         taken,
         current,
     ))
@@ -438,20 +431,19 @@ impl ConvChain {
                 seq[(to.lead + to.positions) * c..].fill(0.0);
             }
             match stage {
-                Stage::Conv(c) => {
-                    // SAFETY: `run` checked `supported()`; the buffers have the sizes
-                    // `from` and `to` describe for `count` sequences.
-                    #[cfg(target_arch = "x86_64")]
-                    unsafe {
-                        conv_avx512(c, src, from, dst, to, count)
-                    }
-                }
                 Stage::Pool => pool(src, from, dst, to, count),
-                // SAFETY: as for `Conv`.
+                // SAFETY: `run` checked `supported()`; the buffers have the sizes `from`
+                // and `to` describe for `count` sequences.
+                #[cfg(target_arch = "x86_64")]
+                Stage::Conv(c) => unsafe { conv_avx512(c, src, from, dst, to, count) },
                 #[cfg(target_arch = "x86_64")]
                 Stage::NarrowConvPool(c) => unsafe {
                     narrow_conv_pool_avx512(c, src, from, dst, to, count)
                 },
+                #[cfg(not(target_arch = "x86_64"))]
+                Stage::Conv(_) | Stage::NarrowConvPool(_) => {
+                    unreachable!("a chain is only built where `supported()`")
+                }
             }
             std::mem::swap(&mut src, &mut dst);
         }

@@ -195,8 +195,9 @@ impl TractRuntime {
             }
             v
         };
-        let frame_in = move |b: usize, width: usize| {
-            let mut v = vec![super::window_shape(width, b).to_vec()];
+        // The frame graph's inputs for batch `b`, its first being `first`.
+        let frame_in = move |b: usize, first: Vec<usize>| {
+            let mut v = vec![first];
             if s > 0 {
                 v.push(vec![b, s]);
             }
@@ -239,12 +240,8 @@ impl TractRuntime {
                     model,
                     &options.frame_buckets,
                     |b| match after_chain {
-                        Some(c) => {
-                            let mut v = frame_in(b, FEATURE_CHANNELS);
-                            v[0] = vec![b, c, 1, 1];
-                            v
-                        }
-                        None => frame_in(b, FEATURE_CHANNELS),
+                        Some(c) => frame_in(b, vec![b, c, 1, 1]),
+                        None => frame_in(b, super::window_shape(FEATURE_CHANNELS, b).to_vec()),
                     },
                     frame_out,
                 )?;
@@ -264,7 +261,7 @@ impl TractRuntime {
                         wg,
                         load_graph(folder, wg, &read_proto(folder, wg)?, &wg.inputs)?,
                         &options.frame_buckets,
-                        |b| frame_in(b, BINS),
+                        |b| frame_in(b, super::window_shape(BINS, b).to_vec()),
                         frame_out,
                     )?,
                 )

@@ -8,6 +8,7 @@ use std::time::Duration;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 
+use crate::dsp::resample::ResamplerBank;
 use crate::engine::EngineHandle;
 use crate::error::Error;
 use crate::model::Model;
@@ -33,6 +34,8 @@ pub struct Service {
     ready: AtomicBool,
     /// Fired at shutdown: new sessions are refused, live ones flush and end.
     drain: CancellationToken,
+    /// Sessions at the same input rate share resampler instances (a channel each).
+    resamplers: ResamplerBank,
 }
 
 impl std::fmt::Debug for Service {
@@ -52,7 +55,12 @@ impl Service {
             limits,
             ready: AtomicBool::new(true),
             drain: CancellationToken::new(),
+            resamplers: ResamplerBank::new(),
         })
+    }
+
+    pub fn resamplers(&self) -> &ResamplerBank {
+        &self.resamplers
     }
 
     pub fn engine(&self) -> &EngineHandle {

@@ -20,7 +20,7 @@ use tokio::sync::{mpsc, OwnedSemaphorePermit};
 use crate::dsp::{
     self, clock,
     pcm::{Encoding, PcmDecoder},
-    resample::Resampler,
+    resample::{Resampler, ResamplerBank},
     stft::ColumnStream,
     BINS, WINDOW_COLUMNS,
 };
@@ -230,6 +230,19 @@ impl Drop for Admission {
     }
 }
 
+/// Decoded input and resampled output of one chunk. Per thread rather than per session:
+/// a chunk goes through them without yielding, and a session between chunks keeps only
+/// its own state (5-10 KiB less each).
+#[derive(Default)]
+struct Scratch {
+    mono: Vec<f32>,
+    resampled: Vec<f32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
 /// The signal-side state of one session: everything but the engine round trip.
 pub struct Session {
     settings: Settings,
@@ -244,9 +257,6 @@ pub struct Session {
     next_frame: u64,
     /// 44.1 kHz samples emitted by the resampler so far.
     resampled: u64,
-    /// Scratch for decoded input and resampled output, reused across chunks.
-    mono: Vec<f32>,
-    out: Vec<f32>,
     /// Smoothed rotation parameters and weights of the previous frame.
     smooth_rotation: [f32; 3],
     smooth_weights: Vec<f32>,
@@ -262,9 +272,14 @@ impl std::fmt::Debug for Session {
 }
 
 impl Session {
-    fn new(settings: Settings, model: Arc<Model>) -> Result<Self, Error> {
-        let resampler =
-            Resampler::new(settings.sample_rate).map_err(|e| Error::invalid(e.to_string()))?;
+    fn new(
+        settings: Settings,
+        model: Arc<Model>,
+        resamplers: &ResamplerBank,
+    ) -> Result<Self, Error> {
+        let resampler = resamplers
+            .resampler(settings.sample_rate)
+            .map_err(|e| Error::invalid(e.to_string()))?;
         Ok(Self {
             decoder: PcmDecoder::new(settings.encoding, settings.channels),
             resampler,
@@ -273,8 +288,6 @@ impl Session {
             step: None,
             next_frame: 0,
             resampled: 0,
-            mono: Vec::new(),
-            out: Vec::new(),
             smooth_rotation: [0.0; 3],
             smooth_weights: vec![0.0; model.expression_channels()],
             settings,
@@ -286,24 +299,28 @@ impl Session {
 
     /// Audio in; nothing is kept from a chunk that fails.
     pub fn feed(&mut self, pcm: &[u8]) -> Result<(), Error> {
-        self.mono.clear();
-        self.decoder
-            .decode(pcm, &mut self.mono)
-            .map_err(|e| Error::invalid(e.to_string()))?;
-        self.out.clear();
-        self.resampler.push(&self.mono, &mut self.out);
-        self.resampled += self.out.len() as u64;
-        self.columns.push(&self.out);
-        Ok(())
+        SCRATCH.with_borrow_mut(|Scratch { mono, resampled }| {
+            mono.clear();
+            self.decoder
+                .decode(pcm, mono)
+                .map_err(|e| Error::invalid(e.to_string()))?;
+            resampled.clear();
+            self.resampler.push(mono, resampled);
+            self.resampled += resampled.len() as u64;
+            self.columns.push(resampled);
+            Ok(())
+        })
     }
 
     /// End of audio: flush the resampler and pad silence to the last owed frame's window.
     pub fn end(&mut self) {
         self.ended = true;
-        self.out.clear();
-        self.resampler.finish(self.resampled, &mut self.out);
-        self.resampled += self.out.len() as u64;
-        self.columns.push(&self.out);
+        SCRATCH.with_borrow_mut(|Scratch { resampled, .. }| {
+            resampled.clear();
+            self.resampler.finish(self.resampled, resampled);
+            self.resampled += resampled.len() as u64;
+            self.columns.push(resampled);
+        });
         let owed = self.owed();
         if owed > 0 {
             let need = clock::window_end(owed - 1, self.settings.fps);
@@ -329,8 +346,10 @@ impl Session {
             && clock::window_end(self.next_frame, self.settings.fps) <= self.columns.available()
     }
 
-    /// Takes the step for the next frame, with the new columns its window needs.
-    pub fn begin_frame(&mut self) -> Step {
+    /// Takes the step for the next frame, with the new columns its window needs, written
+    /// into `columns` (an empty buffer from
+    /// [`EngineHandle::column_buffer`](crate::engine::EngineHandle::column_buffer)).
+    pub fn begin_frame(&mut self, columns: Vec<f32>) -> Step {
         let mut step = self.step.take().unwrap_or_else(|| {
             assert_eq!(
                 self.next_frame, 0,
@@ -340,7 +359,8 @@ impl Session {
         });
         let last = clock::newest_column(self.next_frame, self.settings.fps);
         let keep_from = last - WINDOW_COLUMNS as i64 + 1;
-        step.new_columns.clear();
+        debug_assert!(columns.is_empty());
+        step.new_columns = columns;
         if last >= self.columns.next_column() {
             self.columns
                 .take_columns(last, keep_from, &mut step.new_columns);
@@ -487,7 +507,7 @@ where
     };
     let model = Arc::clone(&service.models()[settings.model]);
     let _admission = Admission::new(permit, transport, &model.name);
-    let mut session = match Session::new(settings, Arc::clone(&model)) {
+    let mut session = match Session::new(settings, Arc::clone(&model), service.resamplers()) {
         Ok(s) => s,
         Err(e) => return Ok(Err(e)),
     };
@@ -588,7 +608,7 @@ where
             Some(Ok(ClientMessage::End)) | None => session.end(),
         }
         while session.frame_ready() {
-            let step = session.begin_frame();
+            let step = session.begin_frame(service.engine().column_buffer());
             let step = match service.engine().step(step).await {
                 Ok(s) => s,
                 Err(e) => return Ok(Err(e.into())),

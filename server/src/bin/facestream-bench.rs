@@ -89,7 +89,7 @@ fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -
                 let mut lat = Vec::new();
                 let mut k = s as u32 + 1;
                 while Instant::now() < deadline {
-                    step.new_columns.clear();
+                    step.new_columns = handle.column_buffer();
                     for _ in 0..NEW_COLUMNS * 128 {
                         k = k.wrapping_mul(1664525).wrapping_add(1013904223);
                         step.new_columns.push((k >> 8) as f32 / (1u32 << 24) as f32);

@@ -2,8 +2,11 @@
 //! over samples `[128 c - 256, 128 c)` (silence before the stream began), bins 0..127 of
 //! its power, in dB against a fixed reference, mapped to [0, 1] by the manifest's affine
 //! map and clamped. The FFT plan and window are built once per process and shared; a
-//! stream owns only its scratch buffers and the samples not yet consumed.
+//! stream owns only the samples not yet consumed. The FFT's work buffers are per thread:
+//! a column is computed start to finish without yielding, so streams on one thread can
+//! take turns with them, and hundreds of idle streams do not each keep 3 KiB of them.
 
+use std::cell::RefCell;
 use std::sync::Arc;
 
 use realfft::num_complex::Complex;
@@ -61,6 +64,21 @@ impl StftPlan {
     }
 }
 
+/// The FFT's input, output and scratch: the same sizes for every plan (`FFT_SIZE`).
+#[derive(Default)]
+struct WorkBuffers {
+    frame: Vec<f32>,
+    spectrum: Vec<Complex<f32>>,
+    scratch: Vec<Complex<f32>>,
+}
+
+/// Samples up to which a stream's buffer grows exactly (0.37 s at 44.1 kHz).
+const EXACT_GROWTH_LIMIT: usize = 16_384;
+
+thread_local! {
+    static WORK: RefCell<WorkBuffers> = RefCell::default();
+}
+
 /// One stream's column maker: turns the 44.1 kHz signal into scaled columns in order.
 pub struct ColumnStream {
     plan: Arc<StftPlan>,
@@ -69,9 +87,6 @@ pub struct ColumnStream {
     base: i64,
     /// Next column not yet emitted (or skipped).
     next: i64,
-    frame: Vec<f32>,
-    spectrum: Vec<Complex<f32>>,
-    scratch: Vec<Complex<f32>>,
 }
 
 impl std::fmt::Debug for ColumnStream {
@@ -91,16 +106,11 @@ impl ColumnStream {
         // Samples before 0 are silence: hold them as zeros so every column reads one slice.
         let signal = vec![0.0; (-base).max(0) as usize];
         let base = base.min(0);
-        let spectrum = plan.fft.make_output_vec();
-        let scratch = plan.fft.make_scratch_vec();
         Self {
-            frame: vec![0.0; FFT_SIZE],
             plan,
             signal,
             base,
             next: first,
-            spectrum,
-            scratch,
         }
     }
 
@@ -110,6 +120,11 @@ impl ColumnStream {
     }
 
     pub fn push(&mut self, samples: &[f32]) {
+        // A live stream holds about one chunk and one FFT frame: grow to exactly that (a
+        // doubled buffer would stay doubled), and amortise only past it, in a burst.
+        if self.signal.len() + samples.len() <= EXACT_GROWTH_LIMIT {
+            self.signal.reserve_exact(samples.len());
+        }
         self.signal.extend_from_slice(samples);
     }
 
@@ -127,28 +142,34 @@ impl ColumnStream {
             "column {last} needs samples not yet received; this is a bug"
         );
         let mut written = 0;
-        for c in self.next.max(keep_from)..=last {
-            let start = (HOP as i64 * c - FFT_SIZE as i64 - self.base) as usize;
-            for ((f, s), w) in self
-                .frame
-                .iter_mut()
-                .zip(&self.signal[start..start + FFT_SIZE])
-                .zip(&self.plan.window)
-            {
-                *f = s * w;
+        WORK.with_borrow_mut(|work| {
+            let fft = &self.plan.fft;
+            if work.frame.len() != FFT_SIZE {
+                work.frame = fft.make_input_vec();
+                work.spectrum = fft.make_output_vec();
+                work.scratch = fft.make_scratch_vec();
             }
-            self.plan
-                .fft
-                .process_with_scratch(&mut self.frame, &mut self.spectrum, &mut self.scratch)
-                .expect("buffers come from the plan; this is a bug");
             let scaling = self.plan.scaling;
-            out.extend(
-                self.spectrum[..BINS]
-                    .iter()
-                    .map(|z| scaling.apply(z.norm_sqr())),
-            );
-            written += 1;
-        }
+            for c in self.next.max(keep_from)..=last {
+                let start = (HOP as i64 * c - FFT_SIZE as i64 - self.base) as usize;
+                for ((f, s), w) in work
+                    .frame
+                    .iter_mut()
+                    .zip(&self.signal[start..start + FFT_SIZE])
+                    .zip(&self.plan.window)
+                {
+                    *f = s * w;
+                }
+                fft.process_with_scratch(&mut work.frame, &mut work.spectrum, &mut work.scratch)
+                    .expect("buffers come from a plan of this size; this is a bug");
+                out.extend(
+                    work.spectrum[..BINS]
+                        .iter()
+                        .map(|z| scaling.apply(z.norm_sqr())),
+                );
+                written += 1;
+            }
+        });
         self.next = self.next.max(last + 1);
         // The next column starts 128 samples after this one did.
         let keep = HOP as i64 * self.next - FFT_SIZE as i64;

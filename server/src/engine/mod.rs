@@ -78,7 +78,9 @@ pub struct Step {
     /// Index of the model in the engine's list.
     pub model: usize,
     /// Spectrogram columns that became complete since the last frame, oldest first,
-    /// `BINS` floats each; at most 32 (older ones cannot reach the window).
+    /// `BINS` floats each; at most 32 (older ones cannot reach the window). The buffer is
+    /// lent by [`EngineHandle::column_buffer`] and taken back once computed: a step
+    /// returns with none.
     pub new_columns: Vec<f32>,
     pub ring: ColumnRing,
     /// Recurrent state, replaced by the state after this frame.
@@ -90,9 +92,7 @@ pub struct Step {
 }
 
 impl Step {
-    /// A session's first step: a window of silence and a zero state. `new_columns`
-    /// starts empty and grows to what a frame brings (about 12 columns at 30 fps), not
-    /// to the 32 it may hold.
+    /// A session's first step: a window of silence, a zero state, no column buffer.
     pub fn new(index: usize, model: &Model) -> Self {
         Step {
             model: index,
@@ -122,6 +122,13 @@ struct Shared {
     models: Vec<Arc<Model>>,
     policy: BatchPolicy,
     capacity: usize,
+    /// Column buffers of steps the workers are done with. A session needs one only while
+    /// its step is queued, so the buffers number the steps in flight, not the sessions
+    /// (6-8 KiB less per session).
+    spare_columns: Mutex<Vec<Vec<f32>>>,
+    /// Most spare column buffers kept: a full batch per worker. A
+    /// burst beyond that (every session's step queued at once) frees its buffers again.
+    spare_limit: usize,
 }
 
 /// Engine settings.
@@ -179,6 +186,8 @@ impl Engine {
             models,
             policy: options.policy,
             capacity: options.queue_capacity,
+            spare_columns: Mutex::new(Vec::new()),
+            spare_limit: options.policy.max_batch * options.workers,
         });
         let mut workers: Vec<JoinHandle<()>> = Vec::new();
         for i in 0..options.workers {
@@ -254,6 +263,18 @@ impl EngineHandle {
     /// A fresh step for a session of model `model`: silent ring, zero state.
     pub fn new_step(&self, model: usize) -> Step {
         Step::new(model, &self.shared.models[model])
+    }
+
+    /// An empty buffer for a step's `new_columns`, room for a frame's columns reserved;
+    /// the engine takes it back once it has used the columns.
+    pub fn column_buffer(&self) -> Vec<f32> {
+        let spare = self
+            .shared
+            .spare_columns
+            .lock()
+            .expect("column buffers poisoned")
+            .pop();
+        spare.unwrap_or_default()
     }
 
     /// Queues one frame and waits for it to be computed.
@@ -466,9 +487,18 @@ impl Worker {
         )?;
         ::metrics::histogram!(m::INFERENCE_SECONDS, "stage" => "frame")
             .record(t.elapsed().as_secs_f64());
+        let mut spare = self
+            .shared
+            .spare_columns
+            .lock()
+            .expect("column buffers poisoned");
         for (i, job) in jobs.iter_mut().enumerate() {
             let step = &mut job.step;
-            step.new_columns.clear();
+            let mut columns = std::mem::take(&mut step.new_columns);
+            if columns.capacity() > 0 && spare.len() < self.shared.spare_limit {
+                columns.clear();
+                spare.push(columns);
+            }
             step.state.copy_from_slice(&s.state[i * st..(i + 1) * st]);
             step.rotation
                 .copy_from_slice(&s.rotation[i * ROTATION_PARAMS..(i + 1) * ROTATION_PARAMS]);

@@ -46,15 +46,23 @@ def pipeline(args) -> int:
     index, records = corpus.load(cdir)
     epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
     minutes = {"gru": args.minutes, "static": args.minutes_other, "lstm": args.minutes_other}
-    nets, runs = {}, {}
+    nets, runs, stage1 = {}, {}, {}
     for arch in args.archs.split(","):
         run = train(arch, cdir, work / "runs" / arch, epochs=epochs[arch], seed=args.seed,
                     max_utterances=args.max_utterances, max_minutes=minutes[arch], progress=log)
+        run["stage1"] = run["state"]
+        if args.smooth_epochs > 0:
+            stage1[arch] = run["net"]
+            run2 = train(arch, cdir, work / "runs" / f"{arch}-smooth", epochs=args.smooth_epochs, seed=args.seed,
+                         lr=args.smooth_lr, velocity_weight=0.0, smooth_weight=args.smooth_weight,
+                         init=work / "runs" / arch, max_utterances=args.max_utterances, progress=log)
+            run = {**run2, "stage1": run["state"]}
         nets[arch], runs[arch] = run["net"], run
     log("evaluating")
     test = evaluate.evaluate(nets, cdir, "test")
     trainerr = evaluate.evaluate(nets, cdir, "train")
-    table = evaluate.tables(test, trainerr)
+    test1 = evaluate.evaluate(stage1, cdir, "test") if stage1 else None
+    table = evaluate.tables(test, trainerr, test1)
     print(table)
     (work / "EVALUATION.md").write_text(table + "\n")
     audio_min = sum(r["seconds"] for r in records) / 60
@@ -68,13 +76,19 @@ def pipeline(args) -> int:
                 "data": "synthetic RAVDESS-shaped corpus (flite + espeak-ng voices, rule-based face teacher); see training/README.md",
                 "corpus_seed": index["seed"], "seed": args.seed, "utterances": runs[arch]["train_utterances"],
                 "train_frames": runs[arch]["train_frames"], "corpus_minutes": round(audio_min, 2),
-                "epochs": runs[arch]["state"]["epoch"], "train_seconds": round(runs[arch]["state"]["seconds"], 1),
-                "loss": "squared error + 1.0 x squared error of frame-to-frame differences", "optimizer": "AdamW lr 1e-3 cosine",
+                "epochs": runs[arch]["stage1"]["epoch"], "fine_tune_epochs": args.smooth_epochs,
+                "train_seconds": round(runs[arch]["stage1"]["seconds"] + (runs[arch]["state"]["seconds"] if args.smooth_epochs > 0 else 0), 1),
+                "loss": "stage 1: squared error + 1.0 x squared error of frame-to-frame differences against the teacher's"
+                        + (f"; stage 2 (fine-tune): squared error + {args.smooth_weight:g} x mean squared frame-to-frame change of the prediction"
+                           if args.smooth_epochs > 0 else ""),
+                "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if args.smooth_epochs > 0 else ""),
                 "batches": "4 crops of 64 frames", "architecture": arch,
                 "held_out_actors": list(corpus.HELD_OUT), "command": "PYTHONPATH=training python3 -m facestream_train " + " ".join(sys.argv[1:]),
             },
             "evaluation": {"held_out": test[arch], "train": {k: trainerr[arch][k] for k in ("expression_mse", "rotation_mse", "jitter")},
-                           "teacher_jitter": test["teacher_jitter"]},
+                           "teacher_jitter": test["teacher_jitter"],
+                           **({"held_out_stage1": {k: test1[arch][k] for k in ("expression_mse", "rotation_mse", "jitter", "excess_jitter")}}
+                              if test1 else {})},
         }
         export.export(net, out, name, extra)
         parity = export.check(net, out)
@@ -98,6 +112,11 @@ def main(argv=None) -> int:
     pp.add_argument("--archs", default="gru,static,lstm")
     pp.add_argument("--epochs", type=int, default=12, help="epochs of the CNN+GRU model")
     pp.add_argument("--epochs-other", type=int, default=6, help="epochs of CNN-static and CNN+LSTM")
+    pp.add_argument("--smooth-epochs", type=int, default=2,
+                    help="epochs of the fine-tune with the smoothness term, after the first stage (0: none)")
+    pp.add_argument("--smooth-weight", type=float, default=30.0,
+                    help="weight of the mean squared frame-to-frame change of the prediction in the fine-tune")
+    pp.add_argument("--smooth-lr", type=float, default=3e-4, help="learning rate of the fine-tune")
     pp.add_argument("--minutes", type=float, default=None, help="training time budget of CNN+GRU")
     pp.add_argument("--minutes-other", type=float, default=None, help="training time budget of the others")
     pp.add_argument("--sentences-per-emotion", type=int, default=4)

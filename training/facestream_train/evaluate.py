@@ -63,7 +63,9 @@ def evaluate(nets: dict, corpus, split: str = "test") -> dict:
     return result
 
 
-def tables(test: dict, train: dict) -> str:
+def tables(test: dict, train: dict, stage1: dict | None = None) -> str:
+    """Tables II-IV for the final models; with `stage1` (held-out results of the models
+    before the smoothness fine-tune), Table IV gets their rows too."""
     archs = [a for a in ("static", "lstm", "gru") if a in test]
     names = {"static": "CNN-static", "lstm": "CNN+LSTM", "gru": "CNN+GRU"}
     lines = ["Table II - expression MSE by emotion (held-out actors)", "",
@@ -82,5 +84,10 @@ def tables(test: dict, train: dict) -> str:
     for a in archs:
         lines.append(f"| {names[a]} | {train[a]['expression_mse']:.5f} | {test[a]['expression_mse']:.5f} | "
                      f"{test[a]['rotation_mse']:.6f} | {test[a]['jitter']:.5f} | {test[a]['excess_jitter']:.5f} |")
+    if stage1:
+        for a in archs:
+            if a in stage1:
+                lines.append(f"| {names[a]}, stage 1 only | | {stage1[a]['expression_mse']:.5f} | "
+                             f"{stage1[a]['rotation_mse']:.6f} | {stage1[a]['jitter']:.5f} | {stage1[a]['excess_jitter']:.5f} |")
     lines.append(f"| teacher (targets) | | | | {test['teacher_jitter']:.5f} | 0 |")
     return "\n".join(lines)

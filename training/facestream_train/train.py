@@ -8,10 +8,16 @@ utterance from a zero state (as a session does) and cut gradients every `tbptt` 
 Batches are crops of `crop_frames` frames (a share of them from each utterance's start,
 where sessions start); evaluation runs whole utterances.
 
-Loss: squared error on the 49 outputs (paper eq. 3), plus squared error on their
-frame-to-frame differences (weight `velocity_weight`, 0 disables), which penalises jitter
-the teacher does not have. Adam(W). A checkpoint is written after every epoch and a run
-resumes from it.
+Loss: squared error on the 49 outputs (paper eq. 3), plus two optional terms on
+frame-to-frame differences:
+- `velocity_weight`: squared error between the predicted and the teacher's differences;
+- `smooth_weight`: the squared predicted differences themselves. Much of the teacher's
+  frame-to-frame motion cannot be predicted from the audio (excess jitter is larger than
+  the teacher's own), and a model that tries follows it with noise. This term makes the
+  model move only where the audio says it should.
+The pipeline trains in two stages: squared error + velocity term from scratch, then a
+short fine-tune (`init`) with squared error + smoothness term. Adam(W). A checkpoint is
+written after every epoch and a run resumes from it.
 """
 
 from __future__ import annotations
@@ -83,21 +89,26 @@ def init_heads(net: FaceNet, items: list[dict]) -> None:
         net.frame.rotation.weight.mul_(0.1)
 
 
-def loss_fn(rot, expr, targets, mask, velocity_weight: float):
+def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0):
     pred = torch.cat([rot, expr], dim=2)
     m = mask.unsqueeze(2)
     se = ((pred - targets) ** 2 * m).sum() / (m.sum() * 49)
+    mv = (mask[:, 1:] * mask[:, :-1]).unsqueeze(2)
+    dp = pred[:, 1:] - pred[:, :-1]
     if velocity_weight > 0:
-        dv = (pred[:, 1:] - pred[:, :-1]) - (targets[:, 1:] - targets[:, :-1])
-        mv = (mask[:, 1:] * mask[:, :-1]).unsqueeze(2)
+        dv = dp - (targets[:, 1:] - targets[:, :-1])
         se = se + velocity_weight * (dv**2 * mv).sum() / (mv.sum() * 49 + 1e-9)
+    if smooth_weight > 0:
+        se = se + smooth_weight * (dp**2 * mv).sum() / (mv.sum() * 49 + 1e-9)
     return se
 
 
 def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, lr: float = 1e-3,
           tbptt: int = 50, seed: int = 0, velocity_weight: float = 1.0, dropout: float = 0.1,
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
-          progress=print) -> dict:
+          smooth_weight: float = 0.0, init: Path | None = None, progress=print) -> dict:
+    """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
+    `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     index, records = corpus_mod.load(corpus)
@@ -105,7 +116,10 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     items = prepare(corpus, train_recs)
     frames_total = sum(len(it["targets"]) for it in items)
     net = FaceNet(arch, dropout=dropout)
-    init_heads(net, items)
+    if init is not None:
+        net.load_state_dict(torch.load(Path(init) / "checkpoint.pt", weights_only=False)["model"])
+    else:
+        init_heads(net, items)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
@@ -115,7 +129,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         net.load_state_dict(saved["model"])
         opt.load_state_dict(saved["opt"])
         state = saved["state"]
-        progress(f"train {arch}: resuming after epoch {state['epoch']}")
+        progress(f"train {arch} ({out.name}): resuming after epoch {state['epoch']}")
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), last_epoch=state["epoch"] - 1) \
         if state["epoch"] else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
     for epoch in range(state["epoch"], epochs):
@@ -132,7 +146,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         for k, bidx in enumerate(batches):
             cols, idx, targets, mask = collate([crop(items[i], crop_frames, rng) for i in bidx])
             rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
-            loss = loss_fn(rot, expr, targets, mask, velocity_weight)
+            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -140,14 +154,14 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
             total += loss.item() * len(bidx)
             count += len(bidx)
             if (k + 1) % 50 == 0:
-                progress(f"train {arch}: epoch {epoch + 1}/{epochs} batch {k + 1}/{len(batches)} loss {total / count:.5f}")
+                progress(f"train {arch} ({out.name}): epoch {epoch + 1}/{epochs} batch {k + 1}/{len(batches)} loss {total / count:.5f}")
         sched.step()
         dt = time.time() - t0
         state["epoch"] = epoch + 1
         state["seconds"] += dt
         state["history"].append({"epoch": epoch + 1, "loss": total / max(count, 1), "seconds": dt})
         torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
-        progress(f"train {arch}: epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} ({dt:.0f} s)")
+        progress(f"train {arch} ({out.name}): epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} ({dt:.0f} s)")
     (out / "history.json").write_text(json.dumps(state, indent=1))
     return {"net": net.eval(), "state": state, "train_frames": frames_total, "train_utterances": len(items)}
 

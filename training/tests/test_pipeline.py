@@ -12,7 +12,7 @@ from facestream_train import cli, corpus, train
 
 def test_small_pipeline_end_to_end(tmp_path):
     rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--models-out", str(tmp_path / "models"),
-                   "--small", "--epochs", "1", "--epochs-other", "1", "--threads", "2"])
+                   "--small", "--epochs", "1", "--epochs-other", "1", "--smooth-epochs", "1", "--threads", "2"])
     assert rc == 0
     m = json.loads((tmp_path / "models" / "default" / "manifest.json").read_text())
     assert m["architecture"] == "gru" and m["state_size"] == 256
@@ -23,8 +23,12 @@ def test_small_pipeline_end_to_end(tmp_path):
         assert (tmp_path / "models" / "default" / g).exists()
     for arch in ("static", "lstm"):
         assert (tmp_path / "work" / "export" / f"default-{arch}" / "window.onnx").exists()
+    assert m["training"]["epochs"] == 1 and m["training"]["fine_tune_epochs"] == 1
+    assert set(m["evaluation"]["held_out_stage1"]) >= {"expression_mse", "jitter"}
+    assert (tmp_path / "work" / "runs" / "gru-smooth" / "checkpoint.pt").exists()
     tables = (tmp_path / "work" / "EVALUATION.md").read_text()
     assert "Table II" in tables and "CNN+GRU" in tables and "CNN-static" in tables
+    assert "CNN+GRU, stage 1 only" in tables
     v = json.loads((tmp_path / "models" / "default" / "test_vectors.json").read_text())
     assert {s["name"] for s in v["signals"]} >= {"chirp", "bursts"}
 
@@ -55,3 +59,18 @@ def test_ravdess_layout_errors_name_the_file(tmp_path):
     wavfile.write(d / "03-01-01-01-01-01-01.wav", 16000, np.zeros(1600, np.int16))
     with pytest.raises(FileNotFoundError, match="03-01-01-01-01-01-01.targets.npy"):
         corpus.load_ravdess(tmp_path / "r", tmp_path / "o")
+
+
+def test_smoothness_term_is_the_mean_squared_predicted_change():
+    import torch
+    t = 6
+    targets = torch.zeros(1, t, 49)
+    mask = torch.ones(1, t)
+    still = torch.full((1, t, 3), 0.2), torch.full((1, t, 46), 0.5)
+    base = train.loss_fn(*still, targets, mask, 0.0, 0.0)
+    assert torch.isclose(train.loss_fn(*still, targets, mask, 0.0, 30.0), base)
+    # Expression weights alternating by 0.1 each frame: every difference is +-0.1 on 46 of 49.
+    flick = torch.tensor([0.5, 0.6] * (t // 2)).view(1, t, 1).expand(1, t, 46)
+    a = train.loss_fn(still[0], flick, targets, mask, 0.0, 0.0)
+    b = train.loss_fn(still[0], flick, targets, mask, 0.0, 30.0)
+    assert torch.isclose(b - a, torch.tensor(30.0 * 0.01 * 46 / 49), rtol=1e-4)

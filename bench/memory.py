@@ -7,6 +7,11 @@ sessions that send their config and no audio ("idle"), then sends each of them 2
 16 kHz audio in 20 ms chunks and waits for their frames ("active": rings, state and DSP
 buffers in use), and prints the growth per session in KiB at each step. The sessions
 stay open until the end, so each step's figure includes everything the server holds.
+
+Sessions turn active in two halves. "Active" divides all growth by N, so it also counts
+what the server allocates once, on first use (the engine's batch buffers, the first
+resampler instances). "Marginal" is what the second half of the sessions added, per
+session, on top of their idle cost: what one more active session costs.
 """
 
 from __future__ import annotations
@@ -84,21 +89,31 @@ async def main_async(args) -> dict:
         chunk = b"".join(int(8000 * math.sin(2 * math.pi * 220 * t / 16000)).to_bytes(2, "little", signed=True)
                          for t in range(320))
         frames = math.ceil(0.2 * 30 - 1e-9)
-        for _ in range(10):
-            await asyncio.gather(*(ws.send(chunk) for ws in socks))
+
         async def drain(ws):
             got = 0
             while got < frames - 1:  # the last frame's window needs audio not yet sent
                 m = json.loads(await ws.recv())
                 if m["type"] == "frame":
                     got += 1
-        await asyncio.wait_for(asyncio.gather(*(drain(ws) for ws in socks)), 120)
+
+        async def activate(group):
+            for _ in range(10):
+                await asyncio.gather(*(ws.send(chunk) for ws in group))
+            await asyncio.wait_for(asyncio.gather(*(drain(ws) for ws in group)), 120)
+
+        half = len(socks) // 2
+        await activate(socks[:half])
+        first_half = settle(proc.pid)
+        await activate(socks[half:])
         active = settle(proc.pid)
         for ws in socks:
             await ws.close()
         n = args.sessions
-        return {"sessions": n, "base_kib": base, "idle_kib_per_session": (idle - base) / n,
-                "active_kib_per_session": (active - base) / n}
+        idle_per = (idle - base) / n
+        return {"sessions": n, "base_kib": base, "idle_kib_per_session": idle_per,
+                "active_kib_per_session": (active - base) / n,
+                "marginal_active_kib_per_session": idle_per + (active - first_half) / (n - half)}
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -112,7 +127,8 @@ def main() -> None:
     args = p.parse_args()
     r = asyncio.run(main_async(args))
     print(f"{r['sessions']} WebSocket sessions: {r['idle_kib_per_session']:.1f} KiB per idle session, "
-          f"{r['active_kib_per_session']:.1f} KiB per active session (server base RSS {r['base_kib'] / 1024:.0f} MiB)")
+          f"{r['active_kib_per_session']:.1f} KiB per active session, {r['marginal_active_kib_per_session']:.1f} KiB "
+          f"marginal (server base RSS {r['base_kib'] / 1024:.0f} MiB)", flush=True)
     print(json.dumps(r))
 
 

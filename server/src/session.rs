@@ -283,7 +283,7 @@ impl Session {
         Ok(Self {
             decoder: PcmDecoder::new(settings.encoding, settings.channels),
             resampler,
-            // Columns up to 0 are silence and already in the step's ring.
+            // Columns up to 0 are silence, which the step's ring supplies.
             columns: ColumnStream::new(Arc::clone(&model.stft), 1),
             step: None,
             next_frame: 0,
@@ -297,19 +297,28 @@ impl Session {
         })
     }
 
-    /// Audio in; nothing is kept from a chunk that fails.
+    /// Audio in; nothing is kept from a chunk that fails. It waits, decoded, at its own
+    /// rate until a frame needs it ([`Self::begin_frame`]).
     pub fn feed(&mut self, pcm: &[u8]) -> Result<(), Error> {
-        SCRATCH.with_borrow_mut(|Scratch { mono, resampled }| {
+        SCRATCH.with_borrow_mut(|Scratch { mono, .. }| {
             mono.clear();
             self.decoder
                 .decode(pcm, mono)
                 .map_err(|e| Error::invalid(e.to_string()))?;
-            resampled.clear();
-            self.resampler.push(mono, resampled);
-            self.resampled += resampled.len() as u64;
-            self.columns.push(resampled);
+            self.resampler.defer(mono);
             Ok(())
         })
+    }
+
+    /// Resamples at least `want` samples of the audio waiting (what the next window
+    /// lacks) and hands them to the column STFT; the rest waits at the input rate.
+    fn pull_audio(&mut self, want: u64) {
+        SCRATCH.with_borrow_mut(|Scratch { resampled, .. }| {
+            resampled.clear();
+            self.resampler.drain_at_least(want, resampled);
+            self.resampled += resampled.len() as u64;
+            self.columns.push(resampled);
+        });
     }
 
     /// End of audio: flush the resampler and pad silence to the last owed frame's window.
@@ -343,7 +352,8 @@ impl Session {
     /// Whether the next frame can be made now.
     pub fn frame_ready(&self) -> bool {
         self.next_frame < self.owed()
-            && clock::window_end(self.next_frame, self.settings.fps) <= self.columns.available()
+            && clock::window_end(self.next_frame, self.settings.fps)
+                <= self.columns.available() + self.resampler.ready()
     }
 
     /// Takes the step for the next frame, with the new columns its window needs, written
@@ -355,8 +365,10 @@ impl Session {
                 self.next_frame, 0,
                 "a frame is begun only after the last one finished; this is a bug"
             );
-            Step::new(self.settings.model, &self.model)
+            Step::new(self.settings.model, &self.model, self.settings.fps)
         });
+        let end = clock::window_end(self.next_frame, self.settings.fps);
+        self.pull_audio(end.saturating_sub(self.columns.available()));
         let last = clock::newest_column(self.next_frame, self.settings.fps);
         let keep_from = last - WINDOW_COLUMNS as i64 + 1;
         debug_assert!(columns.is_empty());

@@ -59,6 +59,8 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
 
 /// Columns a 30 fps frame brings: 44100 / 30 / 128 = 11.5, so 12 (the heavier case).
 const NEW_COLUMNS: usize = 12;
+/// The frame rate the steps stand for (it sets how many columns a session keeps).
+const FPS: f64 = 30.0;
 
 fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -> Row {
     let engine = Engine::start(
@@ -85,7 +87,7 @@ fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -
         for s in 0..sessions {
             let handle = handle.clone();
             tasks.push(tokio::spawn(async move {
-                let mut step = handle.new_step(0);
+                let mut step = handle.new_step(0, FPS);
                 let mut lat = Vec::new();
                 let mut k = s as u32 + 1;
                 while Instant::now() < deadline {

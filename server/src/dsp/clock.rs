@@ -15,6 +15,13 @@ pub fn newest_column(t: u64, fps: f64) -> i64 {
     (window_end(t, fps) / HOP as u64) as i64
 }
 
+/// Fewest new columns any frame after the first brings at `fps`. Window ends advance by
+/// at least `floor(44100 / fps)` samples a frame (rounding keeps integer steps), and a
+/// floor of a sum is at least the sum of the floors.
+pub fn min_new_columns(fps: f64) -> usize {
+    ((f64::from(SAMPLE_RATE) / fps).floor() as usize) / HOP
+}
+
 /// Frames owed for `input_samples` at `input_rate`: `ceil(D * fps)` with `D` the duration.
 ///
 /// The small epsilon keeps exact products (1 s at 30 fps) from rounding up to one more
@@ -27,6 +34,27 @@ pub fn frame_count(input_samples: u64, input_rate: u32, fps: f64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_frame_brings_at_least_the_minimum_of_new_columns() {
+        for fps in [
+            1.0, 10.0, 11.0, 24.0, 25.0, 29.97, 30.0, 50.0, 59.94, 60.0, 90.0, 120.0,
+        ] {
+            let least = (1..20_000u64)
+                .map(|t| newest_column(t, fps) - newest_column(t - 1, fps))
+                .min()
+                .unwrap();
+            assert!(
+                least >= min_new_columns(fps) as i64,
+                "fps {fps}: {least} new columns"
+            );
+            assert!(
+                least <= min_new_columns(fps) as i64 + 1,
+                "fps {fps}: bound too loose"
+            );
+        }
+        assert_eq!(min_new_columns(30.0), 11);
+    }
 
     #[test]
     fn window_ends_snap_down_to_the_hop_grid() {

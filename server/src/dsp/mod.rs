@@ -24,3 +24,16 @@ pub const FFT_SIZE: usize = 256;
 pub const BINS: usize = 128;
 /// Columns in one frame's window (about 96 ms).
 pub const WINDOW_COLUMNS: usize = 32;
+
+/// Samples up to which a stream's buffers grow exactly (0.37 s at 44.1 kHz).
+const EXACT_GROWTH_LIMIT: usize = 16_384;
+
+/// Appends `more` to a stream's buffer. A live stream holds about one chunk and one
+/// frame: grow to exactly that (a doubled buffer would stay doubled, for every session),
+/// and amortise only past it, in a burst.
+fn extend_exact(buf: &mut Vec<f32>, more: &[f32]) {
+    if buf.len() + more.len() <= EXACT_GROWTH_LIMIT {
+        buf.reserve_exact(more.len());
+    }
+    buf.extend_from_slice(more);
+}

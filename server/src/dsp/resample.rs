@@ -250,39 +250,73 @@ impl Resampler {
         (self.input_samples * u64::from(SAMPLE_RATE)).div_ceil(u64::from(self.rate))
     }
 
+    /// Takes `input` without resampling it yet; [`Self::drain`] does, when the output is
+    /// wanted. Until then it waits at its own rate: at 8-22 kHz that is 2-5 times smaller
+    /// than the 44.1 kHz it becomes.
+    pub fn defer(&mut self, input: &[f32]) {
+        assert!(!self.finished, "input after finish; this is a bug");
+        self.input_samples += input.len() as u64;
+        super::extend_exact(&mut self.pending, input);
+    }
+
+    /// 44.1 kHz samples that [`Self::drain`] would emit now.
+    pub fn ready(&self) -> u64 {
+        let Some(lease) = &self.lease else {
+            return self.pending.len() as u64;
+        };
+        let chunks = (self.pending.len() / lease.group.chunk_in) as u64;
+        (chunks * lease.group.chunk_out as u64).saturating_sub(self.skip as u64)
+    }
+
+    /// Resamples every whole chunk of deferred input, appending the output to `out`.
+    pub fn drain(&mut self, out: &mut Vec<f32>) {
+        self.drain_at_least(u64::MAX, out);
+    }
+
+    /// Resamples deferred input until `want` samples have been appended to `out` (or no
+    /// whole chunk is left); the rest keeps waiting at the input rate. Returns how many
+    /// were appended: at least `want.min(self.ready())`, less than a chunk more.
+    pub fn drain_at_least(&mut self, want: u64, out: &mut Vec<f32>) -> u64 {
+        let start = out.len();
+        let Some(lease) = &self.lease else {
+            let n = self
+                .pending
+                .len()
+                .min(usize::try_from(want).unwrap_or(usize::MAX));
+            out.extend_from_slice(&self.pending[..n]);
+            self.pending.drain(..n);
+            return n as u64;
+        };
+        let (chunk_in, chunk_out) = (lease.group.chunk_in, lease.group.chunk_out as u64);
+        let chunks = (want.saturating_add(self.skip as u64).div_ceil(chunk_out))
+            .min((self.pending.len() / chunk_in) as u64) as usize;
+        let used = lease.group.process(
+            lease.channel,
+            &self.pending[..chunks * chunk_in],
+            &mut self.skip,
+            out,
+        );
+        self.pending.drain(..used);
+        (out.len() - start) as u64
+    }
+
     /// Resamples `input`, appending every 44.1 kHz sample it completes to `out`.
     pub fn push(&mut self, input: &[f32], out: &mut Vec<f32>) {
-        assert!(!self.finished, "push after finish; this is a bug");
-        self.input_samples += input.len() as u64;
-        let Some(lease) = &self.lease else {
-            out.extend_from_slice(input);
-            return;
-        };
-        if self.pending.is_empty() {
-            // The usual case: whole chunks straight from the caller's buffer.
-            let used = lease
-                .group
-                .process(lease.channel, input, &mut self.skip, out);
-            self.pending.extend_from_slice(&input[used..]);
-            return;
-        }
-        self.pending.extend_from_slice(input);
-        let used = lease
-            .group
-            .process(lease.channel, &self.pending, &mut self.skip, out);
-        self.pending.drain(..used);
+        self.defer(input);
+        self.drain(out);
     }
 
     /// Flushes the delayed tail with silence so that exactly [`Self::output_target`]
     /// samples have been emitted in all; `emitted` is how many were emitted before.
     pub fn finish(&mut self, emitted: u64, out: &mut Vec<f32>) {
+        let start = out.len();
+        self.drain(out);
         self.finished = true;
         let target = self.output_target();
         let Some(lease) = &self.lease else {
             return;
         };
-        let start = out.len();
-        let mut total = emitted;
+        let mut total = emitted + (out.len() - start) as u64;
         while total < target {
             self.pending.resize(lease.group.chunk_in, 0.0);
             lease

@@ -72,9 +72,6 @@ struct WorkBuffers {
     scratch: Vec<Complex<f32>>,
 }
 
-/// Samples up to which a stream's buffer grows exactly (0.37 s at 44.1 kHz).
-const EXACT_GROWTH_LIMIT: usize = 16_384;
-
 thread_local! {
     static WORK: RefCell<WorkBuffers> = RefCell::default();
 }
@@ -120,12 +117,7 @@ impl ColumnStream {
     }
 
     pub fn push(&mut self, samples: &[f32]) {
-        // A live stream holds about one chunk and one FFT frame: grow to exactly that (a
-        // doubled buffer would stay doubled), and amortise only past it, in a burst.
-        if self.signal.len() + samples.len() <= EXACT_GROWTH_LIMIT {
-            self.signal.reserve_exact(samples.len());
-        }
-        self.signal.extend_from_slice(samples);
+        super::extend_exact(&mut self.signal, samples);
     }
 
     /// Next column that `take_columns` will consider.
@@ -177,12 +169,9 @@ impl ColumnStream {
             let drop = ((keep - self.base) as usize).min(self.signal.len());
             self.signal.drain(..drop);
             self.base += drop as i64;
-            // A burst of audio (a long chunk, a client ahead of real time) leaves a large
-            // buffer behind; a live session needs about two FFT frames of it.
-            let want = 2 * self.signal.len().max(FFT_SIZE);
-            if self.signal.capacity() > 2 * want {
-                self.signal.shrink_to(want);
-            }
+            // Between frames a stream holds only the overlap into the next column (and
+            // what arrived past this frame's window); the room a frame needed goes back.
+            self.signal.shrink_to_fit();
         }
         written
     }

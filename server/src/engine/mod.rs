@@ -21,7 +21,7 @@ use std::time::Instant;
 
 use tokio::sync::oneshot;
 
-use crate::dsp::{BINS, WINDOW_COLUMNS};
+use crate::dsp::{clock, BINS, WINDOW_COLUMNS};
 use crate::metrics as m;
 use crate::model::{Backend, Layout, Model, ModelError, ROTATION_PARAMS};
 pub use policy::{BatchPolicy, Decision};
@@ -36,39 +36,76 @@ pub enum EngineError {
     Inference(String),
 }
 
-/// The last 32 columns of one session, oldest first from `head`: spectrogram columns for
-/// a window model, Conv1-5 features for a split model.
+/// The columns of one session that its next window can still need: spectrogram columns
+/// for a window model, Conv1-5 features for a split model. Every frame brings at least
+/// [`clock::min_new_columns`] new ones, so the next window needs at most
+/// `32 - min_new_columns` old ones: 21 at 30 fps (21 KiB of features instead of 32).
+/// Columns before the stream began are silence and not stored.
 #[derive(Debug, Clone)]
 pub struct ColumnRing {
+    /// `keep` slots of `width` floats; the newest column sits just before `head`.
     data: Vec<f32>,
     width: usize,
+    keep: usize,
     head: usize,
+    /// Slots holding real columns (the rest are silence that was never written).
+    len: usize,
+    /// Real columns ever pushed (to tell pre-stream silence from a column dropped).
+    seen: usize,
 }
 
 impl ColumnRing {
-    /// A ring full of `silent`: what precedes a stream is silence.
-    pub fn new(silent: &[f32]) -> Self {
+    /// An empty history for a stream at `fps`, of columns `width` floats wide.
+    pub fn new(width: usize, fps: f64) -> Self {
+        let keep = WINDOW_COLUMNS.saturating_sub(clock::min_new_columns(fps));
         Self {
-            data: silent.repeat(WINDOW_COLUMNS),
-            width: silent.len(),
+            data: vec![0.0; keep * width],
+            width,
+            keep,
             head: 0,
+            len: 0,
+            seen: 0,
         }
     }
 
-    pub fn push(&mut self, column: &[f32]) {
-        let w = self.width;
-        self.data[self.head * w..(self.head + 1) * w].copy_from_slice(column);
-        self.head = (self.head + 1) % WINDOW_COLUMNS;
+    /// Columns kept between frames.
+    pub fn keep(&self) -> usize {
+        self.keep
     }
 
-    /// Writes the window as [`Backend::frames`](crate::model::Backend::frames) takes
-    /// it: 32 columns of `width`, oldest first (two copies; the backend lays it out for
-    /// its graph).
-    pub fn write_window(&self, out: &mut [f32]) {
-        let split = self.head * self.width;
-        let (newer, older) = self.data.split_at(split);
-        out[..older.len()].copy_from_slice(older);
-        out[older.len()..].copy_from_slice(newer);
+    /// Writes the window of the frame that brings `new` (whole columns, oldest first) as
+    /// [`Backend::frames`](crate::model::Backend::frames) takes it: 32 columns of
+    /// `width`, oldest first, `silent` where the stream had not begun. Then keeps what
+    /// the next window may need.
+    pub fn advance(&mut self, new: &[f32], silent: &[f32], out: &mut [f32]) {
+        let w = self.width;
+        let n = new.len() / w;
+        let from_new = n.min(WINDOW_COLUMNS);
+        let old = WINDOW_COLUMNS - from_new;
+        let stored = old.min(self.len);
+        assert!(
+            old.min(self.seen) == stored,
+            "a frame brought {n} columns, fewer than its frame rate allows; this is a bug"
+        );
+        let mut at = 0;
+        for _ in stored..old {
+            out[at..at + w].copy_from_slice(silent);
+            at += w;
+        }
+        // The newest `stored` columns end just before `head`, in at most two runs.
+        let first = (self.head + self.keep - stored) % self.keep.max(1);
+        let run = stored.min(self.keep - first);
+        out[at..at + run * w].copy_from_slice(&self.data[first * w..(first + run) * w]);
+        at += run * w;
+        out[at..at + (stored - run) * w].copy_from_slice(&self.data[..(stored - run) * w]);
+        at += (stored - run) * w;
+        out[at..].copy_from_slice(&new[(n - from_new) * w..]);
+        for column in new.chunks_exact(w).skip(n.saturating_sub(self.keep)) {
+            self.data[self.head * w..(self.head + 1) * w].copy_from_slice(column);
+            self.head = (self.head + 1) % self.keep;
+            self.len = (self.len + 1).min(self.keep);
+        }
+        self.seen = self.seen.saturating_add(n);
     }
 }
 
@@ -92,12 +129,13 @@ pub struct Step {
 }
 
 impl Step {
-    /// A session's first step: a window of silence, a zero state, no column buffer.
-    pub fn new(index: usize, model: &Model) -> Self {
+    /// A session's first step, for a stream at `fps`: a window of silence, a zero
+    /// state, no column buffer.
+    pub fn new(index: usize, model: &Model, fps: f64) -> Self {
         Step {
             model: index,
             new_columns: Vec::new(),
-            ring: ColumnRing::new(&model.silent_column),
+            ring: ColumnRing::new(model.layout.column_width(), fps),
             state: vec![0.0; model.state_size],
             rotation: [0.0; ROTATION_PARAMS],
             expression: vec![0.0; model.expression_channels()],
@@ -260,9 +298,9 @@ impl EngineHandle {
         &self.shared.models
     }
 
-    /// A fresh step for a session of model `model`: silent ring, zero state.
-    pub fn new_step(&self, model: usize) -> Step {
-        Step::new(model, &self.shared.models[model])
+    /// A fresh step for a session of model `model` at `fps`: silent ring, zero state.
+    pub fn new_step(&self, model: usize, fps: f64) -> Step {
+        Step::new(model, &self.shared.models[model], fps)
     }
 
     /// An empty buffer for a step's `new_columns`, room for a frame's columns reserved;
@@ -446,23 +484,6 @@ impl Worker {
                     .record(t.elapsed().as_secs_f64());
                 ::metrics::histogram!(m::COLUMN_BATCH_SIZE).record(k as f64);
             }
-            let mut offset = 0;
-            for job in jobs.iter_mut() {
-                let n = job.step.new_columns.len() / BINS;
-                for c in 0..n {
-                    job.step
-                        .ring
-                        .push(&s.features[(offset + c) * width..(offset + c + 1) * width]);
-                }
-                offset += n;
-            }
-        } else {
-            for job in jobs.iter_mut() {
-                let step = &mut job.step;
-                for col in step.new_columns.chunks_exact(BINS) {
-                    step.ring.push(col);
-                }
-            }
         }
         let w = width * WINDOW_COLUMNS;
         let st = model.state_size;
@@ -471,11 +492,20 @@ impl Worker {
         s.state.resize(b * st, 0.0);
         s.rotation.resize(b * ROTATION_PARAMS, 0.0);
         s.expression.resize(b * e, 0.0);
-        for (i, job) in jobs.iter().enumerate() {
-            job.step
-                .ring
-                .write_window(&mut s.windows[i * w..(i + 1) * w]);
-            s.state[i * st..(i + 1) * st].copy_from_slice(&job.step.state);
+        let mut offset = 0;
+        for (i, job) in jobs.iter_mut().enumerate() {
+            let step = &mut job.step;
+            let window = &mut s.windows[i * w..(i + 1) * w];
+            if model.layout == Layout::Split {
+                let n = step.new_columns.len() / BINS;
+                let new = &s.features[offset * width..(offset + n) * width];
+                step.ring.advance(new, &model.silent_column, window);
+                offset += n;
+            } else {
+                step.ring
+                    .advance(&step.new_columns, &model.silent_column, window);
+            }
+            s.state[i * st..(i + 1) * st].copy_from_slice(&step.state);
         }
         let t = Instant::now();
         backend.frames(
@@ -506,5 +536,40 @@ impl Worker {
                 .copy_from_slice(&s.expression[i * e..(i + 1) * e]);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The ring gives every frame the window a full history would: the 32 columns that
+    /// end at the frame's newest, silence before the stream began.
+    #[test]
+    fn ring_windows_match_a_full_history() {
+        let width = 3;
+        let silent = [-1.0f32; 3];
+        let column = |c: i64| [c as f32, c as f32 + 0.25, c as f32 + 0.5];
+        for fps in [1.0, 12.0, 24.0, 30.0, 60.0, 120.0] {
+            let mut ring = ColumnRing::new(width, fps);
+            assert_eq!(
+                ring.keep(),
+                32 - clock::min_new_columns(fps).min(32),
+                "fps {fps}"
+            );
+            let mut next = 1i64;
+            let mut out = vec![0.0; WINDOW_COLUMNS * width];
+            for t in 0..400u64 {
+                let last = clock::newest_column(t, fps);
+                let first = next.max(last - WINDOW_COLUMNS as i64 + 1);
+                let new: Vec<f32> = (first..=last).flat_map(column).collect();
+                next = next.max(last + 1);
+                ring.advance(&new, &silent, &mut out);
+                let want: Vec<f32> = (last - WINDOW_COLUMNS as i64 + 1..=last)
+                    .flat_map(|c| if c <= 0 { silent } else { column(c) })
+                    .collect();
+                assert_eq!(out, want, "fps {fps}, frame {t}");
+            }
+        }
     }
 }

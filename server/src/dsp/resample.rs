@@ -472,4 +472,39 @@ mod tests {
         assert_eq!(out, run(16_000, &quiet, 4_000));
         drop(keep);
     }
+
+    #[test]
+    fn deferred_input_drains_in_pieces_to_the_same_output() {
+        for rate in [16_000u32, 44_100, 48_000] {
+            let input = signal(rate as usize / 2, 5);
+            let bank = ResamplerBank::new();
+            let mut r = bank.resampler(rate).unwrap();
+            let mut out = Vec::new();
+            let mut want = 1u64;
+            for piece in input.chunks(301) {
+                r.defer(piece);
+                let ready = r.ready();
+                let before = out.len();
+                let got = r.drain_at_least(want, &mut out);
+                assert_eq!(got, (out.len() - before) as u64);
+                assert!(
+                    got >= want.min(ready),
+                    "rate {rate}: {got} < min({want}, {ready})"
+                );
+                assert!(got <= ready, "rate {rate}: more than was ready");
+                want = (want * 7 + 13) % 1_500;
+            }
+            let before = out.len();
+            let ready = r.ready();
+            r.drain(&mut out);
+            assert_eq!(
+                (out.len() - before) as u64,
+                ready,
+                "rate {rate}: ready() was wrong"
+            );
+            let emitted = out.len() as u64;
+            r.finish(emitted, &mut out);
+            assert_eq!(out, run(rate, &input, 4_000), "rate {rate}");
+        }
+    }
 }

@@ -56,6 +56,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         frame_buckets: engine.frame_buckets.clone(),
         force_window: config.force_window,
         own_convolutions: true,
+        own_frame_tail: true,
     };
     anyhow::ensure!(
         !options.column_buckets.is_empty() && !options.column_buckets.contains(&0),

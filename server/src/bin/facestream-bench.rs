@@ -304,6 +304,13 @@ fn main() -> anyhow::Result<()> {
             ..PlanOptions::default()
         },
     )?);
+    let tail_in_tract = Arc::new(Model::load(
+        &folder,
+        &PlanOptions {
+            own_frame_tail: false,
+            ..PlanOptions::default()
+        },
+    )?);
     let mut baseline_dylib: Option<PathBuf> = None;
     let mut ort_models: Option<(Arc<Model>, Arc<Model>)> = None;
     // rounds[r] = (this round's peak, its rows in table order).
@@ -337,6 +344,17 @@ fn main() -> anyhow::Result<()> {
                 n,
                 args.seconds,
                 format!("facestream split path, {n} {}", sessions(n)),
+            ));
+        }
+        for &n in &args.sessions {
+            rows.push(engine_row(
+                &tail_in_tract,
+                n,
+                args.seconds,
+                format!(
+                    "facestream split path, {n} {}, frame tail (dense, GRU, heads) in tract",
+                    sessions(n)
+                ),
             ));
         }
         let ort_dylib = args.ort_dylib.clone().or(baseline_dylib.clone());
@@ -390,9 +408,10 @@ fn main() -> anyhow::Result<()> {
     let ort_dylib = args.ort_dylib.clone().or(baseline_dylib);
     // Where the split path's time goes, each graph called directly (no engine, no queue).
     let mut profile = vec![
+        ("tract backend, graphs in facestream", Arc::clone(&split)),
         (
-            "tract backend, convolutions in facestream",
-            Arc::clone(&split),
+            "tract backend, convolutions in facestream, tail in tract",
+            Arc::clone(&tail_in_tract),
         ),
         ("tract backend, graphs in tract", Arc::clone(&tract_columns)),
     ];

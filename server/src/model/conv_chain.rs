@@ -42,7 +42,7 @@ const WIDE: usize = 12;
 const CHUNK: usize = 32;
 
 #[derive(Debug)]
-struct Conv {
+pub(super) struct Conv {
     inputs: usize,
     outputs: usize,
     kernel: usize,
@@ -104,18 +104,18 @@ pub struct ChainScratch {
     b: Vec<f32>,
 }
 
-fn ints(node: &pb::NodeProto, name: &str) -> Option<Vec<i64>> {
+pub(super) fn ints(node: &pb::NodeProto, name: &str) -> Option<Vec<i64>> {
     node.attribute
         .iter()
         .find(|a| a.name == name)
         .map(|a| a.ints.clone())
 }
 
-fn int(node: &pb::NodeProto, name: &str) -> Option<i64> {
+pub(super) fn int(node: &pb::NodeProto, name: &str) -> Option<i64> {
     node.attribute.iter().find(|a| a.name == name).map(|a| a.i)
 }
 
-fn floats(t: &pb::TensorProto) -> Option<Vec<f32>> {
+pub(super) fn floats(t: &pb::TensorProto) -> Option<Vec<f32>> {
     const FLOAT: i32 = 1;
     if t.data_type != FLOAT {
         return None;
@@ -233,6 +233,66 @@ fn conv_of(
         packed,
         bias,
     })
+}
+
+impl Conv {
+    /// A fully connected layer as a convolution of one tap at one position. `weights`
+    /// is `[outputs][inputs]` (an ONNX Gemm with `transB`), padded with zero rows to
+    /// whole blocks of 32 outputs.
+    pub(super) fn dense(weights: &[f32], bias: &[f32], inputs: usize, outputs: usize) -> Self {
+        assert_eq!(
+            weights.len(),
+            inputs * outputs,
+            "dense weights; this is a bug"
+        );
+        assert_eq!(bias.len(), outputs, "dense bias; this is a bug");
+        let padded = outputs.div_ceil(BLOCK) * BLOCK;
+        let mut packed = vec![0.0; padded * inputs];
+        for o in 0..outputs {
+            for i in 0..inputs {
+                packed[((o / BLOCK) * inputs + i) * BLOCK + o % BLOCK] = weights[o * inputs + i];
+            }
+        }
+        let mut full_bias = bias.to_vec();
+        full_bias.resize(padded, 0.0);
+        Conv {
+            inputs,
+            outputs: padded,
+            kernel: 1,
+            stride: 1,
+            pad: 0,
+            relu: false,
+            packed,
+            bias: full_bias,
+        }
+    }
+
+    /// Floats per output row: the outputs, padded to whole blocks.
+    pub(super) fn row(&self) -> usize {
+        self.outputs
+    }
+}
+
+/// A [`Conv::dense`] layer on `count` rows of `inputs` floats, one after another, into
+/// `count` rows of [`Conv::row`] floats.
+pub(super) fn dense(c: &Conv, src: &[f32], dst: &mut Vec<f32>, count: usize) {
+    assert_eq!(src.len(), count * c.inputs, "dense input; this is a bug");
+    assert!(
+        ConvChain::supported(),
+        "dense layer without AVX-512F; this is a bug"
+    );
+    dst.resize(count * c.outputs, 0.0);
+    let shape = |channels| Shape {
+        positions: 1,
+        channels,
+        lead: 0,
+        trail: 0,
+    };
+    // SAFETY: AVX-512F checked above; `src` and `dst` hold `count` rows of the shapes.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        conv_avx512(c, src, shape(c.inputs), dst, shape(c.outputs), count)
+    };
 }
 
 fn is_pair_pool(node: &pb::NodeProto, axis: Axis) -> bool {
@@ -419,9 +479,15 @@ impl ConvChain {
 
     fn run_chunk(&self, input: &[f32], count: usize, out: &mut [f32], scratch: &mut ChainScratch) {
         let (mut src, mut dst) = (&mut scratch.a, &mut scratch.b);
-        place(src, self.shapes[0], input);
+        // A first stage that reads no padding (the frame graph's Pool5) reads the input
+        // where it is: at batch 16 that is 512 KiB not copied per call.
+        let in_place = self.shapes[0].lead == 0 && self.shapes[0].trail == 0;
+        if !in_place {
+            place(src, self.shapes[0], input);
+        }
         for (i, stage) in self.stages.iter().enumerate() {
             let (from, to) = (self.shapes[i], self.shapes[i + 1]);
+            let source: &[f32] = if i == 0 && in_place { input } else { src };
             // Every stored position is written below except the padding: zero only that
             // (zeroing whole buffers cost a sixth of the chain's time).
             dst.resize(count * to.column(), 0.0);
@@ -431,14 +497,14 @@ impl ConvChain {
                 seq[(to.lead + to.positions) * c..].fill(0.0);
             }
             match stage {
-                Stage::Pool => pool(src, from, dst, to, count),
+                Stage::Pool => pool(source, from, dst, to, count),
                 // SAFETY: `run` checked `supported()`; the buffers have the sizes `from`
                 // and `to` describe for `count` sequences.
                 #[cfg(target_arch = "x86_64")]
-                Stage::Conv(c) => unsafe { conv_avx512(c, src, from, dst, to, count) },
+                Stage::Conv(c) => unsafe { conv_avx512(c, source, from, dst, to, count) },
                 #[cfg(target_arch = "x86_64")]
                 Stage::NarrowConvPool(c) => unsafe {
-                    narrow_conv_pool_avx512(c, src, from, dst, to, count)
+                    narrow_conv_pool_avx512(c, source, from, dst, to, count)
                 },
                 #[cfg(not(target_arch = "x86_64"))]
                 Stage::Conv(_) | Stage::NarrowConvPool(_) => {

@@ -12,6 +12,7 @@
 //! spectrogram) and calls [`Backend::frames`] on windows assembled from it.
 
 pub mod conv_chain;
+pub mod frame_tail;
 pub mod manifest;
 #[cfg(feature = "ort")]
 pub mod onnxruntime;
@@ -194,6 +195,10 @@ pub struct PlanOptions {
     /// Pool5..Conv8) with facestream's own kernel when the graphs and the CPU allow it
     /// ([`conv_chain`]); off only for comparisons.
     pub own_convolutions: bool,
+    /// tract backend, with `own_convolutions`: run what follows the frame graph's
+    /// convolutions (dense layers, GRU, heads) on the kernel too when the graph allows it
+    /// ([`frame_tail`]); off only for comparisons.
+    pub own_frame_tail: bool,
 }
 
 impl Default for PlanOptions {
@@ -204,6 +209,7 @@ impl Default for PlanOptions {
             frame_buckets: vec![1, 2, 4, 8, 16, 32, 64],
             force_window: false,
             own_convolutions: true,
+            own_frame_tail: true,
         }
     }
 }

@@ -7,8 +7,9 @@
 //! time axis, `[1, 1, 128, K]`: Conv1-5 never mix columns, so one convolution over K
 //! columns equals K separate ones, and it is one large product instead of K small ones.
 //! On CPUs with AVX-512F the convolutions do not reach tract at all: facestream's own
-//! kernel runs the column graph and the frame graph's Pool5..Conv8 (`conv_chain`), and
-//! tract plans the rest of the frame graph (dense layers, GRU, heads).
+//! kernel runs the column graph and the frame graph's Pool5..Conv8 (`conv_chain`), and the
+//! rest of the frame graph (dense layers, GRU, heads: `frame_tail`) where it is made of
+//! what that runs; otherwise tract plans the rest.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -16,6 +17,7 @@ use std::sync::Arc;
 use tract_onnx::prelude::*;
 
 use super::conv_chain::{Axis, ChainScratch, ConvChain};
+use super::frame_tail::{FrameTail, TailScratch};
 use super::{
     manifest::GraphSpec, Backend, Layout, Manifest, ModelError, Runtime, FEATURE_CHANNELS,
     ROTATION_PARAMS,
@@ -42,6 +44,9 @@ pub struct TractRuntime {
     /// frame.onnx's temporal convolutions, when facestream runs them (see `conv_chain`);
     /// `frame` then plans the rest of the graph, from Conv8's output.
     frame_chain: Option<Arc<ConvChain>>,
+    /// The rest of frame.onnx after `frame_chain`, when facestream runs it too (see
+    /// `frame_tail`); `frame` then has no plans.
+    frame_tail: Option<Arc<FrameTail>>,
     /// frame.onnx for split models, window.onnx for window models.
     frame: PlanSet,
     /// Floats per column in a window: 256 features or 128 bins.
@@ -86,26 +91,40 @@ fn load_graph(
 }
 
 /// The frame graph for tract, with its leading temporal convolutions (Pool5..Conv8) split
-/// off into a [`ConvChain`] when `own` and the graph allows it.
+/// off into a [`ConvChain`] when `own` and the graph allows it, and what follows them as
+/// a [`FrameTail`] when it is one (states `state` wide).
 fn frame_graph(
     folder: &Path,
     graph: &GraphSpec,
     own: bool,
-) -> Result<(InferenceModel, Option<ConvChain>), ModelError> {
+    own_tail: bool,
+    state: usize,
+) -> Result<(InferenceModel, Option<ConvChain>, Option<FrameTail>), ModelError> {
     let mut proto = read_proto(folder, graph)?;
     let mut inputs = graph.inputs.clone();
-    let mut chain = None;
+    let (mut chain, mut tail) = (None, None);
     if let Some(g) = proto.graph.as_mut().filter(|_| own) {
         if g.input.first().map(|i| &i.name) == inputs.first() {
             if let Some((c, name)) =
                 ConvChain::split_off(g, Axis::Width, WINDOW_COLUMNS, FEATURE_CHANNELS)
             {
                 inputs[0] = name;
+                tail = own_tail
+                    .then(|| {
+                        FrameTail::from_graph(
+                            g,
+                            &inputs,
+                            &graph.outputs,
+                            c.output_channels(),
+                            state,
+                        )
+                    })
+                    .flatten();
                 chain = Some(c);
             }
         }
     }
-    Ok((load_graph(folder, graph, &proto, &inputs)?, chain))
+    Ok((load_graph(folder, graph, &proto, &inputs)?, chain, tail))
 }
 
 /// The column graph as a [`ConvChain`], when it is one whose input and output are the
@@ -203,7 +222,7 @@ impl TractRuntime {
             }
             v
         };
-        let mut frame_chain = None;
+        let (mut frame_chain, mut frame_tail) = (None, None);
         let (column, frame) = match layout {
             Layout::Split => {
                 let cg = manifest
@@ -232,13 +251,18 @@ impl TractRuntime {
                         |k| vec![vec![1, FEATURE_CHANNELS, 1, k]],
                     )?),
                 };
-                let (model, chain) = frame_graph(folder, fg, own)?;
+                let (model, chain, tail) = frame_graph(folder, fg, own, options.own_frame_tail, s)?;
                 let after_chain = chain.as_ref().map(|c| c.output_channels());
+                // With the tail on the kernel too, tract has nothing left to plan.
+                let buckets: &[usize] = match tail {
+                    Some(_) => &[],
+                    None => &options.frame_buckets,
+                };
                 let frame = build_plans(
                     folder,
                     fg,
                     model,
-                    &options.frame_buckets,
+                    buckets,
                     |b| match after_chain {
                         Some(c) => frame_in(b, vec![b, c, 1, 1]),
                         None => frame_in(b, super::window_shape(FEATURE_CHANNELS, b).to_vec()),
@@ -246,6 +270,7 @@ impl TractRuntime {
                     frame_out,
                 )?;
                 frame_chain = chain.map(Arc::new);
+                frame_tail = tail.map(Arc::new);
                 (Some(column), frame)
             }
             Layout::Window => {
@@ -270,6 +295,7 @@ impl TractRuntime {
         Ok(Self {
             column,
             frame_chain,
+            frame_tail,
             frame,
             width,
             state_size: s,
@@ -280,13 +306,13 @@ impl TractRuntime {
 
 impl Runtime for TractRuntime {
     fn convolutions(&self) -> &'static str {
-        match (&self.column, &self.frame_chain) {
-            (Some(ColumnRunner::Chain(_)), Some(_)) => {
-                "facestream avx512 (column and frame graphs)"
-            }
-            (Some(ColumnRunner::Chain(_)), None) => "facestream avx512 (column graph)",
-            (_, Some(_)) => "facestream avx512 (frame graph)",
-            _ => "library",
+        let column = matches!(self.column, Some(ColumnRunner::Chain(_)));
+        match (column, &self.frame_chain, &self.frame_tail) {
+            (true, Some(_), Some(_)) => "facestream avx512 (column and frame graphs)",
+            (true, Some(_), None) => "facestream avx512 (column graph, frame graph convolutions)",
+            (true, None, _) => "facestream avx512 (column graph)",
+            (false, Some(_), _) => "facestream avx512 (frame graph)",
+            (false, None, _) => "library",
         }
     }
 
@@ -311,7 +337,9 @@ impl Runtime for TractRuntime {
             column,
             frame_states: states(&self.frame)?,
             frame_chain: self.frame_chain.clone(),
+            frame_tail: self.frame_tail.clone(),
             scratch: ChainScratch::default(),
+            tail_scratch: TailScratch::default(),
             runtime: TractRuntimeRef {
                 frame_sizes: self.frame.buckets.iter().map(|(s, _)| *s).collect(),
                 width: self.width,
@@ -355,8 +383,10 @@ pub struct TractBackend {
     /// Present for split models only.
     column: Option<ColumnWorker>,
     frame_chain: Option<Arc<ConvChain>>,
+    frame_tail: Option<Arc<FrameTail>>,
     /// The chains' reused buffers (one chain runs at a time).
     scratch: ChainScratch,
+    tail_scratch: TailScratch,
     frame_states: Vec<TypedSimpleState>,
     runtime: TractRuntimeRef,
     /// Reused input buffers: the column graph's `[1,1,128,K]` transposition, then the
@@ -429,6 +459,26 @@ impl Backend for TractBackend {
         let rt = &self.runtime;
         let (w, s, e) = (rt.width * WINDOW_COLUMNS, rt.state_size, rt.expression);
         assert_eq!(windows.len(), batch * w, "window input size; this is a bug");
+        if let (Some(chain), Some(tail)) = (&self.frame_chain, &self.frame_tail) {
+            // Any batch in one pass: the kernel has no buckets.
+            let c = chain.output_channels();
+            self.staging.resize(batch * c, 0.0);
+            chain.run(
+                windows,
+                batch,
+                &mut self.staging[..batch * c],
+                &mut self.scratch,
+            );
+            tail.run(
+                &self.staging[..batch * c],
+                state,
+                batch,
+                rotation,
+                expression,
+                &mut self.tail_scratch,
+            );
+            return Ok(());
+        }
         let mut done = 0;
         while done < batch {
             let (ix, bucket) = pick(&rt.frame_sizes, batch - done);
@@ -492,6 +542,21 @@ mod tests {
             false => "library",
         };
         assert_eq!(fast.runtime.convolutions(), want);
+        let tail_in_tract = PlanOptions {
+            own_frame_tail: false,
+            ..PlanOptions::default()
+        };
+        let want = match ConvChain::supported() {
+            true => "facestream avx512 (column graph, frame graph convolutions)",
+            false => "library",
+        };
+        assert_eq!(
+            Model::load(folder, &tail_in_tract)
+                .unwrap()
+                .runtime
+                .convolutions(),
+            want
+        );
         let plain = PlanOptions {
             own_convolutions: false,
             ..PlanOptions::default()

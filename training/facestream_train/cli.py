@@ -112,8 +112,10 @@ def main(argv=None) -> int:
     pp.add_argument("--archs", default="gru,static,lstm")
     pp.add_argument("--epochs", type=int, default=12, help="epochs of the CNN+GRU model")
     pp.add_argument("--epochs-other", type=int, default=6, help="epochs of CNN-static and CNN+LSTM")
-    pp.add_argument("--smooth-epochs", type=int, default=2,
-                    help="epochs of the fine-tune with the smoothness term, after the first stage (0: none)")
+    pp.add_argument("--smooth-epochs", type=int, default=0,
+                    help="epochs of a fine-tune with the smoothness term after the first stage (0: none). It cuts "
+                         "held-out jitter 4x but makes the jaw slower on real speech (training/EVALUATION.md), so "
+                         "the shipped model has none")
     pp.add_argument("--smooth-weight", type=float, default=30.0,
                     help="weight of the mean squared frame-to-frame change of the prediction in the fine-tune")
     pp.add_argument("--smooth-lr", type=float, default=3e-4, help="learning rate of the fine-tune")

@@ -273,6 +273,100 @@ impl Conv {
     }
 }
 
+/// e^x, relative error under 3e-7 for x in [-87, 88] (clamped there). Branch-free so
+/// that inside an AVX-512 function a loop of it compiles to 16 lanes at a time; libm's
+/// `expf` is a call per element.
+#[inline(always)]
+fn exp_approx(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 in two parts, so that `n * LN2_HI` is exact.
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    // Taylor to degree 6 on |r| <= ln2/2: the next term is under 1.2e-7.
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+#[inline(always)]
+fn sigmoid_approx(x: f32) -> f32 {
+    1.0 / (1.0 + exp_approx(-x))
+}
+
+#[inline(always)]
+fn tanh_approx(x: f32) -> f32 {
+    1.0 - 2.0 / (exp_approx(2.0 * x) + 1.0)
+}
+
+/// An element-wise activation of the frame graph's tail.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Activation {
+    Tanh,
+    Sigmoid,
+    Relu,
+}
+
+/// `f` on every element of `xs`, 16 at a time (absolute error under 1e-6).
+pub(super) fn activate(f: Activation, xs: &mut [f32]) {
+    assert!(
+        ConvChain::supported(),
+        "activation without AVX-512F; this is a bug"
+    );
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run(f: Activation, xs: &mut [f32]) {
+        match f {
+            Activation::Tanh => xs.iter_mut().for_each(|x| *x = tanh_approx(*x)),
+            Activation::Sigmoid => xs.iter_mut().for_each(|x| *x = sigmoid_approx(*x)),
+            Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
+        }
+    }
+    // SAFETY: AVX-512F checked above.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        run(f, xs)
+    };
+}
+
+/// One step of an ONNX GRU (`linear_before_reset`, gates `[z, r, h]`) for one frame:
+/// `gx = W x + Wb` and `gh = R h + Rb` (3 x hidden each), `prev` the state, `next` the
+/// new one: `z = σ(gx_z + gh_z)`, `r = σ(gx_r + gh_r)`, `n = tanh(gx_h + r ⊙ gh_h)`,
+/// `h' = (1 - z) ⊙ n + z ⊙ h`.
+pub(super) fn gru_gates(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
+    let hidden = prev.len();
+    assert!(
+        gx.len() == 3 * hidden && gh.len() == 3 * hidden && next.len() == hidden,
+        "GRU gates; this is a bug"
+    );
+    assert!(
+        ConvChain::supported(),
+        "GRU without AVX-512F; this is a bug"
+    );
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
+        let h = prev.len();
+        let (xz, xr, xn) = (&gx[..h], &gx[h..2 * h], &gx[2 * h..3 * h]);
+        let (hz, hr, hn) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
+        for j in 0..h {
+            let z = sigmoid_approx(xz[j] + hz[j]);
+            let r = sigmoid_approx(xr[j] + hr[j]);
+            let n = tanh_approx(xn[j] + r * hn[j]);
+            next[j] = (1.0 - z) * n + z * prev[j];
+        }
+    }
+    // SAFETY: AVX-512F checked above; the lengths were checked.
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        run(gx, gh, prev, next)
+    };
+}
+
 /// A [`Conv::dense`] layer on `count` rows of `inputs` floats, one after another, into
 /// `count` rows of [`Conv::row`] floats.
 pub(super) fn dense(c: &Conv, src: &[f32], dst: &mut Vec<f32>, count: usize) {
@@ -1068,5 +1162,34 @@ mod tests {
         let nodes = g.node.len();
         assert!(ConvChain::split_off(g, Axis::Width, 32, 256).is_none());
         assert_eq!(g.node.len(), nodes);
+    }
+
+    #[test]
+    fn the_activations_stay_within_a_millionth_of_libm() {
+        if !ConvChain::supported() {
+            return;
+        }
+        let xs: Vec<f32> = (-40_000..=40_000)
+            .map(|i| i as f32 * 5e-4)
+            .chain([-1e30, -100.0, -88.5, 88.5, 100.0, 1e30, 0.0, -0.0])
+            .collect();
+        for (f, exact) in [
+            (Activation::Tanh, (|x: f32| x.tanh()) as fn(f32) -> f32),
+            (Activation::Sigmoid, |x: f32| 1.0 / (1.0 + (-x).exp())),
+            (Activation::Relu, |x: f32| x.max(0.0)),
+        ] {
+            let mut got = xs.clone();
+            activate(f, &mut got);
+            let worst = got
+                .iter()
+                .zip(&xs)
+                .map(|(g, &x)| (g - exact(x)).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-6, "{f:?}: off by {worst}");
+        }
+        for x in [-87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 50.0, 88.0] {
+            let rel = (exp_approx(x) / x.exp() - 1.0).abs();
+            assert!(rel < 5e-7, "exp({x}): relative error {rel}");
+        }
     }
 }

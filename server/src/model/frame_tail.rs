@@ -22,28 +22,7 @@ use std::collections::HashMap;
 
 use tract_onnx::pb;
 
-use super::conv_chain::{self, floats, int, Conv, ConvChain};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Activation {
-    Tanh,
-    Sigmoid,
-    Relu,
-}
-
-impl Activation {
-    fn apply(self, x: f32) -> f32 {
-        match self {
-            Activation::Tanh => x.tanh(),
-            Activation::Sigmoid => sigmoid(x),
-            Activation::Relu => x.max(0.0),
-        }
-    }
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
+use super::conv_chain::{self, floats, int, Activation, Conv, ConvChain};
 
 #[derive(Debug)]
 enum Op {
@@ -327,7 +306,8 @@ impl FrameTail {
                 Op::Activation { input, output, f } => {
                     let (src, dst) = pair(buffers, *input, *output);
                     dst.clear();
-                    dst.extend(src.iter().map(|&x| f.apply(x)));
+                    dst.extend_from_slice(src);
+                    conv_chain::activate(*f, dst);
                 }
                 Op::Gru {
                     x,
@@ -342,17 +322,14 @@ impl FrameTail {
                     conv_chain::dense(recurrent_layer, &buffers[*h], gh, count);
                     let (prev, next) = pair(buffers, *h, *output);
                     next.resize(count * hidden, 0.0);
-                    let (n3, rows) = (3 * hidden, hidden);
+                    let n3 = 3 * hidden;
                     for b in 0..count {
-                        let (gx, gh) = (&gx[b * n3..(b + 1) * n3], &gh[b * n3..(b + 1) * n3]);
-                        let prev = &prev[b * rows..(b + 1) * rows];
-                        let next = &mut next[b * rows..(b + 1) * rows];
-                        for j in 0..*hidden {
-                            let z = sigmoid(gx[j] + gh[j]);
-                            let r = sigmoid(gx[hidden + j] + gh[hidden + j]);
-                            let n = (gx[2 * hidden + j] + r * gh[2 * hidden + j]).tanh();
-                            next[j] = (1.0 - z) * n + z * prev[j];
-                        }
+                        conv_chain::gru_gates(
+                            &gx[b * n3..(b + 1) * n3],
+                            &gh[b * n3..(b + 1) * n3],
+                            &prev[b * hidden..(b + 1) * hidden],
+                            &mut next[b * hidden..(b + 1) * hidden],
+                        );
                     }
                 }
             }

@@ -1187,7 +1187,9 @@ mod tests {
                 .fold(0.0f32, f32::max);
             assert!(worst < 1e-6, "{f:?}: off by {worst}");
         }
-        for x in [-87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 50.0, 88.0] {
+        for x in [
+            -87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 50.0, 88.0,
+        ] {
             let rel = (exp_approx(x) / x.exp() - 1.0).abs();
             assert!(rel < 5e-7, "exp({x}): relative error {rel}");
         }

@@ -412,7 +412,7 @@ mod tests {
 
     fn signal(n: usize, seed: u32) -> Vec<f32> {
         (0..n)
-            .map(|i| ((i as f32 * 0.013 * (seed + 1) as f32).sin() * 0.4 + (i % 7) as f32 * 0.01))
+            .map(|i| (i as f32 * 0.013 * (seed + 1) as f32).sin() * 0.4 + (i % 7) as f32 * 0.01)
             .collect()
     }
 

@@ -1072,27 +1072,18 @@ mod tests {
 
     #[test]
     fn the_shipped_frame_graph_gives_what_tract_gives_with_its_convolutions_split_off() {
-        use tract_onnx::prelude::*;
+        use super::super::frame_graph_check::{
+            assert_close, by_column, tract_outputs, SHIPPED_FRAME,
+        };
+        use tract_onnx::prelude::Framework;
         if !ConvChain::supported() {
             eprintln!("skipped: no AVX-512F here, the chain is never used");
             return;
         }
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default/frame.onnx");
-        let onnx = tract_onnx::onnx();
         let batch = 3;
-        let plan = |proto: &pb::ModelProto, first: [usize; 4]| {
-            onnx.model_for_proto_model(proto)
-                .unwrap()
-                .with_input_fact(0, f32::fact(first).into())
-                .unwrap()
-                .with_input_fact(1, f32::fact([batch, 256]).into())
-                .unwrap()
-                .into_optimized()
-                .unwrap()
-                .into_runnable()
-                .unwrap()
-        };
-        let whole = onnx.proto_model_for_path(path).unwrap();
+        let whole = tract_onnx::onnx()
+            .proto_model_for_path(SHIPPED_FRAME)
+            .unwrap();
         let mut rest = whole.clone();
         let g = rest.graph.as_mut().unwrap();
         let (chain, name) = ConvChain::split_off(g, Axis::Width, 32, 256).expect("Pool5..Conv8");
@@ -1109,48 +1100,17 @@ mod tests {
         // Features as Conv5 gives them: after a ReLU, so non-negative.
         let feats: Vec<f32> = (0..batch * 256 * 32).map(|_| rnd() + 0.5).collect();
         let state: Vec<f32> = (0..batch * 256).map(|_| rnd()).collect();
-        let run = |p: &std::sync::Arc<TypedSimplePlan>, x: Tensor| {
-            let s = Tensor::from_shape(&[batch, 256], &state).unwrap();
-            p.run(tvec![x.into_tvalue(), s.into_tvalue()])
-                .unwrap()
-                .iter()
-                .map(|t| {
-                    t.try_as_plain_ram()
-                        .unwrap()
-                        .as_slice::<f32>()
-                        .unwrap()
-                        .to_vec()
-                })
-                .collect::<Vec<_>>()
-        };
-        let want = run(
-            &plan(&whole, [batch, 256, 1, 32]),
-            Tensor::from_shape(&[batch, 256, 1, 32], &feats).unwrap(),
-        );
+        let want = tract_outputs(&whole, &[batch, 256, 1, 32], &feats, &state);
         let mut mid = vec![0.0; batch * 256];
-        // The chain takes each window column by column.
-        let mut by_column = vec![0.0; feats.len()];
-        for b in 0..batch {
-            for c in 0..256 {
-                for t in 0..32 {
-                    by_column[(b * 32 + t) * 256 + c] = feats[(b * 256 + c) * 32 + t];
-                }
-            }
-        }
-        chain.run(&by_column, batch, &mut mid, &mut ChainScratch::default());
-        let got = run(
-            &plan(&rest, [batch, 256, 1, 1]),
-            Tensor::from_shape(&[batch, 256, 1, 1], &mid).unwrap(),
+        chain.run(
+            &by_column(&feats, batch),
+            batch,
+            &mut mid,
+            &mut ChainScratch::default(),
         );
+        let got = tract_outputs(&rest, &[batch, 256, 1, 1], &mid, &state);
         assert_eq!(got.len(), 3, "rotation, expression, state");
-        for (g, w) in got.iter().zip(&want) {
-            let worst = g
-                .iter()
-                .zip(w)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
-            assert!(worst < 1e-5, "off by {worst}");
-        }
+        assert_close(&got, &want, 1e-5, "chain + tract's rest");
         // A graph that reads inside the chain keeps it.
         let mut peeking = whole.clone();
         let g = peeking.graph.as_mut().unwrap();

@@ -366,13 +366,14 @@ fn pair(buffers: &mut [Vec<f32>], a: usize, b: usize) -> (&[f32], &mut Vec<f32>)
 #[cfg(test)]
 mod tests {
     use super::super::conv_chain::{Axis, ChainScratch};
+    use super::super::frame_graph_check::{assert_close, by_column, tract_outputs, SHIPPED_FRAME};
     use super::*;
-    use tract_onnx::prelude::*;
-
-    const FRAME: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default/frame.onnx");
+    use tract_onnx::prelude::Framework;
 
     fn shipped() -> pb::ModelProto {
-        tract_onnx::onnx().proto_model_for_path(FRAME).unwrap()
+        tract_onnx::onnx()
+            .proto_model_for_path(SHIPPED_FRAME)
+            .unwrap()
     }
 
     fn names(g: &pb::GraphProto) -> (Vec<String>, Vec<String>) {
@@ -405,47 +406,14 @@ mod tests {
         for batch in [1usize, 3, 17] {
             let feats: Vec<f32> = (0..batch * 256 * 32).map(|_| rnd() + 0.5).collect();
             let state: Vec<f32> = (0..batch * 256).map(|_| rnd()).collect();
-            let plan = tract_onnx::onnx()
-                .model_for_proto_model(&whole)
-                .unwrap()
-                .with_input_fact(0, f32::fact([batch, 256, 1, 32]).into())
-                .unwrap()
-                .with_input_fact(1, f32::fact([batch, 256]).into())
-                .unwrap()
-                .into_optimized()
-                .unwrap()
-                .into_runnable()
-                .unwrap();
-            let want: Vec<Vec<f32>> = plan
-                .run(tvec![
-                    Tensor::from_shape(&[batch, 256, 1, 32], &feats)
-                        .unwrap()
-                        .into_tvalue(),
-                    Tensor::from_shape(&[batch, 256], &state)
-                        .unwrap()
-                        .into_tvalue(),
-                ])
-                .unwrap()
-                .iter()
-                .map(|t| {
-                    t.try_as_plain_ram()
-                        .unwrap()
-                        .as_slice::<f32>()
-                        .unwrap()
-                        .to_vec()
-                })
-                .collect();
-            // The chain takes each window column by column.
-            let mut by_column = vec![0.0; feats.len()];
-            for b in 0..batch {
-                for c in 0..256 {
-                    for t in 0..32 {
-                        by_column[(b * 32 + t) * 256 + c] = feats[(b * 256 + c) * 32 + t];
-                    }
-                }
-            }
+            let want = tract_outputs(&whole, &[batch, 256, 1, 32], &feats, &state);
             let mut mid = vec![0.0; batch * 256];
-            chain.run(&by_column, batch, &mut mid, &mut ChainScratch::default());
+            chain.run(
+                &by_column(&feats, batch),
+                batch,
+                &mut mid,
+                &mut ChainScratch::default(),
+            );
             let (mut rot, mut expr, mut st) =
                 (vec![0.0; batch * 3], vec![0.0; batch * 46], state.clone());
             tail.run(
@@ -456,18 +424,7 @@ mod tests {
                 &mut expr,
                 &mut TailScratch::default(),
             );
-            for (name, got, want) in [
-                ("rotation", &rot, &want[0]),
-                ("expression", &expr, &want[1]),
-                ("state", &st, &want[2]),
-            ] {
-                let worst = got
-                    .iter()
-                    .zip(want)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0.0f32, f32::max);
-                assert!(worst < 1e-5, "batch {batch}, {name}: off by {worst}");
-            }
+            assert_close(&[rot, expr, st], &want, 1e-5, &format!("batch {batch}"));
         }
     }
 

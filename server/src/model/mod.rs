@@ -12,6 +12,8 @@
 //! spectrogram) and calls [`Backend::frames`] on windows assembled from it.
 
 pub mod conv_chain;
+#[cfg(test)]
+mod frame_graph_check;
 pub mod frame_tail;
 pub mod manifest;
 #[cfg(feature = "ort")]

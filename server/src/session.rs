@@ -252,7 +252,8 @@ pub struct Session {
     resampler: Resampler,
     columns: ColumnStream,
     /// The engine step, present between frames (it travels to the engine and back).
-    /// Made at the first frame: an idle session holds no ring (32 KiB for a split model).
+    /// Made at the first frame: an idle session holds no ring (21 KiB for a split model
+    /// at 30 fps).
     step: Option<Step>,
     next_frame: u64,
     /// 44.1 kHz samples emitted by the resampler so far.

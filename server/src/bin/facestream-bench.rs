@@ -282,14 +282,12 @@ fn main() -> anyhow::Result<()> {
         .into_iter()
         .next()
         .expect("discover returns at least one");
-    let split = Arc::new(Model::load(&folder, &PlanOptions::default())?);
-    let window = Arc::new(Model::load(
-        &folder,
-        &PlanOptions {
-            force_window: true,
-            ..PlanOptions::default()
-        },
-    )?);
+    let load = |options: PlanOptions| Model::load(&folder, &options).map(Arc::new);
+    let split = load(PlanOptions::default())?;
+    let window = load(PlanOptions {
+        force_window: true,
+        ..PlanOptions::default()
+    })?;
     let (peak, isa) = fma_peak();
     println!(
         "model {} ({}), one inference thread; fp32 peak of one core: {peak:.1} GFLOP/s ({isa})",
@@ -297,20 +295,14 @@ fn main() -> anyhow::Result<()> {
         folder.display()
     );
     anyhow::ensure!(args.rounds >= 1, "--rounds must be at least 1");
-    let tract_columns = Arc::new(Model::load(
-        &folder,
-        &PlanOptions {
-            own_convolutions: false,
-            ..PlanOptions::default()
-        },
-    )?);
-    let tail_in_tract = Arc::new(Model::load(
-        &folder,
-        &PlanOptions {
-            own_frame_tail: false,
-            ..PlanOptions::default()
-        },
-    )?);
+    let tract_columns = load(PlanOptions {
+        own_convolutions: false,
+        ..PlanOptions::default()
+    })?;
+    let tail_in_tract = load(PlanOptions {
+        own_frame_tail: false,
+        ..PlanOptions::default()
+    })?;
     let mut baseline_dylib: Option<PathBuf> = None;
     let mut ort_models: Option<(Arc<Model>, Arc<Model>)> = None;
     // rounds[r] = (this round's peak, its rows in table order).

@@ -300,7 +300,9 @@ impl Resampler {
         (out.len() - start) as u64
     }
 
-    /// Resamples `input`, appending every 44.1 kHz sample it completes to `out`.
+    /// Resamples `input`, appending every 44.1 kHz sample it completes to `out` (the
+    /// tests' shorthand; sessions defer and drain at frame time).
+    #[cfg(test)]
     pub fn push(&mut self, input: &[f32], out: &mut Vec<f32>) {
         self.defer(input);
         self.drain(out);

@@ -303,8 +303,9 @@ impl EngineHandle {
         Step::new(model, &self.shared.models[model], fps)
     }
 
-    /// An empty buffer for a step's `new_columns`, room for a frame's columns reserved;
-    /// the engine takes it back once it has used the columns.
+    /// An empty buffer for a step's `new_columns`: one the engine took back from an
+    /// earlier step (with its room) when there is one, else a new one. The engine takes
+    /// it back once it has used the columns.
     pub fn column_buffer(&self) -> Vec<f32> {
         let spare = self
             .shared

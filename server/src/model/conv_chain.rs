@@ -822,14 +822,8 @@ unsafe fn tile<const T: usize>(
 
 #[cfg(test)]
 mod tests {
+    use super::super::frame_graph_check::rng;
     use super::*;
-
-    fn rng(mut seed: u32) -> impl FnMut() -> f32 {
-        move || {
-            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
-            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        }
-    }
 
     /// A conv node with random weights, added to `g` as initializers.
     fn conv_node(
@@ -1073,7 +1067,7 @@ mod tests {
     #[test]
     fn the_shipped_frame_graph_gives_what_tract_gives_with_its_convolutions_split_off() {
         use super::super::frame_graph_check::{
-            assert_close, by_column, tract_outputs, SHIPPED_FRAME,
+            assert_close, chain_output, random_case, tract_outputs, SHIPPED_FRAME,
         };
         use tract_onnx::prelude::Framework;
         if !ConvChain::supported() {
@@ -1096,18 +1090,9 @@ mod tests {
             .count();
         assert_eq!((convs, chain.stages.len()), (3, 4));
 
-        let mut rnd = rng(5);
-        // Features as Conv5 gives them: after a ReLU, so non-negative.
-        let feats: Vec<f32> = (0..batch * 256 * 32).map(|_| rnd() + 0.5).collect();
-        let state: Vec<f32> = (0..batch * 256).map(|_| rnd()).collect();
+        let (feats, state) = random_case(batch, &mut rng(5));
         let want = tract_outputs(&whole, &[batch, 256, 1, 32], &feats, &state);
-        let mut mid = vec![0.0; batch * 256];
-        chain.run(
-            &by_column(&feats, batch),
-            batch,
-            &mut mid,
-            &mut ChainScratch::default(),
-        );
+        let mid = chain_output(&chain, &feats, batch);
         let got = tract_outputs(&rest, &[batch, 256, 1, 1], &mid, &state);
         assert_eq!(got.len(), 3, "rotation, expression, state");
         assert_close(&got, &want, 1e-5, "chain + tract's rest");

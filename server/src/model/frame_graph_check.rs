@@ -3,6 +3,8 @@
 
 use tract_onnx::prelude::*;
 
+use super::conv_chain::{ChainScratch, ConvChain};
+
 /// The default model's frame graph.
 pub const SHIPPED_FRAME: &str =
     concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default/frame.onnx");
@@ -45,8 +47,36 @@ pub fn tract_outputs(
     .collect()
 }
 
+/// Uniform floats in [-0.5, 0.5), the same from a seed every run.
+pub fn rng(mut seed: u32) -> impl FnMut() -> f32 {
+    move || {
+        seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+        (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+    }
+}
+
+/// `batch` random windows `[batch, 256, 1, 32]` of features as Conv5 gives them (after a
+/// ReLU, so non-negative), then `batch` random states.
+pub fn random_case(batch: usize, rnd: &mut impl FnMut() -> f32) -> (Vec<f32>, Vec<f32>) {
+    let features = (0..batch * 256 * 32).map(|_| rnd() + 0.5).collect();
+    let state = (0..batch * 256).map(|_| rnd()).collect();
+    (features, state)
+}
+
+/// `chain` on windows `[batch, 256, 1, 32]`: Conv8's output, `[batch, 256]`.
+pub fn chain_output(chain: &ConvChain, features: &[f32], batch: usize) -> Vec<f32> {
+    let mut out = vec![0.0; batch * 256];
+    chain.run(
+        &by_column(features, batch),
+        batch,
+        &mut out,
+        &mut ChainScratch::default(),
+    );
+    out
+}
+
 /// Windows `[batch, 256, 1, 32]` as the chain takes them: column by column.
-pub fn by_column(features: &[f32], batch: usize) -> Vec<f32> {
+fn by_column(features: &[f32], batch: usize) -> Vec<f32> {
     let mut out = vec![0.0; features.len()];
     for b in 0..batch {
         for c in 0..256 {

@@ -365,8 +365,10 @@ fn pair(buffers: &mut [Vec<f32>], a: usize, b: usize) -> (&[f32], &mut Vec<f32>)
 
 #[cfg(test)]
 mod tests {
-    use super::super::conv_chain::{Axis, ChainScratch};
-    use super::super::frame_graph_check::{assert_close, by_column, tract_outputs, SHIPPED_FRAME};
+    use super::super::conv_chain::Axis;
+    use super::super::frame_graph_check::{
+        assert_close, chain_output, random_case, rng, tract_outputs, SHIPPED_FRAME,
+    };
     use super::*;
     use tract_onnx::prelude::Framework;
 
@@ -398,22 +400,11 @@ mod tests {
         let (inputs, outputs) = names(g);
         let tail = FrameTail::from_graph(g, &inputs, &outputs, 256, 256).expect("a GRU tail");
         assert_eq!(tail.output_widths(), (3, 46));
-        let mut seed = 11u32;
-        let mut rnd = move || {
-            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
-            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
-        };
+        let mut rnd = rng(11);
         for batch in [1usize, 3, 17] {
-            let feats: Vec<f32> = (0..batch * 256 * 32).map(|_| rnd() + 0.5).collect();
-            let state: Vec<f32> = (0..batch * 256).map(|_| rnd()).collect();
+            let (feats, state) = random_case(batch, &mut rnd);
             let want = tract_outputs(&whole, &[batch, 256, 1, 32], &feats, &state);
-            let mut mid = vec![0.0; batch * 256];
-            chain.run(
-                &by_column(&feats, batch),
-                batch,
-                &mut mid,
-                &mut ChainScratch::default(),
-            );
+            let mid = chain_output(&chain, &feats, batch);
             let (mut rot, mut expr, mut st) =
                 (vec![0.0; batch * 3], vec![0.0; batch * 46], state.clone());
             tail.run(

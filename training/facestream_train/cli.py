@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -15,6 +17,11 @@ import torch
 
 from . import corpus, evaluate, export, features, vectors
 from .train import load_trained, train
+
+
+# The fine-tune's smoothness weight, chosen on held-out jitter and on real recorded speech
+# (training/EVALUATION.md).
+SMOOTH_WEIGHT = 60.0
 
 
 def log(msg: str) -> None:
@@ -30,7 +37,25 @@ def speech_sample() -> np.ndarray | None:
         return None
 
 
+def loss_description(velocity_weight: float, smooth, sigma: float | None) -> str:
+    """The manifest's account of a model's loss, stage by stage."""
+    text = "stage 1: squared error (paper eq. 3)"
+    if velocity_weight > 0:
+        text += f" + {velocity_weight:g} x squared error of frame-to-frame differences against the teacher's"
+    if smooth is not None:
+        text += f"; stage 2 (fine-tune, {smooth.smooth_epochs} epochs): squared error + {smooth.smooth_weight:g} x mean squared frame-to-frame change of the prediction"
+        if smooth.smooth_where == "steady":
+            text += f", each change weighted by exp(-|dL| / {sigma:.5f}), L the mean of the window's newest 4 feature columns"
+    return text
+
+
 def pipeline(args) -> int:
+    known = ("gru", "static", "lstm")
+    for flag, value in (("--archs", args.archs), ("--smooth-archs", args.smooth_archs)):
+        unknown = [a for a in value.split(",") if a and a not in known]
+        if unknown:
+            log(f"{flag}: unknown architecture(s) {', '.join(unknown)} (known: {', '.join(known)})")
+            return 2
     work = Path(args.work)
     cdir = work / "corpus"
     torch.set_num_threads(args.threads)
@@ -46,16 +71,27 @@ def pipeline(args) -> int:
     index, records = corpus.load(cdir)
     epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
     minutes = {"gru": args.minutes, "static": args.minutes_other, "lstm": args.minutes_other}
+    # The paper trains every architecture on squared error alone (eq. 3). The recurrent
+    # models also get the velocity term: it teaches them the teacher's motion, which
+    # they can carry in their state. A static model cannot, and the term only costs it
+    # accuracy (held-out 0.01382 with it, 0.01327 without), so CNN-static is trained
+    # as the paper trains it.
+    velocity = {"gru": args.velocity_weight, "lstm": args.velocity_weight, "static": args.static_velocity_weight}
+    smooth_archs = [a for a in args.smooth_archs.split(",") if a] if args.smooth_epochs > 0 else []
     nets, runs, stage1 = {}, {}, {}
     for arch in args.archs.split(","):
-        run = train(arch, cdir, work / "runs" / arch, epochs=epochs[arch], seed=args.seed,
+        run = train(arch, cdir, work / "runs" / arch, epochs=epochs[arch], seed=args.seed, velocity_weight=velocity[arch],
                     max_utterances=args.max_utterances, max_minutes=minutes[arch], progress=log)
         run["stage1"] = run["state"]
-        if args.smooth_epochs > 0:
+        if arch in smooth_archs:
             stage1[arch] = run["net"]
+            # No dropout in the fine-tune: the smoothness term would read dropout's
+            # frame-to-frame noise as motion to damp, and the model would come out
+            # stiffer than the weight asks for.
             run2 = train(arch, cdir, work / "runs" / f"{arch}-smooth", epochs=args.smooth_epochs, seed=args.seed,
-                         lr=args.smooth_lr, velocity_weight=0.0, smooth_weight=args.smooth_weight,
-                         init=work / "runs" / arch, max_utterances=args.max_utterances, progress=log)
+                         lr=args.smooth_lr, dropout=0.0, velocity_weight=0.0, smooth_weight=args.smooth_weight,
+                         smooth_where=args.smooth_where, init=work / "runs" / arch,
+                         max_utterances=args.max_utterances, progress=log)
             run = {**run2, "stage1": run["state"]}
         nets[arch], runs[arch] = run["net"], run
     log("evaluating")
@@ -76,19 +112,19 @@ def pipeline(args) -> int:
                 "data": "synthetic RAVDESS-shaped corpus (flite + espeak-ng voices, rule-based face teacher); see training/README.md",
                 "corpus_seed": index["seed"], "seed": args.seed, "utterances": runs[arch]["train_utterances"],
                 "train_frames": runs[arch]["train_frames"], "corpus_minutes": round(audio_min, 2),
-                "epochs": runs[arch]["stage1"]["epoch"], "fine_tune_epochs": args.smooth_epochs,
-                "train_seconds": round(runs[arch]["stage1"]["seconds"] + (runs[arch]["state"]["seconds"] if args.smooth_epochs > 0 else 0), 1),
-                "loss": "stage 1: squared error + 1.0 x squared error of frame-to-frame differences against the teacher's"
-                        + (f"; stage 2 (fine-tune): squared error + {args.smooth_weight:g} x mean squared frame-to-frame change of the prediction"
-                           if args.smooth_epochs > 0 else ""),
-                "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if args.smooth_epochs > 0 else ""),
+                "epochs": runs[arch]["stage1"]["epoch"], "fine_tune_epochs": args.smooth_epochs if arch in smooth_archs else 0,
+                "train_seconds": round(runs[arch]["stage1"]["seconds"] + (runs[arch]["state"]["seconds"] if arch in smooth_archs else 0), 1),
+                "loss": loss_description(velocity[arch], args if arch in smooth_archs else None,
+                                         runs[arch]["state"].get("steady_sigma")),
+                "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if arch in smooth_archs else ""),
                 "batches": "4 crops of 64 frames", "architecture": arch,
+                "machine": f"{os.cpu_count()} cores ({platform.machine()}), {args.threads} torch threads, torch {torch.__version__}",
                 "held_out_actors": list(corpus.HELD_OUT), "command": "PYTHONPATH=training python3 -m facestream_train " + " ".join(sys.argv[1:]),
             },
             "evaluation": {"held_out": test[arch], "train": {k: trainerr[arch][k] for k in ("expression_mse", "rotation_mse", "jitter")},
                            "teacher_jitter": test["teacher_jitter"],
                            **({"held_out_stage1": {k: test1[arch][k] for k in ("expression_mse", "rotation_mse", "jitter", "excess_jitter")}}
-                              if test1 else {})},
+                              if test1 and arch in test1 else {})},
         }
         export.export(net, out, name, extra)
         parity = export.check(net, out)
@@ -112,12 +148,18 @@ def main(argv=None) -> int:
     pp.add_argument("--archs", default="gru,static,lstm")
     pp.add_argument("--epochs", type=int, default=12, help="epochs of the CNN+GRU model")
     pp.add_argument("--epochs-other", type=int, default=6, help="epochs of CNN-static and CNN+LSTM")
-    pp.add_argument("--smooth-epochs", type=int, default=0,
-                    help="epochs of a fine-tune with the smoothness term after the first stage (0: none). It cuts "
-                         "held-out jitter 4x but makes the jaw slower on real speech (training/EVALUATION.md), so "
-                         "the shipped model has none")
-    pp.add_argument("--smooth-weight", type=float, default=30.0,
+    pp.add_argument("--velocity-weight", type=float, default=1.0,
+                    help="stage 1 of the recurrent models: weight of the squared error of frame-to-frame differences")
+    pp.add_argument("--static-velocity-weight", type=float, default=0.0,
+                    help="the same for CNN-static (0: the paper's loss, which gives it its best held-out error)")
+    pp.add_argument("--smooth-epochs", type=int, default=5,
+                    help="epochs of a fine-tune with the smoothness term after stage 1 (0: none)")
+    pp.add_argument("--smooth-archs", default="gru", help="architectures that get the fine-tune (comma-separated)")
+    pp.add_argument("--smooth-weight", type=float, default=SMOOTH_WEIGHT,
                     help="weight of the mean squared frame-to-frame change of the prediction in the fine-tune")
+    pp.add_argument("--smooth-where", choices=["steady", "everywhere"], default="steady",
+                    help="steady: damp motion where the audio holds, not where it changes (keeps the jaw in step "
+                         "with real speech); everywhere: every frame alike")
     pp.add_argument("--smooth-lr", type=float, default=3e-4, help="learning rate of the fine-tune")
     pp.add_argument("--minutes", type=float, default=None, help="training time budget of CNN+GRU")
     pp.add_argument("--minutes-other", type=float, default=None, help="training time budget of the others")

@@ -82,7 +82,8 @@ def tables(test: dict, train: dict, stage1: dict | None = None) -> str:
               "| model | train expr MSE | held-out expr MSE | held-out rotation MSE | jitter (mean abs dw/frame) | excess jitter |",
               "|---|---|---|---|---|---|"]
     for a in archs:
-        lines.append(f"| {names[a]} | {train[a]['expression_mse']:.5f} | {test[a]['expression_mse']:.5f} | "
+        label = f"{names[a]}, fine-tuned" if stage1 and a in stage1 else names[a]
+        lines.append(f"| {label} | {train[a]['expression_mse']:.5f} | {test[a]['expression_mse']:.5f} | "
                      f"{test[a]['rotation_mse']:.6f} | {test[a]['jitter']:.5f} | {test[a]['excess_jitter']:.5f} |")
     if stage1:
         for a in archs:
@@ -90,4 +91,11 @@ def tables(test: dict, train: dict, stage1: dict | None = None) -> str:
                 lines.append(f"| {names[a]}, stage 1 only | | {stage1[a]['expression_mse']:.5f} | "
                              f"{stage1[a]['rotation_mse']:.6f} | {stage1[a]['jitter']:.5f} | {stage1[a]['excess_jitter']:.5f} |")
     lines.append(f"| teacher (targets) | | | | {test['teacher_jitter']:.5f} | 0 |")
+    if "gru" in test and "static" in test:
+        g, st = test["gru"], test["static"]
+        ratio = g["jitter"] / max(st["jitter"], 1e-12)
+        met = g["expression_mse"] < st["expression_mse"] and ratio <= 1 / 3
+        lines += ["", f"CNN+GRU against CNN-static, held out: expression MSE {g['expression_mse']:.5f} against "
+                      f"{st['expression_mse']:.5f}, jitter {ratio:.2f} of CNN-static's (the bar: lower MSE and at most "
+                      f"a third of the jitter): {'met' if met else 'not met'}"]
     return "\n".join(lines)

@@ -13,11 +13,18 @@ frame-to-frame differences:
 - `velocity_weight`: squared error between the predicted and the teacher's differences;
 - `smooth_weight`: the squared predicted differences themselves. Much of the teacher's
   frame-to-frame motion cannot be predicted from the audio (excess jitter is larger than
-  the teacher's own), and a model that tries follows it with noise. This term makes the
-  model move only where the audio says it should.
-The pipeline trains in two stages: squared error + velocity term from scratch, then a
-short fine-tune (`init`) with squared error + smoothness term. Adam(W). A checkpoint is
-written after every epoch and a run resumes from it.
+  the teacher's own), and a model that tries follows it with noise. With
+  `smooth_where="steady"` each difference is weighted by how steady the audio is there,
+  `exp(-|dL| / sigma)`, where L is the mean of the newest 4 feature columns of a frame's
+  window and sigma the median |dL| of the training set: motion is damped where the
+  sound holds (within a vowel, in silence) and left free where it changes (onsets,
+  releases), so the face keeps up with syllables. `"everywhere"` weights every frame
+  alike, which also slows the jaw on real speech (training/EVALUATION.md).
+The pipeline trains in two stages: from scratch (squared error, plus the velocity term
+for the recurrent models), then for the shipped architecture a short fine-tune (`init`)
+with squared error + the smoothness term. Adam(W). A checkpoint is written after every
+epoch and a run resumes from it; a run refuses to resume a checkpoint trained with
+another loss.
 """
 
 from __future__ import annotations
@@ -89,26 +96,65 @@ def init_heads(net: FaceNet, items: list[dict]) -> None:
         net.frame.rotation.weight.mul_(0.1)
 
 
-def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0):
+STEADY_COLUMNS = 4
+
+
+def loudness(cols: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """[B,T]: the mean of the newest `STEADY_COLUMNS` feature columns of each frame's
+    window, from `collate`'s cols [B,1,128,C] and index [B,T,32]."""
+    b, t, _ = index.shape
+    c = cols[:, 0]
+    newest = index[:, :, -STEADY_COLUMNS:].reshape(b, t * STEADY_COLUMNS)
+    g = torch.gather(c, 2, newest.unsqueeze(1).expand(b, c.shape[1], t * STEADY_COLUMNS))
+    return g.reshape(b, c.shape[1], t, STEADY_COLUMNS).mean(dim=(1, 3))
+
+
+def steadiness(cols: torch.Tensor, index: torch.Tensor, sigma: float) -> torch.Tensor:
+    """[B,T-1]: exp(-|dL| / sigma) between consecutive frames: 1 where the sound holds,
+    near 0 where it changes."""
+    loud = loudness(cols, index)
+    return torch.exp(-(loud[:, 1:] - loud[:, :-1]).abs() / sigma)
+
+
+def steadiness_scale(items: list[dict]) -> float:
+    """The median loudness change between consecutive frames of the training set."""
+    changes = []
+    for it in items:
+        cols, index, _, _ = collate([it])
+        loud = loudness(cols, index)[0]
+        changes.append((loud[1:] - loud[:-1]).abs().numpy())
+    return max(float(np.median(np.concatenate(changes))), 1e-6)
+
+
+def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0,
+            steady: torch.Tensor | None = None):
+    """`steady` [B,T-1] (from `steadiness`) weights the smoothness term per frame pair;
+    None weights every pair alike. The term is normalised by the pair count either way,
+    so a weight means the same thing on audio that never changes."""
     pred = torch.cat([rot, expr], dim=2)
     m = mask.unsqueeze(2)
     se = ((pred - targets) ** 2 * m).sum() / (m.sum() * 49)
-    mv = (mask[:, 1:] * mask[:, :-1]).unsqueeze(2)
     dp = pred[:, 1:] - pred[:, :-1]
+    pairs = mask[:, 1:] * mask[:, :-1]
+    mv = pairs.unsqueeze(2)
     if velocity_weight > 0:
         dv = dp - (targets[:, 1:] - targets[:, :-1])
         se = se + velocity_weight * (dv**2 * mv).sum() / (mv.sum() * 49 + 1e-9)
     if smooth_weight > 0:
-        se = se + smooth_weight * (dp**2 * mv).sum() / (mv.sum() * 49 + 1e-9)
+        w = mv if steady is None else (pairs * steady).unsqueeze(2)
+        se = se + smooth_weight * (dp**2 * w).sum() / (mv.sum() * 49 + 1e-9)
     return se
 
 
 def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, lr: float = 1e-3,
           tbptt: int = 50, seed: int = 0, velocity_weight: float = 1.0, dropout: float = 0.1,
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
-          smooth_weight: float = 0.0, init: Path | None = None, progress=print) -> dict:
+          smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
+          progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer)."""
+    if smooth_where not in ("steady", "everywhere"):
+        raise ValueError(f"smooth_where must be 'steady' or 'everywhere', not {smooth_where!r}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     index, records = corpus_mod.load(corpus)
@@ -123,13 +169,23 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
-    state = {"epoch": 0, "history": [], "seconds": 0.0}
+    recipe = {"velocity_weight": velocity_weight, "smooth_weight": smooth_weight,
+              "smooth_where": smooth_where if smooth_weight > 0 else None, "dropout": dropout}
+    state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe}
     if ckpt.exists():
         saved = torch.load(ckpt, weights_only=False)
+        had = saved["state"].get("recipe")
+        if had is not None and had != recipe:
+            raise ValueError(f"{ckpt} was trained with {had}, not {recipe}: resuming would mix two losses; "
+                             "delete that run or train into another folder")
         net.load_state_dict(saved["model"])
         opt.load_state_dict(saved["opt"])
-        state = saved["state"]
+        state = {**saved["state"], "recipe": recipe}
         progress(f"train {arch} ({out.name}): resuming after epoch {state['epoch']}")
+    sigma = None
+    if smooth_weight > 0 and smooth_where == "steady":
+        sigma = state.setdefault("steady_sigma", steadiness_scale(items))
+        progress(f"train {arch} ({out.name}): smoothness weighted by steadiness, sigma {sigma:.5f}")
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), last_epoch=state["epoch"] - 1) \
         if state["epoch"] else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
     for epoch in range(state["epoch"], epochs):
@@ -146,7 +202,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         for k, bidx in enumerate(batches):
             cols, idx, targets, mask = collate([crop(items[i], crop_frames, rng) for i in bidx])
             rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
-            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight)
+            steady = steadiness(cols, idx, sigma) if sigma is not None else None
+            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)

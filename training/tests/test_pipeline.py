@@ -28,12 +28,15 @@ def test_small_pipeline_end_to_end(tmp_path):
     assert (tmp_path / "work" / "runs" / "gru-smooth" / "checkpoint.pt").exists()
     tables = (tmp_path / "work" / "EVALUATION.md").read_text()
     assert "Table II" in tables and "CNN+GRU" in tables and "CNN-static" in tables
-    assert "CNN+GRU, stage 1 only" in tables
+    assert "CNN+GRU, stage 1 only" in tables and "CNN+GRU, fine-tuned" in tables
+    assert "CNN+GRU against CNN-static, held out" in tables
+    assert "stage 2 (fine-tune, 1 epochs)" in m["training"]["loss"] and "exp(-|dL|" in m["training"]["loss"]
     v = json.loads((tmp_path / "models" / "default" / "test_vectors.json").read_text())
     assert {s["name"] for s in v["signals"]} >= {"chirp", "bursts"}
 
 
-def test_ravdess_layout_is_read_and_trains(tmp_path):
+def fake_ravdess(tmp_path):
+    """A RAVDESS-layout folder of 4 noise utterances with random targets, converted."""
     root = tmp_path / "ravdess"
     rng = np.random.default_rng(0)
     for actor in (1, 21):
@@ -45,7 +48,11 @@ def test_ravdess_layout_is_read_and_trains(tmp_path):
             wavfile.write(d / f"{stem}.wav", 48000, audio)
             np.save(d / f"{stem}.targets.npy", rng.uniform(0, 1, (30, 49)).astype(np.float32))
     out = tmp_path / "converted"
-    recs = corpus.load_ravdess(root, out)
+    return corpus.load_ravdess(root, out), out
+
+
+def test_ravdess_layout_is_read_and_trains(tmp_path):
+    recs, out = fake_ravdess(tmp_path)
     assert len(recs) == 4
     assert {r.split for r in recs} == {"train", "test"}
     assert {r.emotion for r in recs} == {"neutral", "happy"}
@@ -74,3 +81,42 @@ def test_smoothness_term_is_the_mean_squared_predicted_change():
     a = train.loss_fn(still[0], flick, targets, mask, 0.0, 0.0)
     b = train.loss_fn(still[0], flick, targets, mask, 0.0, 30.0)
     assert torch.isclose(b - a, torch.tensor(30.0 * 0.01 * 46 / 49), rtol=1e-4)
+
+
+def test_steady_weights_damp_motion_only_where_the_sound_holds():
+    import torch
+    t, c = 5, 40
+    # Quiet until column 20, loud after; the windows end at columns 3, 7, 11, 15 (quiet)
+    # and 23 (loud).
+    cols = torch.zeros(1, 1, 128, c)
+    cols[..., 20:] = 0.8
+    index = torch.stack([torch.arange(e - 32 + 1, e + 1).clamp(min=0) for e in (3, 7, 11, 15, 23)]).unsqueeze(0)
+    w = train.steadiness(cols, index, sigma=0.01)
+    assert w.shape == (1, t - 1)
+    assert torch.allclose(w[0, :3], torch.ones(3)) and w[0, 3] < 1e-6
+
+    targets, mask = torch.zeros(1, t, 49), torch.ones(1, t)
+    rot = torch.zeros(1, t, 3)
+    flick = torch.tensor([0.5, 0.6, 0.5, 0.6, 0.5]).view(1, t, 1).expand(1, t, 46)
+    base = train.loss_fn(rot, flick, targets, mask, 0.0, 0.0)
+    everywhere = train.loss_fn(rot, flick, targets, mask, 0.0, 30.0)
+    steady = train.loss_fn(rot, flick, targets, mask, 0.0, 30.0, w)
+    # Three of the four changes are where the sound holds: three quarters of the term.
+    assert torch.isclose(steady - base, 0.75 * (everywhere - base), rtol=1e-4)
+    assert torch.isclose(train.loss_fn(rot, flick, targets, mask, 0.0, 30.0, torch.ones(1, t - 1)), everywhere)
+
+
+def test_a_run_does_not_resume_a_checkpoint_trained_with_another_loss(tmp_path):
+    _, out = fake_ravdess(tmp_path)
+    quiet = dict(batch_size=2, progress=lambda m: None)
+    train.train("static", out, tmp_path / "run", epochs=1, velocity_weight=0.0, **quiet)
+    with pytest.raises(ValueError, match="resuming would mix two losses"):
+        train.train("static", out, tmp_path / "run", epochs=2, velocity_weight=1.0, **quiet)
+    run = train.train("static", out, tmp_path / "run", epochs=2, velocity_weight=0.0, **quiet)
+    assert run["state"]["epoch"] == 2
+
+
+def test_unknown_architectures_are_refused_before_any_work(tmp_path, capsys):
+    rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--archs", "gru,cnn", "--small"])
+    assert rc == 2 and not (tmp_path / "work").exists()
+    assert "unknown architecture(s) cnn" in capsys.readouterr().err

@@ -109,20 +109,21 @@ def loudness(cols: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return g.reshape(b, c.shape[1], t, STEADY_COLUMNS).mean(dim=(1, 3))
 
 
+def loudness_change(cols: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """[B,T-1]: |dL| between consecutive frames."""
+    loud = loudness(cols, index)
+    return (loud[:, 1:] - loud[:, :-1]).abs()
+
+
 def steadiness(cols: torch.Tensor, index: torch.Tensor, sigma: float) -> torch.Tensor:
     """[B,T-1]: exp(-|dL| / sigma) between consecutive frames: 1 where the sound holds,
     near 0 where it changes."""
-    loud = loudness(cols, index)
-    return torch.exp(-(loud[:, 1:] - loud[:, :-1]).abs() / sigma)
+    return torch.exp(-loudness_change(cols, index) / sigma)
 
 
 def steadiness_scale(items: list[dict]) -> float:
     """The median loudness change between consecutive frames of the training set."""
-    changes = []
-    for it in items:
-        cols, index, _, _ = collate([it])
-        loud = loudness(cols, index)[0]
-        changes.append((loud[1:] - loud[:-1]).abs().numpy())
+    changes = [loudness_change(*collate([it])[:2])[0].numpy() for it in items]
     return max(float(np.median(np.concatenate(changes))), 1e-6)
 
 
@@ -184,7 +185,9 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         progress(f"train {arch} ({out.name}): resuming after epoch {state['epoch']}")
     sigma = None
     if smooth_weight > 0 and smooth_where == "steady":
-        sigma = state.setdefault("steady_sigma", steadiness_scale(items))
+        if "steady_sigma" not in state:
+            state["steady_sigma"] = steadiness_scale(items)
+        sigma = state["steady_sigma"]
         progress(f"train {arch} ({out.name}): smoothness weighted by steadiness, sigma {sigma:.5f}")
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1), last_epoch=state["epoch"] - 1) \
         if state["epoch"] else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))

@@ -206,6 +206,23 @@ pub fn window_only_model(dir: &Path) -> anyhow::Result<PathBuf> {
     Ok(dst)
 }
 
+/// The default model's graphs under another name with a look-ahead of `samples` in its
+/// manifest: the serving side of a look-ahead, tested apart from any trained weights.
+pub fn look_ahead_model(dir: &Path, samples: u64) -> anyhow::Result<PathBuf> {
+    let src = default_model_dir();
+    let dst = dir.join("look-ahead-test");
+    std::fs::create_dir_all(&dst)?;
+    for g in ["column.onnx", "frame.onnx", "window.onnx"] {
+        std::fs::copy(src.join(g), dst.join(g))?;
+    }
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("manifest.json"))?)?;
+    m["name"] = "look-ahead-test".into();
+    m["look_ahead_samples"] = samples.into();
+    std::fs::write(dst.join("manifest.json"), serde_json::to_string_pretty(&m)?)?;
+    Ok(dst)
+}
+
 /// Sends `requests` as one Animate call and collects the responses and the final status
 /// (None when the stream ended cleanly).
 pub async fn grpc_raw(

@@ -129,6 +129,8 @@ pub enum Event {
         model: String,
         channels: Vec<String>,
         fps: f64,
+        /// The model's look-ahead: each frame waits for this much audio past its time.
+        look_ahead_ms: f64,
         resampler_delay_ms: f64,
     },
     Frame(Frame),
@@ -196,6 +198,7 @@ fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
             model: s.model,
             channels: s.channels,
             fps: s.fps,
+            look_ahead_ms: s.look_ahead_ms,
             resampler_delay_ms: s.resampler_delay_ms,
         },
         Kind::Frame(f) => {
@@ -225,6 +228,7 @@ fn from_json(text: &str) -> anyhow::Result<Event> {
             model: v["model"].as_str().unwrap_or_default().into(),
             channels: serde_json::from_value(v["channels"].clone()).unwrap_or_default(),
             fps: f64_of("fps"),
+            look_ahead_ms: f64_of("look_ahead_ms"),
             resampler_delay_ms: f64_of("resampler_delay_ms"),
         },
         "frame" => {

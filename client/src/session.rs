@@ -23,6 +23,8 @@ pub struct SessionOptions {
 pub struct SessionResult {
     pub session_id: Option<String>,
     pub channels: Vec<String>,
+    /// From SessionStarted: the model's look-ahead in milliseconds.
+    pub look_ahead_ms: f64,
     /// The server refused the session (RESOURCE_EXHAUSTED / UNAVAILABLE).
     pub refused: bool,
     pub error: Option<String>,
@@ -66,10 +68,12 @@ pub fn frame_count(samples: u64, rate: u32, fps: f64) -> u64 {
 }
 
 /// Input samples the server needs before it can send frame `t`: its timestamp must be
-/// passed, and the 44.1 kHz window end plus the resampler's delay must be in.
-fn samples_needed(t: u64, rate: u32, fps: f64, resampler_delay_s: f64) -> u64 {
+/// passed, and the 44.1 kHz window end (the model's look-ahead past the frame's time)
+/// plus the resampler's delay must be in.
+fn samples_needed(t: u64, rate: u32, fps: f64, look_ahead_s: f64, resampler_delay_s: f64) -> u64 {
     let owed = (t as f64 * f64::from(rate) / fps).floor() as u64 + 1;
-    let end44 = 128 * (((t as f64 * 44100.0 / fps) + 0.5).floor() as u64 / 128);
+    let look_ahead = (look_ahead_s * 44100.0).round() as u64;
+    let end44 = 128 * (((t as f64 * 44100.0 / fps) + 0.5).floor() as u64 / 128) + look_ahead;
     let window = ((end44 as f64 / 44100.0 + resampler_delay_s) * f64::from(rate)).ceil() as u64;
     owed.max(window)
 }
@@ -135,11 +139,13 @@ pub async fn run(
             Event::Started {
                 session_id,
                 channels,
+                look_ahead_ms,
                 resampler_delay_ms,
                 ..
             } => {
                 result.session_id = Some(session_id);
                 result.channels = channels;
+                result.look_ahead_ms = look_ahead_ms;
                 delay = resampler_delay_ms / 1000.0;
             }
             Event::Frame(f) => {
@@ -175,7 +181,14 @@ pub async fn run(
     for (index, at, server) in &received {
         result.indices.push(*index);
         result.server_latency.push(*server);
-        let need = samples_needed(*index, pcm.rate, opts.config.fps, delay).min(pcm.frames());
+        let need = samples_needed(
+            *index,
+            pcm.rate,
+            opts.config.fps,
+            result.look_ahead_ms / 1000.0,
+            delay,
+        )
+        .min(pcm.frames());
         // The chunk whose end first covers `need` completed this frame's window.
         let pos = sends.partition_point(|(end, _)| *end < need);
         if let Some((_, sent_at)) = sends.get(pos) {

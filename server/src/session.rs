@@ -251,6 +251,9 @@ pub struct Session {
     decoder: PcmDecoder,
     resampler: Resampler,
     columns: ColumnStream,
+    /// The model's look-ahead in 44.1 kHz samples: every window ends this far past its
+    /// frame's time, so every frame waits for this much more audio.
+    look_ahead: u64,
     /// The engine step, present between frames (it travels to the engine and back).
     /// Made at the first frame: an idle session holds no ring (21 KiB for a split model
     /// at 30 fps).
@@ -286,6 +289,7 @@ impl Session {
             resampler,
             // Columns up to 0 are silence, which the step's ring supplies.
             columns: ColumnStream::new(Arc::clone(&model.stft), 1),
+            look_ahead: model.manifest.look_ahead_samples,
             step: None,
             next_frame: 0,
             resampled: 0,
@@ -322,7 +326,8 @@ impl Session {
         });
     }
 
-    /// End of audio: flush the resampler and pad silence to the last owed frame's window.
+    /// End of audio: flush the resampler and pad silence to the last owed frame's window
+    /// (look-ahead included: past the audio, the model sees silence).
     pub fn end(&mut self) {
         self.ended = true;
         SCRATCH.with_borrow_mut(|Scratch { resampled, .. }| {
@@ -333,7 +338,7 @@ impl Session {
         });
         let owed = self.owed();
         if owed > 0 {
-            let need = clock::window_end(owed - 1, self.settings.fps);
+            let need = clock::window_end(owed - 1, self.settings.fps, self.look_ahead);
             let have = self.columns.available();
             if need > have {
                 self.columns.push(&vec![0.0; (need - have) as usize]);
@@ -353,7 +358,7 @@ impl Session {
     /// Whether the next frame can be made now.
     pub fn frame_ready(&self) -> bool {
         self.next_frame < self.owed()
-            && clock::window_end(self.next_frame, self.settings.fps)
+            && clock::window_end(self.next_frame, self.settings.fps, self.look_ahead)
                 <= self.columns.available() + self.resampler.ready()
     }
 
@@ -368,9 +373,9 @@ impl Session {
             );
             Step::new(self.settings.model, &self.model, self.settings.fps)
         });
-        let end = clock::window_end(self.next_frame, self.settings.fps);
+        let end = clock::window_end(self.next_frame, self.settings.fps, self.look_ahead);
         self.pull_audio(end.saturating_sub(self.columns.available()));
-        let last = clock::newest_column(self.next_frame, self.settings.fps);
+        let last = clock::newest_column(self.next_frame, self.settings.fps, self.look_ahead);
         let keep_from = last - WINDOW_COLUMNS as i64 + 1;
         debug_assert!(columns.is_empty());
         step.new_columns = columns;
@@ -537,7 +542,7 @@ where
             model: model.name.clone(),
             channels: Arc::clone(&model.channels),
             fps: session.settings.fps,
-            look_ahead_ms: 0.0,
+            look_ahead_ms: model.look_ahead_ms(),
             resampler_delay_ms: session.resampler.delay_seconds() * 1000.0,
             sample_rate: session.settings.sample_rate,
         }),
@@ -634,5 +639,125 @@ where
             debug_assert_eq!(session.frames_made(), session.owed());
             return Ok(Ok(()));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::PlanOptions;
+
+    /// The default model's graphs with the given look-ahead in its manifest.
+    fn model_with_look_ahead(look_ahead: u64) -> Arc<Model> {
+        let folder =
+            std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default"));
+        let mut model =
+            Model::load(folder, &PlanOptions::default()).expect("the shipped model loads");
+        model.manifest.look_ahead_samples = look_ahead;
+        Arc::new(model)
+    }
+
+    fn session(model: Arc<Model>, bank: &ResamplerBank) -> Session {
+        let settings = Settings {
+            sample_rate: 44_100,
+            encoding: Encoding::S16le,
+            channels: 1,
+            fps: 30.0,
+            model: 0,
+            smoothing: 0.0,
+            label: String::new(),
+        };
+        Session::new(settings, model, bank).unwrap()
+    }
+
+    /// Feeds `total` samples of 44.1 kHz audio in chunks of `chunk`, then ends; returns,
+    /// for each frame, how many input samples had arrived when it became ready (`None`
+    /// for the frames only the end of audio released).
+    fn readiness(look_ahead: u64, total: usize, chunk: usize) -> Vec<Option<usize>> {
+        let bank = ResamplerBank::new();
+        let mut s = session(model_with_look_ahead(look_ahead), &bank);
+        let mut ready_at = vec![];
+        let mut fed = 0;
+        let drain = |s: &mut Session, at: Option<usize>, ready_at: &mut Vec<Option<usize>>| {
+            while s.frame_ready() {
+                let step = s.begin_frame(Vec::new());
+                s.finish_frame(step, Instant::now());
+                ready_at.push(at);
+            }
+        };
+        while fed < total {
+            let n = chunk.min(total - fed);
+            let pcm: Vec<u8> = (0..n)
+                .flat_map(|i| (((fed + i) % 200) as i16 * 50).to_le_bytes())
+                .collect();
+            s.feed(&pcm).unwrap();
+            fed += n;
+            drain(&mut s, Some(fed), &mut ready_at);
+        }
+        s.end();
+        drain(&mut s, None, &mut ready_at);
+        assert_eq!(s.frames_made(), s.owed());
+        ready_at
+    }
+
+    #[test]
+    fn a_look_ahead_model_sends_each_frame_once_its_look_ahead_has_arrived() {
+        let look = 3_840; // 30 hops, 87 ms
+        let total = 44_100 + 1_000; // not a whole number of frames
+        let chunk = 128;
+        for (l, ready) in [
+            (0, readiness(0, total, chunk)),
+            (look, readiness(look, total, chunk)),
+        ] {
+            // Exactly ceil(D * fps) frames, look-ahead or not.
+            assert_eq!(
+                ready.len() as u64,
+                clock::frame_count(total as u64, 44_100, 30.0),
+                "look-ahead {l}"
+            );
+            for (t, at) in ready.iter().enumerate() {
+                let t = t as u64;
+                // The earliest a frame may go: its time has come (it is owed) and its
+                // window, look-ahead included, is in.
+                let due = (clock::window_end(t, 30.0, l) as usize)
+                    .max((t as f64 * 44_100.0 / 30.0).floor() as usize + 1);
+                match at {
+                    Some(at) => {
+                        assert!(
+                            *at >= due,
+                            "look-ahead {l}: frame {t} sent at {at} samples, before {due}"
+                        );
+                        assert!(
+                            *at < due + chunk,
+                            "look-ahead {l}: frame {t} waited past {due} (sent at {at})"
+                        );
+                    }
+                    // Only frames whose window reaches past the audio wait for the end.
+                    None => assert!(
+                        due > total,
+                        "look-ahead {l}: frame {t} (due at {due}) waited for the end"
+                    ),
+                }
+            }
+        }
+        let with = readiness(look, total, chunk);
+        assert_eq!(
+            with[0],
+            Some(look as usize),
+            "the first frame waits for its look-ahead"
+        );
+        // The end of audio releases the frames whose look-ahead reaches past the audio.
+        let flushed = with.iter().filter(|a| a.is_none()).count();
+        assert!(
+            (2..=3).contains(&flushed),
+            "{flushed} frames released by the end of audio"
+        );
+        assert_eq!(
+            readiness(0, total, chunk)
+                .iter()
+                .filter(|a| a.is_none())
+                .count(),
+            0
+        );
     }
 }

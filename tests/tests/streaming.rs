@@ -250,6 +250,53 @@ async fn split_and_window_models_give_the_same_frames() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_look_ahead_model_is_chosen_by_name_and_keeps_the_frame_count() {
+    let dir = tempdir("lookahead");
+    let look = look_ahead_model(&dir, 3_840).unwrap();
+    let models = format!("{},{}", default_model_dir().display(), look.display());
+    let server = TestServer::start(&["--models", &models]).await.unwrap();
+    let wav = espeak_wav(&dir, "My mother bought plums.", 16_000).unwrap();
+    let pcm = audio::read(&wav, None).unwrap();
+    let (rd, fd) = collect(&server.grpc_target(), &pcm, false, false, "").await;
+    let (rg, fg) = collect(&server.grpc_target(), &pcm, false, false, "look-ahead-test").await;
+    let (rw, fw) = collect(&server.ws_target(), &pcm, false, false, "look-ahead-test").await;
+    for (r, f) in [(&rd, &fd), (&rg, &fg), (&rw, &fw)] {
+        check_frames(r, f, &pcm);
+    }
+    assert_eq!(
+        rd.look_ahead_ms, 0.0,
+        "the default model looks no further than the frame"
+    );
+    for r in [&rg, &rw] {
+        assert!(
+            (r.look_ahead_ms - 3_840.0 / 44.1).abs() < 1e-9,
+            "look_ahead_ms {}",
+            r.look_ahead_ms
+        );
+    }
+    for (a, b) in fg.iter().zip(&fw) {
+        assert_eq!(a.weights, b.weights, "gRPC vs WebSocket, frame {}", a.index);
+    }
+    // Same graphs, windows 87 ms later: the frames must differ where the sound changes.
+    let moved = fd
+        .iter()
+        .zip(&fg)
+        .filter(|(a, b)| {
+            a.weights
+                .iter()
+                .zip(&b.weights)
+                .any(|(x, y)| (x - y).abs() > 1e-3)
+        })
+        .count();
+    assert!(
+        moved > fd.len() / 2,
+        "only {moved} of {} frames changed with the look-ahead",
+        fd.len()
+    );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn http_endpoints_and_metrics() {
     let server = TestServer::start(&[]).await.unwrap();
     let pcm = audio::speech_like(16_000, 1.0, 3);

@@ -15,13 +15,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import corpus, evaluate, export, features, vectors
+from . import articulation, corpus, evaluate, export, features, realspeech, vectors
 from .train import load_trained, train
 
 
 # The fine-tune's smoothness weight, chosen on held-out jitter and on real recorded speech
 # (training/EVALUATION.md).
 SMOOTH_WEIGHT = 60.0
+# The squared error's weight on the mouth channels, and the shipped look-ahead model's
+# window shift (98.7 ms): chosen on articulation of held-out real speech (EVALUATION.md).
+MOUTH_WEIGHT = 16.0
+LOOK_AHEAD_SAMPLES = 4352
 
 
 def log(msg: str) -> None:
@@ -37,9 +41,11 @@ def speech_sample() -> np.ndarray | None:
         return None
 
 
-def loss_description(velocity_weight: float, smooth, sigma: float | None) -> str:
+def loss_description(velocity_weight: float, smooth, sigma: float | None, mouth_weight: float = 1.0) -> str:
     """The manifest's account of a model's loss, stage by stage."""
     text = "stage 1: squared error (paper eq. 3)"
+    if mouth_weight != 1.0:
+        text += f", the 13 mouth channels the visemes drive weighted {mouth_weight:g}x the others"
     if velocity_weight > 0:
         text += f" + {velocity_weight:g} x squared error of frame-to-frame differences against the teacher's"
     if smooth is not None:
@@ -49,6 +55,19 @@ def loss_description(velocity_weight: float, smooth, sigma: float | None) -> str
     return text
 
 
+def articulation_logger(sets, look_ahead_samples: int):
+    """An `on_epoch` callback: the articulation of the epoch's model, logged and kept in
+    the run's history."""
+    def on_epoch(net):
+        res = articulation.evaluate(articulation.torch_predictor(net, look_ahead_samples), sets)
+        log("articulation: " + "; ".join(f"{k} closure {v['closure_fraction']:.2f} jaw {v['jaw_fraction']:.2f} "
+                                         f"rounding {v['rounding_fraction']:.2f} jitter {v['jitter_ratio']:.2f}"
+                                         for k, v in res.items() if isinstance(v, dict))
+            + f"; quiet jaw {res['quiet_jaw_open']:.3f}")
+        return {"articulation": res}
+    return on_epoch
+
+
 def pipeline(args) -> int:
     known = ("gru", "static", "lstm")
     for flag, value in (("--archs", args.archs), ("--smooth-archs", args.smooth_archs)):
@@ -56,85 +75,178 @@ def pipeline(args) -> int:
         if unknown:
             log(f"{flag}: unknown architecture(s) {', '.join(unknown)} (known: {', '.join(known)})")
             return 2
+    try:
+        look = features.check_look_ahead(args.look_ahead_samples)
+    except ValueError as e:
+        log(f"--look-ahead-samples: {e}")
+        return 2
     work = Path(args.work)
-    cdir = work / "corpus"
     torch.set_num_threads(args.threads)
     if args.small:
-        actors, per_emotion, silences = [0, corpus.HELD_OUT[0]], 1, 4
+        actors, per_emotion, silences, real_limit = [0, corpus.HELD_OUT[0]], 1, 4, 6
     else:
-        actors, per_emotion, silences = None, args.sentences_per_emotion, 24
-    if not (cdir / "index.json").exists() or args.regenerate:
-        t = time.time()
-        recs = corpus.generate(cdir, seed=args.seed, sentences_per_emotion=per_emotion, actors=actors,
-                               silences=silences, progress=log)
-        log(f"corpus: {len(recs)} utterances, {sum(r.seconds for r in recs) / 60:.1f} min of audio in {time.time() - t:.0f} s")
+        actors, per_emotion, silences, real_limit = None, args.sentences_per_emotion, 24, None
+    cdir = ensure_corpus(work, args.seed, per_emotion, actors, silences, args.regenerate, args.real_copies > 0,
+                         args.real_copies, real_limit)
     index, records = corpus.load(cdir)
+    sets = articulation.corpus_sets(cdir)
     epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
     minutes = {"gru": args.minutes, "static": args.minutes_other, "lstm": args.minutes_other}
-    # The paper trains every architecture on squared error alone (eq. 3). The recurrent
-    # models also get the velocity term: it teaches them the teacher's motion, which
-    # they can carry in their state. A static model cannot, and the term only costs it
-    # accuracy (held-out 0.01382 with it, 0.01327 without), so CNN-static is trained
-    # as the paper trains it.
+    # The paper trains every architecture on squared error alone (eq. 3); the velocity
+    # term (teacher's frame-to-frame change) is optional for the recurrent models and off
+    # by default: it damped the lips (training/EVALUATION.md). CNN-static never gets it.
     velocity = {"gru": args.velocity_weight, "lstm": args.velocity_weight, "static": args.static_velocity_weight}
     smooth_archs = [a for a in args.smooth_archs.split(",") if a] if args.smooth_epochs > 0 else []
+    # (arch, look-ahead, run folder, exported name)
+    jobs = [(arch, 0, arch, args.name if arch == "gru" else f"{args.name}-{arch}") for arch in args.archs.split(",")]
+    if look and "gru" in args.archs.split(","):
+        jobs.insert(1, ("gru", look, f"gru-la{look}", args.look_ahead_name))
     nets, runs, stage1 = {}, {}, {}
-    for arch in args.archs.split(","):
-        run = train(arch, cdir, work / "runs" / arch, epochs=epochs[arch], seed=args.seed, velocity_weight=velocity[arch],
-                    max_utterances=args.max_utterances, max_minutes=minutes[arch], progress=log)
+    for arch, la, run_name, name in jobs:
+        on_epoch = articulation_logger(sets, la) if arch == "gru" else None
+        run = train(arch, cdir, work / "runs" / run_name, epochs=epochs[arch], seed=args.seed, velocity_weight=velocity[arch],
+                    max_utterances=args.max_utterances, max_minutes=minutes[arch], mouth_weight=args.mouth_weight,
+                    look_ahead_samples=la, on_epoch=on_epoch, progress=log)
         run["stage1"] = run["state"]
-        if arch in smooth_archs:
+        if arch in smooth_archs and la == 0:
             stage1[arch] = run["net"]
             # No dropout in the fine-tune: the smoothness term would read dropout's
             # frame-to-frame noise as motion to damp, and the model would come out
             # stiffer than the weight asks for.
             run2 = train(arch, cdir, work / "runs" / f"{arch}-smooth", epochs=args.smooth_epochs, seed=args.seed,
                          lr=args.smooth_lr, dropout=0.0, velocity_weight=0.0, smooth_weight=args.smooth_weight,
-                         smooth_where=args.smooth_where, init=work / "runs" / arch,
-                         max_utterances=args.max_utterances, progress=log)
+                         smooth_where=args.smooth_where, init=work / "runs" / arch, mouth_weight=args.mouth_weight,
+                         max_utterances=args.max_utterances, on_epoch=on_epoch, progress=log)
             run = {**run2, "stage1": run["state"]}
-        nets[arch], runs[arch] = run["net"], run
+        key = arch if la == 0 else f"{arch}-la"
+        nets[key], runs[key] = run["net"], {**run, "look_ahead": la, "name": name, "arch": arch}
     log("evaluating")
-    test = evaluate.evaluate(nets, cdir, "test")
-    trainerr = evaluate.evaluate(nets, cdir, "train")
+    plain = {k: v for k, v in nets.items() if not k.endswith("-la")}
+    test = evaluate.evaluate(plain, cdir, "test")
+    trainerr = evaluate.evaluate(plain, cdir, "train")
     test1 = evaluate.evaluate(stage1, cdir, "test") if stage1 else None
     table = evaluate.tables(test, trainerr, test1)
-    print(table)
-    (work / "EVALUATION.md").write_text(table + "\n")
-    audio_min = sum(r["seconds"] for r in records) / 60
-    for arch, net in nets.items():
-        name = args.name if arch == "gru" else f"{args.name}-{arch}"
-        out = (Path(args.models_out) / name) if arch == "gru" or args.export_all else (work / "export" / name)
+    audio_min = sum(r["seconds"] for r in records if r["split"] == "train") / 60
+    arts = {}
+    for key, net in nets.items():
+        run = runs[key]
+        arch, name, la = run["arch"], run["name"], run["look_ahead"]
+        shipped = arch == "gru" or args.export_all
+        out = (Path(args.models_out) / name) if shipped else (work / "export" / name)
         if out.exists():
             shutil.rmtree(out)
+        held = test.get(key) or evaluate.evaluate({key: net}, cdir, "test", look_ahead_samples=la)[key]
         extra = {
+            "look_ahead_samples": la,
             "training": {
-                "data": "synthetic RAVDESS-shaped corpus (flite + espeak-ng voices, rule-based face teacher); see training/README.md",
-                "corpus_seed": index["seed"], "seed": args.seed, "utterances": runs[arch]["train_utterances"],
-                "train_frames": runs[arch]["train_frames"], "corpus_minutes": round(audio_min, 2),
-                "epochs": runs[arch]["stage1"]["epoch"], "fine_tune_epochs": args.smooth_epochs if arch in smooth_archs else 0,
-                "train_seconds": round(runs[arch]["stage1"]["seconds"] + (runs[arch]["state"]["seconds"] if arch in smooth_archs else 0), 1),
-                "loss": loss_description(velocity[arch], args if arch in smooth_archs else None,
-                                         runs[arch]["state"].get("steady_sigma")),
-                "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if arch in smooth_archs else ""),
+                "data": "synthetic RAVDESS-shaped corpus (flite + espeak-ng voices, rule-based face teacher)"
+                        + (" + real recorded speech (Allison prompts but vm-*, teacher targets from pocketsphinx-aligned phones)"
+                           if "real" in index else "") + "; see training/README.md",
+                "corpus_seed": index["seed"], "seed": args.seed, "utterances": run["train_utterances"],
+                "train_frames": run["train_frames"], "train_minutes": round(audio_min, 2),
+                "real_speech": index.get("real"),
+                "epochs": run["stage1"]["epoch"], "fine_tune_epochs": args.smooth_epochs if arch in smooth_archs and la == 0 else 0,
+                "train_seconds": round(run["stage1"]["seconds"] + (run["state"]["seconds"] if arch in smooth_archs and la == 0 else 0), 1),
+                "loss": loss_description(velocity[arch], args if arch in smooth_archs and la == 0 else None,
+                                         run["state"].get("steady_sigma"), args.mouth_weight),
+                "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if arch in smooth_archs and la == 0 else ""),
                 "batches": "4 crops of 64 frames", "architecture": arch,
                 "machine": f"{os.cpu_count()} cores ({platform.machine()}), {args.threads} torch threads, torch {torch.__version__}",
                 "held_out_actors": list(corpus.HELD_OUT), "command": "PYTHONPATH=training python3 -m facestream_train " + " ".join(sys.argv[1:]),
             },
-            "evaluation": {"held_out": test[arch], "train": {k: trainerr[arch][k] for k in ("expression_mse", "rotation_mse", "jitter")},
+            "evaluation": {"held_out": held,
                            "teacher_jitter": test["teacher_jitter"],
+                           **({"train": {k: trainerr[key][k] for k in ("expression_mse", "rotation_mse", "jitter")}} if key in trainerr else {}),
                            **({"held_out_stage1": {k: test1[arch][k] for k in ("expression_mse", "rotation_mse", "jitter", "excess_jitter")}}
-                              if test1 and arch in test1 else {})},
+                              if test1 and arch in test1 and la == 0 else {})},
         }
         export.export(net, out, name, extra)
         parity = export.check(net, out)
         manifest = json.loads((out / "manifest.json").read_text())
         manifest["evaluation"]["parity"] = parity
+        predict, _ = articulation.onnx_predictor(out)
+        label = f"{name} ({['CNN-static', 'CNN+GRU', 'CNN+LSTM'][['static', 'gru', 'lstm'].index(arch)]}, look-ahead {1000 * la / features.SAMPLE_RATE:.0f} ms)"
+        arts[label] = manifest["evaluation"]["articulation"] = articulation.evaluate(predict, sets)
         export.write_manifest(out, manifest)
-        log(f"exported {arch} to {out}: parity {parity}")
+        log(f"exported {key} to {out}: parity {parity}")
         if arch == "gru":
             vectors.write(out, speech_sample())
             log(f"test vectors written to {out / 'test_vectors.json'}")
+    report = "Articulation (fractions of the teacher's contrast on the same frames)\n\n" + articulation.table(arts) + "\n\n" + table
+    print(report)
+    (work / "EVALUATION.md").write_text(report + "\n")
+    return 0
+
+
+def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int, regenerate: bool,
+                  real: bool, real_copies: int, real_limit: int | None = None) -> Path:
+    """The corpus under `work`: synthetic speech, then (with `real`) the aligned real
+    prompts, each made once and kept."""
+    cdir = work / "corpus"
+    if not (cdir / "index.json").exists() or regenerate:
+        t = time.time()
+        recs = corpus.generate(cdir, seed=seed, sentences_per_emotion=per_emotion, actors=actors,
+                               silences=silences, progress=log)
+        log(f"corpus: {len(recs)} utterances, {sum(r.seconds for r in recs) / 60:.1f} min of audio in {time.time() - t:.0f} s")
+    index, _ = corpus.load(cdir)
+    if real and "real" not in index:
+        prompts, skipped = realspeech.aligned(work / "align", work / "download", progress=log, limit=real_limit)
+        log(f"align: {len(prompts)} prompts aligned, skipped {sum(skipped.values())}: "
+            + ", ".join(f"{v} {k}" for k, v in sorted(skipped.items())))
+        corpus.add_real_speech(cdir, prompts, copies=real_copies, seed=seed, progress=log)
+        index, _ = corpus.load(cdir)
+        index["real"]["aligned_prompts"] = len(prompts)
+        index["real"]["skipped"] = skipped
+        (cdir / "index.json").write_text(json.dumps(index, indent=1))
+        log(f"corpus: real speech {index['real']}")
+    return cdir
+
+
+def articulation_cmd(args) -> int:
+    torch.set_num_threads(args.threads)
+    cdir = ensure_corpus(Path(args.work), args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies)
+    sets = articulation.corpus_sets(cdir)
+    results = {}
+    for folder in args.models:
+        folder = Path(folder)
+        predict, manifest = articulation.onnx_predictor(folder)
+        look = manifest.get("look_ahead_samples", 0)
+        label = f"{manifest['name']} (look-ahead {1000 * look / features.SAMPLE_RATE:.0f} ms)"
+        log(f"articulation: {label}")
+        results[label] = articulation.evaluate(predict, sets)
+        if args.write_manifest:
+            manifest.setdefault("evaluation", {})["articulation"] = results[label]
+            export.write_manifest(folder, manifest)
+    print(articulation.table(results))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+def train_cmd(args) -> int:
+    """One training run with the articulation of every epoch's model in its history."""
+    torch.set_num_threads(args.threads)
+    work = Path(args.work)
+    cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies)
+    look = features.check_look_ahead(args.look_ahead_samples)
+    sets = articulation.corpus_sets(cdir)
+
+    on_epoch = articulation_logger(sets, look)
+
+    corpus_dir = cdir
+    if args.synthetic_only:
+        corpus_dir = work / "corpus-synthetic"
+        if not (corpus_dir / "index.json").exists():
+            corpus_dir.mkdir(parents=True, exist_ok=True)
+            (corpus_dir / "utt").exists() or (corpus_dir / "utt").symlink_to((cdir / "utt").resolve())
+            index, records = corpus.load(cdir)
+            index = {k: v for k, v in index.items() if k != "real"}
+            index["utterances"] = [r for r in records if not r["id"].startswith("real-") or r["split"] != "train"]
+            (corpus_dir / "index.json").write_text(json.dumps(index, indent=1))
+    train(args.arch, corpus_dir, Path(args.out), epochs=args.epochs, seed=args.seed, lr=args.lr,
+          velocity_weight=args.velocity_weight, dropout=args.dropout, mouth_weight=args.mouth_weight,
+          look_ahead_samples=look, max_minutes=args.minutes, on_epoch=on_epoch, progress=log,
+          smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None)
     return 0
 
 
@@ -148,11 +260,19 @@ def main(argv=None) -> int:
     pp.add_argument("--archs", default="gru,static,lstm")
     pp.add_argument("--epochs", type=int, default=12, help="epochs of the CNN+GRU model")
     pp.add_argument("--epochs-other", type=int, default=6, help="epochs of CNN-static and CNN+LSTM")
-    pp.add_argument("--velocity-weight", type=float, default=1.0,
+    pp.add_argument("--velocity-weight", type=float, default=0.0,
                     help="stage 1 of the recurrent models: weight of the squared error of frame-to-frame differences")
+    pp.add_argument("--mouth-weight", type=float, default=MOUTH_WEIGHT,
+                    help="weight of the 13 mouth channels in the squared error, relative to the others")
+    pp.add_argument("--look-ahead-samples", type=int, default=LOOK_AHEAD_SAMPLES,
+                    help="also train and ship a CNN+GRU whose windows end this far past each frame (whole hops of 128, "
+                         "at most 4410 = 100 ms; 0: none)")
+    pp.add_argument("--look-ahead-name", default="lookahead", help="the look-ahead model's name and folder")
+    pp.add_argument("--real-copies", type=int, default=2,
+                    help="augmented copies of each real training prompt in the corpus (0: synthetic speech only)")
     pp.add_argument("--static-velocity-weight", type=float, default=0.0,
                     help="the same for CNN-static (0: the paper's loss, which gives it its best held-out error)")
-    pp.add_argument("--smooth-epochs", type=int, default=5,
+    pp.add_argument("--smooth-epochs", type=int, default=0,
                     help="epochs of a fine-tune with the smoothness term after stage 1 (0: none)")
     pp.add_argument("--smooth-archs", default="gru", help="architectures that get the fine-tune (comma-separated)")
     pp.add_argument("--smooth-weight", type=float, default=SMOOTH_WEIGHT,
@@ -177,7 +297,36 @@ def main(argv=None) -> int:
     pr = sub.add_parser("ravdess", help="convert a RAVDESS-layout folder with tracked targets")
     pr.add_argument("root")
     pr.add_argument("--out", required=True)
+    pa = sub.add_parser("articulation", help="articulation of exported model folders on held-out synthetic and real speech")
+    pa.add_argument("models", nargs="+", help="model folders (manifest.json + ONNX graphs)")
+    pa.add_argument("--work", default="training/work", help="the corpus, alignments and downloads live here")
+    pa.add_argument("--json", help="also write the figures here")
+    pa.add_argument("--write-manifest", action="store_true", help="store the figures in each model's manifest")
+    pt = sub.add_parser("train", help="one training run, scoring articulation after every epoch")
+    pt.add_argument("--work", default="training/work")
+    pt.add_argument("--out", required=True, help="run folder (checkpoint, history.json); a run resumes")
+    pt.add_argument("--arch", default="gru", choices=["gru", "static", "lstm"])
+    pt.add_argument("--epochs", type=int, default=12)
+    pt.add_argument("--minutes", type=float, default=None, help="stop after this much training time")
+    pt.add_argument("--lr", type=float, default=1e-3)
+    pt.add_argument("--dropout", type=float, default=0.1)
+    pt.add_argument("--velocity-weight", type=float, default=1.0)
+    pt.add_argument("--smooth-weight", type=float, default=0.0)
+    pt.add_argument("--mouth-weight", type=float, default=1.0,
+                    help="weight of the mouth channels in the squared error, relative to the others")
+    pt.add_argument("--look-ahead-samples", type=int, default=0, help="window shift, whole hops of 128, at most 4410")
+    pt.add_argument("--synthetic-only", action="store_true", help="train without the real prompts")
+    pt.add_argument("--init", help="start from this run folder's weights")
+    for q in (pa, pt):
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--threads", type=int, default=2)
+        q.add_argument("--sentences-per-emotion", type=int, default=4)
+        q.add_argument("--real-copies", type=int, default=2, help="augmented copies of each real training prompt")
     args = p.parse_args(argv)
+    if args.cmd == "articulation":
+        return articulation_cmd(args)
+    if args.cmd == "train":
+        return train_cmd(args)
     if args.cmd == "pipeline":
         return pipeline(args)
     if args.cmd == "corpus":

@@ -224,7 +224,7 @@ def make_utterance(actor: int, emotion: str, text: str, rng: np.random.Generator
     shifted.append(("pau", shifted[-1][2], total))
     frames = features.frame_count(len(audio), features.SAMPLE_RATE, FPS)
     targets = face_targets(shifted, audio, features.SAMPLE_RATE, emotion, FPS, frames, rng)
-    return audio.astype(np.float32), targets, band, snr
+    return audio.astype(np.float32), targets, band, snr, shifted
 
 
 def make_silence(rng: np.random.Generator, seconds: float):
@@ -234,8 +234,9 @@ def make_silence(rng: np.random.Generator, seconds: float):
     if rng.random() < 0.7:
         audio = rng.standard_normal(n) * 10 ** (rng.uniform(-75, -45) / 20)
     frames = features.frame_count(n, features.SAMPLE_RATE, FPS)
-    targets = face_targets([("pau", 0.0, seconds)], audio, features.SAMPLE_RATE, "neutral", FPS, frames, rng)
-    return audio.astype(np.float32), targets
+    phones = [("pau", 0.0, seconds)]
+    targets = face_targets(phones, audio, features.SAMPLE_RATE, "neutral", FPS, frames, rng)
+    return audio.astype(np.float32), targets, phones
 
 
 def generate(out: Path, seed: int = 0, sentences_per_emotion: int = 4, actors: list[int] | None = None,
@@ -253,8 +254,8 @@ def generate(out: Path, seed: int = 0, sentences_per_emotion: int = 4, actors: l
             picks = rng.choice(len(SENTENCES), size=sentences_per_emotion, replace=False)
             for k, si in enumerate(picks):
                 uid = f"a{a:02d}-{e}-{k}"
-                audio, targets, band, snr = make_utterance(a, e, SENTENCES[si], rng)
-                _save(out, uid, audio, targets)
+                audio, targets, band, snr, phones = make_utterance(a, e, SENTENCES[si], rng)
+                _save(out, uid, audio, targets, phones)
                 records.append(Utterance(uid, a, e, SENTENCES[si], split, ACTORS[a][1], len(audio) / features.SAMPLE_RATE,
                                          len(targets), band, snr))
                 done += 1
@@ -262,17 +263,76 @@ def generate(out: Path, seed: int = 0, sentences_per_emotion: int = 4, actors: l
                     progress(f"corpus: {done}/{total} utterances")
     for k in range(silences):
         uid = f"silence-{k}"
-        audio, targets = make_silence(rng, float(rng.uniform(1.0, 3.0)))
-        _save(out, uid, audio, targets)
+        audio, targets, phones = make_silence(rng, float(rng.uniform(1.0, 3.0)))
+        _save(out, uid, audio, targets, phones)
         records.append(Utterance(uid, -1, "neutral", "", "train" if k % 4 else "test", "none",
                                  len(audio) / features.SAMPLE_RATE, len(targets), 44100, None))
     (out / "index.json").write_text(json.dumps({"seed": seed, "fps": FPS, "utterances": [asdict(r) for r in records]}, indent=1))
     return records
 
 
-def _save(out: Path, uid: str, audio: np.ndarray, targets: np.ndarray) -> None:
+def _save(out: Path, uid: str, audio: np.ndarray, targets: np.ndarray, phones=None) -> None:
+    """`phones` (name, start s, end s) are kept for the articulation evaluation, which
+    scores the face frame by frame against the phone heard at that frame."""
     pcm = np.clip(np.round(audio * 32767), -32768, 32767).astype(np.int16)
-    np.savez(out / "utt" / f"{uid}.npz", audio=pcm, targets=targets)
+    extra = {} if phones is None else {"phones": np.array(json.dumps([list(p) for p in phones]))}
+    np.savez(out / "utt" / f"{uid}.npz", audio=pcm, targets=targets, **extra)
+
+
+def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, progress=print) -> list[Utterance]:
+    """Real recordings with aligned phones (realspeech.aligned) into the corpus at `out`.
+
+    Training prompts go in `copies` times, each copy with its own augmentation (level,
+    silence gaps, noise: the synthetic corpus's; band limits narrower than the recording
+    itself), teacher targets from their aligned phones. Held-out prompts go in once,
+    clean, as the `real_test` split: no training reads them.
+    """
+    from . import realspeech
+    rng = np.random.default_rng(seed + 1)
+    index = json.loads((out / "index.json").read_text())
+    records = [r for r in index["utterances"] if not r["id"].startswith("real-")]
+    added: list[Utterance] = []
+    actor_of = {"allison": 100, "arctic": 101}
+    for k, (prompt, phones) in enumerate(prompts):
+        x, rate = realspeech.read_audio(prompt.path)
+        clean = to_44k(x, rate)
+        for c in range(1 if prompt.held_out else copies):
+            if prompt.held_out:
+                audio, lead, band = clean, 0.0, rate
+                snr = None
+            else:
+                bands = [b for b in (16000, 11025, 8000) if b < rate] + [features.SAMPLE_RATE]
+                audio, lead, band, snr = augment(clean, "neutral", rng, band=int(rng.choice(bands)))
+                band = min(band, rate)
+            total = len(audio) / features.SAMPLE_RATE
+            shifted = [(p, s + lead, e + lead) for p, s, e in phones]
+            if lead > 0:
+                shifted = [("pau", 0.0, lead)] + shifted
+            if shifted[-1][2] < total:
+                shifted.append(("pau", shifted[-1][2], total))
+            frames = features.frame_count(len(audio), features.SAMPLE_RATE, FPS)
+            targets = face_targets(shifted, audio, features.SAMPLE_RATE, "neutral", FPS, frames, rng)
+            uid = f"real-{prompt.source}-{prompt.name.replace('/', '_')}-{c}"
+            _save(out, uid, audio.astype(np.float32), targets, shifted)
+            added.append(Utterance(uid, actor_of[prompt.source], "neutral", prompt.text,
+                                   "real_test" if prompt.held_out else "train", prompt.source, total, frames, band, snr))
+        if (k + 1) % 100 == 0 or k + 1 == len(prompts):
+            progress(f"corpus: {k + 1}/{len(prompts)} real prompts")
+    index["utterances"] = records + [asdict(r) for r in added]
+    train = [r for r in added if r.split == "train"]
+    index["real"] = {"copies": copies, "train_utterances": len(train),
+                     "train_minutes": round(sum(r.seconds for r in train) / 60, 2),
+                     "held_out_utterances": len(added) - len(train),
+                     "held_out_minutes": round(sum(r.seconds for r in added if r.split != "train") / 60, 2)}
+    (out / "index.json").write_text(json.dumps(index, indent=1))
+    return added
+
+
+def load_phones(corpus: Path, uid: str) -> list[tuple[str, float, float]] | None:
+    z = np.load(corpus / "utt" / f"{uid}.npz")
+    if "phones" not in z:
+        return None
+    return [tuple(p) for p in json.loads(str(z["phones"]))]
 
 
 def load(corpus: Path) -> tuple[dict, list[dict]]:

@@ -30,10 +30,10 @@ def predict(net, items):
     return out
 
 
-def evaluate(nets: dict, corpus, split: str = "test") -> dict:
+def evaluate(nets: dict, corpus, split: str = "test", look_ahead_samples: int = 0) -> dict:
     _, records = corpus_mod.load(corpus)
     recs = [r for r in records if r["split"] == split]
-    items = prepare(corpus, recs)
+    items = prepare(corpus, recs, look_ahead_samples)
     result = {}
     teacher_jitter = float(np.mean([np.abs(np.diff(it["targets"][:, 3:], axis=0)).mean() for it in items]))
     for arch, net in nets.items():

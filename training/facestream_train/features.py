@@ -81,13 +81,29 @@ def columns(signal: np.ndarray, first: int, last: int, cfg: FeatureConfig = DEFA
     return scale_power(power, cfg).astype(np.float32)
 
 
-def utterance_columns(signal: np.ndarray, fps: float, frames: int, cfg: FeatureConfig = DEFAULT):
+# The most look-ahead a model may declare (SPEC: at most 100 ms), in 44.1 kHz samples.
+MAX_LOOK_AHEAD_SAMPLES = 4410
+
+
+def check_look_ahead(look_ahead_samples: int, cfg: FeatureConfig = DEFAULT) -> int:
+    """A look-ahead is whole hops (windows stay on the column grid) of at most 100 ms."""
+    if look_ahead_samples < 0 or look_ahead_samples % cfg.hop or look_ahead_samples > MAX_LOOK_AHEAD_SAMPLES:
+        raise ValueError(f"look_ahead_samples {look_ahead_samples}: must be a multiple of {cfg.hop} "
+                         f"from 0 to {MAX_LOOK_AHEAD_SAMPLES} (100 ms)")
+    return look_ahead_samples
+
+
+def utterance_columns(signal: np.ndarray, fps: float, frames: int, cfg: FeatureConfig = DEFAULT,
+                      look_ahead_samples: int = 0):
     """All columns the given frames need, and each frame's window as indices into them.
 
     Returns (cols [C,128], window_index [frames, 32]) so that the 32-column window of
     frame t is cols[window_index[t]]; the column trick of training runs Conv1-5 on cols once.
+    With a look-ahead, frame t's window ends `look_ahead_samples` after its usual end
+    (samples past the signal are silence, as at a session's end).
     """
-    ends = np.array([frame_window_end(t, fps) // cfg.hop for t in range(frames)], dtype=np.int64)
+    shift = check_look_ahead(look_ahead_samples, cfg) // cfg.hop
+    ends = np.array([frame_window_end(t, fps) // cfg.hop + shift for t in range(frames)], dtype=np.int64)
     first = -(cfg.window_columns - 1)
     last = int(ends.max()) if frames else 0
     cols = columns(signal, first, last, cfg)
@@ -95,8 +111,9 @@ def utterance_columns(signal: np.ndarray, fps: float, frames: int, cfg: FeatureC
     return cols, window_index
 
 
-def frame_windows(signal: np.ndarray, fps: float, frames: int, cfg: FeatureConfig = DEFAULT) -> np.ndarray:
+def frame_windows(signal: np.ndarray, fps: float, frames: int, cfg: FeatureConfig = DEFAULT,
+                  look_ahead_samples: int = 0) -> np.ndarray:
     """[frames, 1, 128, 32] windows, the input of window.onnx (frequency x time)."""
-    cols, index = utterance_columns(signal, fps, frames, cfg)
+    cols, index = utterance_columns(signal, fps, frames, cfg, look_ahead_samples)
     win = cols[index]  # [T, 32, 128]
     return np.ascontiguousarray(win.transpose(0, 2, 1)[:, None, :, :])

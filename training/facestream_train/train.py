@@ -41,11 +41,12 @@ from . import features
 from .model import FaceNet
 
 
-def prepare(corpus: Path, records: list[dict]) -> list[dict]:
+def prepare(corpus: Path, records: list[dict], look_ahead_samples: int = 0) -> list[dict]:
     items = []
     for r in records:
         audio, targets = corpus_mod.load_utterance(corpus, r["id"])
-        cols, index = features.utterance_columns(audio, corpus_mod.FPS, len(targets))
+        cols, index = features.utterance_columns(audio, corpus_mod.FPS, len(targets),
+                                                 look_ahead_samples=look_ahead_samples)
         items.append({"id": r["id"], "actor": r["actor"], "emotion": r["emotion"], "cols": cols,
                       "index": index, "targets": targets})
     return items
@@ -127,14 +128,26 @@ def steadiness_scale(items: list[dict]) -> float:
     return max(float(np.median(np.concatenate(changes))), 1e-6)
 
 
+def output_weights(mouth_weight: float) -> torch.Tensor:
+    """[49]: each output's weight in the squared error, normalised to mean 1 (so 1.0
+    everywhere is the paper's eq. 3). `mouth_weight` is the weight of the channels the
+    visemes drive relative to the others."""
+    from .articulation import MOUTH
+    w = torch.ones(49)
+    w[[3 + c for c in MOUTH]] = mouth_weight
+    return w * (49 / w.sum())
+
+
 def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0,
-            steady: torch.Tensor | None = None):
+            steady: torch.Tensor | None = None, weights: torch.Tensor | None = None):
     """`steady` [B,T-1] (from `steadiness`) weights the smoothness term per frame pair;
     None weights every pair alike. The term is normalised by the pair count either way,
-    so a weight means the same thing on audio that never changes."""
+    so a weight means the same thing on audio that never changes. `weights` [49] weight
+    the outputs in the squared error (`output_weights`); None weights them alike."""
     pred = torch.cat([rot, expr], dim=2)
     m = mask.unsqueeze(2)
-    se = ((pred - targets) ** 2 * m).sum() / (m.sum() * 49)
+    w = 1.0 if weights is None else weights
+    se = ((pred - targets) ** 2 * m * w).sum() / (m.sum() * 49)
     dp = pred[:, 1:] - pred[:, :-1]
     pairs = mask[:, 1:] * mask[:, :-1]
     mv = pairs.unsqueeze(2)
@@ -151,7 +164,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           tbptt: int = 50, seed: int = 0, velocity_weight: float = 1.0, dropout: float = 0.1,
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
           smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
-          progress=print) -> dict:
+          mouth_weight: float = 1.0, look_ahead_samples: int = 0, on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer)."""
     if smooth_where not in ("steady", "everywhere"):
@@ -160,7 +173,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     rng = np.random.default_rng(seed)
     index, records = corpus_mod.load(corpus)
     train_recs = [r for r in records if r["split"] == "train"][: max_utterances or None]
-    items = prepare(corpus, train_recs)
+    items = prepare(corpus, train_recs, look_ahead_samples)
     frames_total = sum(len(it["targets"]) for it in items)
     net = FaceNet(arch, dropout=dropout)
     if init is not None:
@@ -171,7 +184,9 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
     recipe = {"velocity_weight": velocity_weight, "smooth_weight": smooth_weight,
-              "smooth_where": smooth_where if smooth_weight > 0 else None, "dropout": dropout}
+              "smooth_where": smooth_where if smooth_weight > 0 else None, "dropout": dropout,
+              "mouth_weight": mouth_weight, "look_ahead_samples": look_ahead_samples}
+    weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe}
     if ckpt.exists():
         saved = torch.load(ckpt, weights_only=False)
@@ -206,7 +221,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
             cols, idx, targets, mask = collate([crop(items[i], crop_frames, rng) for i in bidx])
             rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
             steady = steadiness(cols, idx, sigma) if sigma is not None else None
-            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady)
+            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
@@ -220,6 +235,9 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         state["epoch"] = epoch + 1
         state["seconds"] += dt
         state["history"].append({"epoch": epoch + 1, "loss": total / max(count, 1), "seconds": dt})
+        if on_epoch is not None:
+            net.eval()
+            state["history"][-1].update(on_epoch(net))
         torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
         progress(f"train {arch} ({out.name}): epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} ({dt:.0f} s)")
     (out / "history.json").write_text(json.dumps(state, indent=1))

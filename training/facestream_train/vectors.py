@@ -42,7 +42,8 @@ def make(model_dir: Path, speech: np.ndarray | None, fps: float = 30.0, seed: in
     for name, pcm in signals(np.random.default_rng(seed), speech).items():
         x = pcm.astype(np.float64) / 32768.0
         frames = features.frame_count(len(x), features.SAMPLE_RATE, fps)
-        windows = features.frame_windows(x.astype(np.float32), fps, frames)
+        windows = features.frame_windows(x.astype(np.float32), fps, frames,
+                                         look_ahead_samples=int(manifest.get("look_ahead_samples", 0)))
         state = np.zeros((1, s), np.float32)
         outs = []
         for f in range(frames):

@@ -33,6 +33,19 @@ def test_small_pipeline_end_to_end(tmp_path):
     assert "stage 2 (fine-tune, 1 epochs)" in m["training"]["loss"] and "exp(-|dL|" in m["training"]["loss"]
     v = json.loads((tmp_path / "models" / "default" / "test_vectors.json").read_text())
     assert {s["name"] for s in v["signals"]} >= {"chirp", "bursts"}
+    # The look-ahead model: same network, windows shifted, shipped beside the default.
+    la = json.loads((tmp_path / "models" / "lookahead" / "manifest.json").read_text())
+    assert la["look_ahead_samples"] == 4352 and m["look_ahead_samples"] == 0
+    assert (tmp_path / "models" / "lookahead" / "test_vectors.json").exists()
+    # Articulation on held-out synthetic and real speech, in both manifests and the report.
+    for man in (m, la):
+        art = man["evaluation"]["articulation"]
+        assert {"synthetic", "real", "quiet_jaw_open"} <= set(art)
+        assert art["real"]["utterances"] > 0 and art["real"]["frames_by_class"]["bilabial"] > 0
+        assert {"closure_fraction", "jaw_fraction", "rounding_fraction", "mouth_mse", "jitter_ratio"} <= set(art["real"])
+    assert "Articulation" in tables and "lookahead (CNN+GRU, look-ahead 99 ms)" in tables
+    real = json.loads((tmp_path / "work" / "corpus" / "index.json").read_text())["real"]
+    assert real["train_utterances"] > 0 and real["held_out_utterances"] > 0
 
 
 def fake_ravdess(tmp_path):

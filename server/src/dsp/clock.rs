@@ -1,18 +1,21 @@
 //! Frame timing (SPEC section 2): frame `t` has timestamp `t / fps`, and its window ends
-//! at the hop-grid sample at or before `round(t * 44100 / fps)`. Its newest column is the
-//! one that ends there, so a frame can be made as soon as that sample has arrived.
+//! at the hop-grid sample at or before `round(t * 44100 / fps)`, plus the model's
+//! look-ahead (whole hops; 0 for the default model). Its newest column is the one that
+//! ends there, so a frame can be made as soon as that sample has arrived.
 
 use super::{HOP, SAMPLE_RATE};
 
-/// Exclusive end, in 44.1 kHz samples, of frame `t`'s window.
-pub fn window_end(t: u64, fps: f64) -> u64 {
+/// Exclusive end, in 44.1 kHz samples, of frame `t`'s window for a model that looks
+/// `look_ahead` samples (a multiple of the hop) past the frame's time.
+pub fn window_end(t: u64, fps: f64, look_ahead: u64) -> u64 {
+    debug_assert_eq!(look_ahead % HOP as u64, 0);
     let centre = (t as f64 * f64::from(SAMPLE_RATE) / fps + 0.5).floor() as u64;
-    (centre / HOP as u64) * HOP as u64
+    (centre / HOP as u64) * HOP as u64 + look_ahead
 }
 
 /// Index of the newest column in frame `t`'s window (column `c` ends at sample `128 c`).
-pub fn newest_column(t: u64, fps: f64) -> i64 {
-    (window_end(t, fps) / HOP as u64) as i64
+pub fn newest_column(t: u64, fps: f64, look_ahead: u64) -> i64 {
+    (window_end(t, fps, look_ahead) / HOP as u64) as i64
 }
 
 /// Fewest new columns any frame after the first brings at `fps`. Window ends advance by
@@ -41,7 +44,7 @@ mod tests {
             1.0, 10.0, 11.0, 24.0, 25.0, 29.97, 30.0, 50.0, 59.94, 60.0, 90.0, 120.0,
         ] {
             let least = (1..20_000u64)
-                .map(|t| newest_column(t, fps) - newest_column(t - 1, fps))
+                .map(|t| newest_column(t, fps, 0) - newest_column(t - 1, fps, 0))
                 .min()
                 .unwrap();
             assert!(
@@ -58,17 +61,27 @@ mod tests {
 
     #[test]
     fn window_ends_snap_down_to_the_hop_grid() {
-        assert_eq!(window_end(0, 30.0), 0);
+        assert_eq!(window_end(0, 30.0, 0), 0);
         // 44100 / 30 = 1470 -> 1408 (11 * 128)
-        assert_eq!(window_end(1, 30.0), 1408);
-        assert_eq!(window_end(30, 30.0), 44032);
+        assert_eq!(window_end(1, 30.0, 0), 1408);
+        assert_eq!(window_end(30, 30.0, 0), 44032);
         for t in 0..2000 {
             let exact = t as f64 * 44100.0 / 30.0;
-            let end = window_end(t, 30.0) as f64;
+            let end = window_end(t, 30.0, 0) as f64;
             assert!(
                 end <= exact + 0.5 && exact - end < 128.5,
                 "frame {t}: {end} vs {exact}"
             );
+        }
+    }
+
+    #[test]
+    fn a_look_ahead_shifts_every_window_end_by_itself() {
+        for fps in [24.0, 30.0, 29.97, 60.0] {
+            for t in 0..500 {
+                assert_eq!(window_end(t, fps, 3840), window_end(t, fps, 0) + 3840);
+                assert_eq!(newest_column(t, fps, 3840), newest_column(t, fps, 0) + 30);
+            }
         }
     }
 

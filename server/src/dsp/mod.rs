@@ -24,6 +24,8 @@ pub const FFT_SIZE: usize = 256;
 pub const BINS: usize = 128;
 /// Columns in one frame's window (about 96 ms).
 pub const WINDOW_COLUMNS: usize = 32;
+/// The most look-ahead a model may declare: 100 ms at 44.1 kHz.
+pub const MAX_LOOK_AHEAD_SAMPLES: u64 = 4_410;
 
 /// Samples up to which a stream's buffers grow exactly (0.37 s at 44.1 kHz).
 const EXACT_GROWTH_LIMIT: usize = 16_384;

@@ -561,7 +561,7 @@ mod tests {
             let mut next = 1i64;
             let mut out = vec![0.0; WINDOW_COLUMNS * width];
             for t in 0..400u64 {
-                let last = clock::newest_column(t, fps);
+                let last = clock::newest_column(t, fps, 0);
                 let first = next.max(last - WINDOW_COLUMNS as i64 + 1);
                 let new: Vec<f32> = (first..=last).flat_map(column).collect();
                 next = next.max(last + 1);

@@ -19,6 +19,11 @@ pub struct Manifest {
     pub architecture: Architecture,
     pub features: FeatureSpec,
     pub state_size: usize,
+    /// How far past a frame's usual window end (in 44.1 kHz samples, whole hops, at most
+    /// [`dsp::MAX_LOOK_AHEAD_SAMPLES`]) the model's window reaches: a frame waits for that
+    /// much more audio. 0, the default model's, is the zero look-ahead of the paper.
+    #[serde(default)]
+    pub look_ahead_samples: u64,
     pub outputs: Outputs,
     pub graphs: Graphs,
     /// Training data, seed, time: shown by `/v1/models`, never interpreted.
@@ -144,6 +149,16 @@ impl Manifest {
         if !(f.db_max > f.db_min) || !(f.power_floor > 0.0) {
             return bad("features need db_max > db_min and power_floor > 0".into());
         }
+        if self.look_ahead_samples % dsp::HOP as u64 != 0
+            || self.look_ahead_samples > dsp::MAX_LOOK_AHEAD_SAMPLES
+        {
+            return bad(format!(
+                "look_ahead_samples is {}; it must be a multiple of the hop ({}) from 0 to {} (100 ms)",
+                self.look_ahead_samples,
+                dsp::HOP,
+                dsp::MAX_LOOK_AHEAD_SAMPLES
+            ));
+        }
         let want_state = match self.architecture {
             Architecture::Static => 0,
             Architecture::Gru => 256,
@@ -217,6 +232,53 @@ impl Manifest {
             power_floor: self.features.power_floor,
             db_min: self.features.db_min,
             db_max: self.features.db_max,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The shipped default model's folder with its manifest edited by `edit`.
+    fn folder_with(name: &str, edit: impl FnOnce(&mut serde_json::Value)) -> std::path::PathBuf {
+        let src = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default"));
+        let dst =
+            std::env::temp_dir().join(format!("facestream-manifest-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dst).unwrap();
+        for g in ["column.onnx", "frame.onnx", "window.onnx"] {
+            std::fs::copy(src.join(g), dst.join(g)).unwrap();
+        }
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(src.join("manifest.json")).unwrap())
+                .unwrap();
+        edit(&mut m);
+        std::fs::write(dst.join("manifest.json"), m.to_string()).unwrap();
+        dst
+    }
+
+    #[test]
+    fn look_ahead_is_whole_hops_of_at_most_100_ms() {
+        for (samples, ok) in [
+            (0u64, true),
+            (128, true),
+            (4352, true),
+            (4480, false),
+            (1000, false),
+        ] {
+            let dir = folder_with(&format!("la{samples}"), |m| {
+                m["look_ahead_samples"] = samples.into()
+            });
+            let result = Manifest::read(&dir);
+            std::fs::remove_dir_all(&dir).unwrap();
+            match (result, ok) {
+                (Ok(m), true) => assert_eq!(m.look_ahead_samples, samples),
+                (Err(e), false) => assert!(
+                    e.to_string().contains("look_ahead_samples is"),
+                    "{samples}: unclear refusal: {e}"
+                ),
+                (r, _) => panic!("{samples}: expected ok={ok}, got {r:?}"),
+            }
         }
     }
 }

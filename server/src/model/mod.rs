@@ -278,6 +278,11 @@ impl Model {
             .unwrap_or(0.0)
     }
 
+    /// The manifest's look-ahead in milliseconds, as sessions report it.
+    pub fn look_ahead_ms(&self) -> f64 {
+        self.manifest.look_ahead_samples as f64 * 1000.0 / f64::from(dsp::SAMPLE_RATE)
+    }
+
     pub fn expression_channels(&self) -> usize {
         self.channels.len()
     }

@@ -103,9 +103,10 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
             ServerMessage::Started(s) => match format {
                 OutputFormat::Json => write!(
                     out,
-                    "{{\"model\":{},\"fps\":{},\"channels\":{},\"frames\":[",
+                    "{{\"model\":{},\"fps\":{},\"look_ahead_ms\":{},\"channels\":{},\"frames\":[",
                     serde_json::to_string(&s.model)?,
                     s.fps,
+                    s.look_ahead_ms,
                     serde_json::to_string(&*s.channels)?
                 )?,
                 OutputFormat::Csv => {

@@ -145,6 +145,27 @@ fn animate_writes_every_frame_of_a_file() {
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["frames"].as_array().unwrap().len(), expected);
     assert_eq!(v["channels"].as_array().unwrap().len(), 46);
+    assert_eq!(v["look_ahead_ms"], 0.0);
+    // A look-ahead model, chosen by name: same frame count, its look-ahead reported.
+    let look = look_ahead_model(&dir, 3_840).unwrap();
+    let models = format!("{},{}", default_model_dir().display(), look.display());
+    let st = Command::new(binary("facestream-server"))
+        .args(["animate", "--models", &models, "--model", "look-ahead-test"])
+        .arg(&wav)
+        .arg("-o")
+        .arg(&json)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let la: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(la["model"], "look-ahead-test");
+    assert!((la["look_ahead_ms"].as_f64().unwrap() - 3_840.0 / 44.1).abs() < 1e-9);
+    assert_eq!(la["frames"].as_array().unwrap().len(), expected);
+    assert_ne!(
+        la["frames"][expected / 2]["weights"],
+        v["frames"][expected / 2]["weights"]
+    );
     let csv = dir.join("frames.csv");
     let st = Command::new(binary("facestream-server"))
         .arg("animate")

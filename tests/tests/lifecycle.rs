@@ -133,32 +133,26 @@ fn animate_writes_every_frame_of_a_file() {
     let pcm = audio::read(&wav, None).unwrap();
     let expected = ((pcm.frames() as f64 * 30.0 / 16_000.0) - 1e-9).ceil() as usize;
     let json = dir.join("frames.json");
-    let st = Command::new(binary("facestream-server"))
-        .arg("animate")
-        .arg(&wav)
-        .arg("-o")
-        .arg(&json)
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let animate_json = |flags: &[&str]| -> serde_json::Value {
+        let st = Command::new(binary("facestream-server"))
+            .arg("animate")
+            .args(flags)
+            .arg(&wav)
+            .arg("-o")
+            .arg(&json)
+            .status()
+            .unwrap();
+        assert!(st.success(), "animate {flags:?}");
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
+    };
+    let v = animate_json(&[]);
     assert_eq!(v["frames"].as_array().unwrap().len(), expected);
     assert_eq!(v["channels"].as_array().unwrap().len(), 46);
     assert_eq!(v["look_ahead_ms"], 0.0);
     // A look-ahead model, chosen by name: same frame count, its look-ahead reported.
     let look = look_ahead_model(&dir, 3_840).unwrap();
     let models = format!("{},{}", default_model_dir().display(), look.display());
-    let st = Command::new(binary("facestream-server"))
-        .args(["animate", "--models", &models, "--model", "look-ahead-test"])
-        .arg(&wav)
-        .arg("-o")
-        .arg(&json)
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let la: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let la = animate_json(&["--models", &models, "--model", "look-ahead-test"]);
     assert_eq!(la["model"], "look-ahead-test");
     assert!((la["look_ahead_ms"].as_f64().unwrap() - 3_840.0 / 44.1).abs() < 1e-9);
     assert_eq!(la["frames"].as_array().unwrap().len(), expected);

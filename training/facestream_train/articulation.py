@@ -175,25 +175,18 @@ def onnx_predictor(folder: Path) -> tuple[Predictor, dict]:
         if "column" in sess:
             g = graphs["column"]
             feats = sess["column"].run([g["outputs"][0]], {g["inputs"][0]: np.ascontiguousarray(cols.T[None, None])})[0]
-            g = graphs["frame"]
-            for t in range(frames):
-                feed = {g["inputs"][0]: np.ascontiguousarray(feats[:, :, :, index[t]])}
-                if state_size:
-                    feed[g["inputs"][1]] = state
-                res = sess["frame"].run(g["outputs"], feed)
-                out[t] = res[1][0]
-                if state_size:
-                    state = res[2]
+            graph, window = "frame", lambda t: feats[:, :, :, index[t]]
         else:
-            g = graphs["window"]
-            for t in range(frames):
-                feed = {g["inputs"][0]: np.ascontiguousarray(cols[index[t]].T[None, None])}
-                if state_size:
-                    feed[g["inputs"][1]] = state
-                res = sess["window"].run(g["outputs"], feed)
-                out[t] = res[1][0]
-                if state_size:
-                    state = res[2]
+            graph, window = "window", lambda t: cols[index[t]].T[None, None]
+        g = graphs[graph]
+        for t in range(frames):
+            feed = {g["inputs"][0]: np.ascontiguousarray(window(t))}
+            if state_size:
+                feed[g["inputs"][1]] = state
+            res = sess[graph].run(g["outputs"], feed)
+            out[t] = res[1][0]
+            if state_size:
+                state = res[2]
         return out
     return predict, manifest
 

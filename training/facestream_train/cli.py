@@ -246,6 +246,7 @@ def train_cmd(args) -> int:
     train(args.arch, corpus_dir, Path(args.out), epochs=args.epochs, seed=args.seed, lr=args.lr,
           velocity_weight=args.velocity_weight, dropout=args.dropout, mouth_weight=args.mouth_weight,
           look_ahead_samples=look, max_minutes=args.minutes, on_epoch=on_epoch, progress=log,
+          expression_loss=args.expression_loss,
           smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None)
     return 0
 
@@ -315,6 +316,8 @@ def main(argv=None) -> int:
     pt.add_argument("--mouth-weight", type=float, default=1.0,
                     help="weight of the mouth channels in the squared error, relative to the others")
     pt.add_argument("--look-ahead-samples", type=int, default=0, help="window shift, whole hops of 128, at most 4410")
+    pt.add_argument("--expression-loss", choices=["mse", "bce"], default="mse",
+                    help="mse: squared error (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pt.add_argument("--synthetic-only", action="store_true", help="train without the real prompts")
     pt.add_argument("--init", help="start from this run folder's weights")
     for q in (pa, pt):

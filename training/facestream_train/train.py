@@ -139,15 +139,36 @@ def output_weights(mouth_weight: float) -> torch.Tensor:
 
 
 def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0,
-            steady: torch.Tensor | None = None, weights: torch.Tensor | None = None):
+            steady: torch.Tensor | None = None, weights: torch.Tensor | None = None,
+            expression_loss: str = "mse"):
     """`steady` [B,T-1] (from `steadiness`) weights the smoothness term per frame pair;
     None weights every pair alike. The term is normalised by the pair count either way,
     so a weight means the same thing on audio that never changes. `weights` [49] weight
-    the outputs in the squared error (`output_weights`); None weights them alike."""
-    pred = torch.cat([rot, expr], dim=2)
+    the outputs (`output_weights`); None weights them alike.
+
+    `expression_loss`:
+    - "mse": squared error on all 49 outputs (paper eq. 3);
+    - "bce": the expression weights by binary cross-entropy against the (soft) targets,
+      less the targets' own entropy so a perfect prediction scores 0; rotation by twice
+      its squared error (what cross-entropy is near p = 0.5). Through a sigmoid, squared
+      error's gradient carries a factor p(1-p): 0.05 for a channel that rests near 0.05,
+      as LipsTogether and LipsPucker do, so those channels learn twenty times slower
+      than JawOpen. Cross-entropy's gradient on the logit is p - t, with no such factor.
+    """
     m = mask.unsqueeze(2)
     w = 1.0 if weights is None else weights
-    se = ((pred - targets) ** 2 * m * w).sum() / (m.sum() * 49)
+    if expression_loss == "bce":
+        t = targets[:, :, 3:].clamp(0.0, 1.0)
+        p = expr.clamp(1e-6, 1 - 1e-6)
+        ent = -(t * torch.log(t.clamp_min(1e-6)) + (1 - t) * torch.log((1 - t).clamp_min(1e-6)))
+        ce = -(t * torch.log(p) + (1 - t) * torch.log(1 - p)) - ent
+        per = torch.cat([2.0 * (rot - targets[:, :, :3]) ** 2, ce], dim=2)
+    elif expression_loss == "mse":
+        per = (torch.cat([rot, expr], dim=2) - targets) ** 2
+    else:
+        raise ValueError(f"expression_loss must be 'mse' or 'bce', not {expression_loss!r}")
+    se = (per * m * w).sum() / (m.sum() * 49)
+    pred = torch.cat([rot, expr], dim=2)
     dp = pred[:, 1:] - pred[:, :-1]
     pairs = mask[:, 1:] * mask[:, :-1]
     mv = pairs.unsqueeze(2)
@@ -155,8 +176,8 @@ def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: flo
         dv = dp - (targets[:, 1:] - targets[:, :-1])
         se = se + velocity_weight * (dv**2 * mv).sum() / (mv.sum() * 49 + 1e-9)
     if smooth_weight > 0:
-        w = mv if steady is None else (pairs * steady).unsqueeze(2)
-        se = se + smooth_weight * (dp**2 * w).sum() / (mv.sum() * 49 + 1e-9)
+        sw = mv if steady is None else (pairs * steady).unsqueeze(2)
+        se = se + smooth_weight * (dp**2 * sw).sum() / (mv.sum() * 49 + 1e-9)
     return se
 
 
@@ -164,7 +185,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           tbptt: int = 50, seed: int = 0, velocity_weight: float = 1.0, dropout: float = 0.1,
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
           smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
-          mouth_weight: float = 1.0, look_ahead_samples: int = 0, on_epoch=None, progress=print) -> dict:
+          mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
+          on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer)."""
     if smooth_where not in ("steady", "everywhere"):
@@ -185,7 +207,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     ckpt = out / "checkpoint.pt"
     recipe = {"velocity_weight": velocity_weight, "smooth_weight": smooth_weight,
               "smooth_where": smooth_where if smooth_weight > 0 else None, "dropout": dropout,
-              "mouth_weight": mouth_weight, "look_ahead_samples": look_ahead_samples}
+              "mouth_weight": mouth_weight, "look_ahead_samples": look_ahead_samples,
+              "expression_loss": expression_loss}
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe}
     if ckpt.exists():
@@ -221,7 +244,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
             cols, idx, targets, mask = collate([crop(items[i], crop_frames, rng) for i in bidx])
             rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
             steady = steadiness(cols, idx, sigma) if sigma is not None else None
-            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights)
+            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)

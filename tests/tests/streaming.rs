@@ -130,6 +130,7 @@ async fn grpc_and_websocket_give_the_same_frames() {
 #[derive(serde::Deserialize)]
 struct Vectors {
     fps: f64,
+    model: String,
     signals: Vec<Signal>,
 }
 #[derive(serde::Deserialize)]
@@ -155,6 +156,22 @@ fn vectors() -> Vectors {
     let text = std::fs::read_to_string(default_model_dir().join("test_vectors.json"))
         .expect("models/default/test_vectors.json (made by the training pipeline)");
     serde_json::from_str(&text).unwrap()
+}
+
+/// The test vectors of every shipped model (the default and the look-ahead model).
+fn shipped_vectors() -> Vec<Vectors> {
+    let mut out: Vec<Vectors> = vec![];
+    for entry in std::fs::read_dir(repo_root().join("models")).unwrap() {
+        let path = entry.unwrap().path().join("test_vectors.json");
+        if path.exists() {
+            out.push(serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap());
+        }
+    }
+    assert!(
+        out.iter().any(|v| v.model == "default"),
+        "models/default has test vectors"
+    );
+    out
 }
 
 #[test]
@@ -189,36 +206,48 @@ fn columns_match_the_training_code() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn frames_match_the_training_test_vectors() {
-    let v = vectors();
-    let server = TestServer::start(&[]).await.unwrap();
-    for s in &v.signals {
-        let bytes: Vec<u8> = s.samples_s16.iter().flat_map(|x| x.to_le_bytes()).collect();
-        let pcm = audio::Pcm {
-            bytes,
-            rate: 44_100,
-            channels: 1,
-        };
-        let (r, frames) = collect(&server.grpc_target(), &pcm, false, false, "").await;
-        assert_eq!(r.error, None);
-        assert_eq!(frames.len() as u64, s.frames, "{}: frame count", s.name);
-        let mut worst = 0.0f64;
-        for (f, e) in frames.iter().zip(&s.expected) {
-            for (got, want) in f.weights.iter().zip(&e.expression) {
-                worst = worst.max(f64::from((got - want).abs()));
+    // The server as shipped: every model under models/, each chosen by name.
+    let models = repo_root().join("models");
+    let server = TestServer::start(&["--models", models.to_str().unwrap()])
+        .await
+        .unwrap();
+    for v in shipped_vectors() {
+        for s in &v.signals {
+            let bytes: Vec<u8> = s.samples_s16.iter().flat_map(|x| x.to_le_bytes()).collect();
+            let pcm = audio::Pcm {
+                bytes,
+                rate: 44_100,
+                channels: 1,
+            };
+            let (r, frames) = collect(&server.grpc_target(), &pcm, false, false, &v.model).await;
+            assert_eq!(r.error, None);
+            assert_eq!(
+                frames.len() as u64,
+                s.frames,
+                "{} {}: frame count",
+                v.model,
+                s.name
+            );
+            let mut worst = 0.0f64;
+            for (f, e) in frames.iter().zip(&s.expected) {
+                for (got, want) in f.weights.iter().zip(&e.expression) {
+                    worst = worst.max(f64::from((got - want).abs()));
+                }
+                for (got, want) in f.rotation[1..].iter().zip(&e.rotation) {
+                    worst = worst.max((got - f64::from(*want)).abs());
+                }
             }
-            for (got, want) in f.rotation[1..].iter().zip(&e.rotation) {
-                worst = worst.max((got - f64::from(*want)).abs());
-            }
+            eprintln!(
+                "{} {}: {} frames at {} fps, look-ahead {} ms, worst difference from onnxruntime {worst:.2e}",
+                v.model, s.name, s.frames, v.fps, r.look_ahead_ms
+            );
+            assert!(
+                worst < 1e-4,
+                "{} {}: frames differ from the reference by {worst}",
+                v.model,
+                s.name
+            );
         }
-        eprintln!(
-            "{}: {} frames at {} fps, worst difference from onnxruntime {worst:.2e}",
-            s.name, s.frames, v.fps
-        );
-        assert!(
-            worst < 1e-4,
-            "{}: frames differ from the reference by {worst}",
-            s.name
-        );
     }
     server.stop().await.unwrap();
 }

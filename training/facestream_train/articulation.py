@@ -191,6 +191,26 @@ def onnx_predictor(folder: Path) -> tuple[Predictor, dict]:
     return predict, manifest
 
 
+def delayed_teacher(items: list[dict], lags=(1, 2, 3, 4)) -> dict[int, dict[str, float]]:
+    """The contrasts of the teacher's own face shown `lag` frames late: what a face that
+    is right but needs `lag` frames of audio to know it would score. Bilabials last 2-3
+    frames, so a causal model that needs two frames of a closure to recognise it loses
+    about half of the closure contrast however well it knows the face."""
+    out = {}
+    for lag in lags:
+        ps, ts, cs = [], [], []
+        for it in items:
+            t = it["targets"][:, 3:]
+            n = len(t)
+            ps.append(np.concatenate([np.repeat(t[:1], lag, 0), t[: n - lag]]) if n > lag else np.repeat(t[:1], n, 0))
+            ts.append(t)
+            cs.append(frame_classes(it["phones"], n))
+        c = np.concatenate(cs)
+        mine, ref = contrasts(np.concatenate(ps), c), contrasts(np.concatenate(ts), c)
+        out[lag] = {k: mine[k] / ref[k] for k in mine}
+    return out
+
+
 def table(results: dict[str, dict]) -> str:
     """Markdown: one row per model and set."""
     lines = ["| model | set | closure | jaw | rounding | mouth MSE | jitter ÷ teacher's | quiet JawOpen (worst clip) |",

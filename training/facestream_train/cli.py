@@ -218,6 +218,11 @@ def articulation_cmd(args) -> int:
             manifest.setdefault("evaluation", {})["articulation"] = results[label]
             export.write_manifest(folder, manifest)
     print(articulation.table(results))
+    print("\nThe teacher's own face shown late (closure / jaw / rounding as fractions of the teacher's):")
+    for name, items in sets.items():
+        late = articulation.delayed_teacher(items)
+        print(f"- {name}: " + "; ".join(f"{lag} frame{'s' if lag > 1 else ''} late {v['closure']:.2f} / {v['jaw']:.2f} / {v['rounding']:.2f}"
+                                       for lag, v in late.items()))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0

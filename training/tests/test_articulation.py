@@ -61,3 +61,10 @@ def test_quiet_clips_are_silence_and_noise_only():
     clips = articulation.quiet_clips()
     assert len(clips) == 6 and np.all(clips[0] == 0)
     assert all(np.sqrt(np.mean(c ** 2)) < 0.05 for c in clips)
+
+
+def test_a_late_teacher_loses_contrast_with_its_lag():
+    it = item(np.random.default_rng(1))
+    late = articulation.delayed_teacher([it], lags=(1, 2, 6))
+    assert 0 < late[2]["closure"] < late[1]["closure"] < 1
+    assert late[6]["closure"] < 0.05  # six frames late: never on the p/b/m it belongs to

@@ -24,8 +24,9 @@ from .train import load_trained, train
 SMOOTH_WEIGHT = 60.0
 # The squared error's weight on the mouth channels, and the shipped look-ahead model's
 # window shift (98.7 ms): chosen on articulation of held-out real speech (EVALUATION.md).
-MOUTH_WEIGHT = 16.0
+MOUTH_WEIGHT = 4.0
 LOOK_AHEAD_SAMPLES = 4352
+EXPRESSION_LOSS = "bce"
 
 
 def log(msg: str) -> None:
@@ -41,9 +42,11 @@ def speech_sample() -> np.ndarray | None:
         return None
 
 
-def loss_description(velocity_weight: float, smooth, sigma: float | None, mouth_weight: float = 1.0) -> str:
+def loss_description(velocity_weight: float, smooth, sigma: float | None, mouth_weight: float = 1.0,
+                     expression_loss: str = "mse") -> str:
     """The manifest's account of a model's loss, stage by stage."""
-    text = "stage 1: squared error (paper eq. 3)"
+    text = "stage 1: squared error (paper eq. 3)" if expression_loss == "mse" else \
+        "stage 1: cross-entropy of the expression weights against the teacher's (less its entropy) + 2 x squared error of the rotation"
     if mouth_weight != 1.0:
         text += f", the 13 mouth channels the visemes drive weighted {mouth_weight:g}x the others"
     if velocity_weight > 0:
@@ -106,7 +109,7 @@ def pipeline(args) -> int:
         on_epoch = articulation_logger(sets, la) if arch == "gru" else None
         run = train(arch, cdir, work / "runs" / run_name, epochs=epochs[arch], seed=args.seed, velocity_weight=velocity[arch],
                     max_utterances=args.max_utterances, max_minutes=minutes[arch], mouth_weight=args.mouth_weight,
-                    look_ahead_samples=la, on_epoch=on_epoch, progress=log)
+                    look_ahead_samples=la, expression_loss=args.expression_loss, on_epoch=on_epoch, progress=log)
         run["stage1"] = run["state"]
         if arch in smooth_archs and la == 0:
             stage1[arch] = run["net"]
@@ -116,6 +119,7 @@ def pipeline(args) -> int:
             run2 = train(arch, cdir, work / "runs" / f"{arch}-smooth", epochs=args.smooth_epochs, seed=args.seed,
                          lr=args.smooth_lr, dropout=0.0, velocity_weight=0.0, smooth_weight=args.smooth_weight,
                          smooth_where=args.smooth_where, init=work / "runs" / arch, mouth_weight=args.mouth_weight,
+                         expression_loss=args.expression_loss,
                          max_utterances=args.max_utterances, on_epoch=on_epoch, progress=log)
             run = {**run2, "stage1": run["state"]}
         key = arch if la == 0 else f"{arch}-la"
@@ -148,7 +152,7 @@ def pipeline(args) -> int:
                 "epochs": run["stage1"]["epoch"], "fine_tune_epochs": args.smooth_epochs if arch in smooth_archs and la == 0 else 0,
                 "train_seconds": round(run["stage1"]["seconds"] + (run["state"]["seconds"] if arch in smooth_archs and la == 0 else 0), 1),
                 "loss": loss_description(velocity[arch], args if arch in smooth_archs and la == 0 else None,
-                                         run["state"].get("steady_sigma"), args.mouth_weight),
+                                         run["state"].get("steady_sigma"), args.mouth_weight, args.expression_loss),
                 "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if arch in smooth_archs and la == 0 else ""),
                 "batches": "4 crops of 64 frames", "architecture": arch,
                 "machine": f"{os.cpu_count()} cores ({platform.machine()}), {args.threads} torch threads, torch {torch.__version__}",
@@ -270,6 +274,8 @@ def main(argv=None) -> int:
                     help="stage 1 of the recurrent models: weight of the squared error of frame-to-frame differences")
     pp.add_argument("--mouth-weight", type=float, default=MOUTH_WEIGHT,
                     help="weight of the 13 mouth channels in the squared error, relative to the others")
+    pp.add_argument("--expression-loss", choices=["mse", "bce"], default=EXPRESSION_LOSS,
+                    help="mse: squared error on the weights (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pp.add_argument("--look-ahead-samples", type=int, default=LOOK_AHEAD_SAMPLES,
                     help="also train and ship a CNN+GRU whose windows end this far past each frame (whole hops of 128, "
                          "at most 4410 = 100 ms; 0: none)")

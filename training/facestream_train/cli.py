@@ -27,6 +27,7 @@ SMOOTH_WEIGHT = 60.0
 MOUTH_WEIGHT = 4.0
 LOOK_AHEAD_SAMPLES = 4352
 EXPRESSION_LOSS = "bce"
+SATURATION_WEIGHT = 0.1
 
 
 def log(msg: str) -> None:
@@ -43,12 +44,14 @@ def speech_sample() -> np.ndarray | None:
 
 
 def loss_description(velocity_weight: float, smooth, sigma: float | None, mouth_weight: float = 1.0,
-                     expression_loss: str = "mse") -> str:
+                     expression_loss: str = "mse", saturation_weight: float = 0.0) -> str:
     """The manifest's account of a model's loss, stage by stage."""
     text = "stage 1: squared error (paper eq. 3)" if expression_loss == "mse" else \
         "stage 1: cross-entropy of the expression weights against the teacher's (less its entropy) + 2 x squared error of the rotation"
     if mouth_weight != 1.0:
         text += f", the 13 mouth channels the visemes drive weighted {mouth_weight:g}x the others"
+    if saturation_weight > 0:
+        text += f"; + {saturation_weight:g} x mean squared excess of Dense1/Dense2 pre-activations over |x| = 2"
     if velocity_weight > 0:
         text += f" + {velocity_weight:g} x squared error of frame-to-frame differences against the teacher's"
     if smooth is not None:
@@ -109,7 +112,8 @@ def pipeline(args) -> int:
         on_epoch = articulation_logger(sets, la) if arch == "gru" else None
         run = train(arch, cdir, work / "runs" / run_name, epochs=epochs[arch], seed=args.seed, velocity_weight=velocity[arch],
                     max_utterances=args.max_utterances, max_minutes=minutes[arch], mouth_weight=args.mouth_weight,
-                    look_ahead_samples=la, expression_loss=args.expression_loss, on_epoch=on_epoch, progress=log)
+                    look_ahead_samples=la, expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
+                    on_epoch=on_epoch, progress=log)
         run["stage1"] = run["state"]
         if arch in smooth_archs and la == 0:
             stage1[arch] = run["net"]
@@ -119,7 +123,7 @@ def pipeline(args) -> int:
             run2 = train(arch, cdir, work / "runs" / f"{arch}-smooth", epochs=args.smooth_epochs, seed=args.seed,
                          lr=args.smooth_lr, dropout=0.0, velocity_weight=0.0, smooth_weight=args.smooth_weight,
                          smooth_where=args.smooth_where, init=work / "runs" / arch, mouth_weight=args.mouth_weight,
-                         expression_loss=args.expression_loss,
+                         expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
                          max_utterances=args.max_utterances, on_epoch=on_epoch, progress=log)
             run = {**run2, "stage1": run["state"]}
         key = arch if la == 0 else f"{arch}-la"
@@ -152,7 +156,8 @@ def pipeline(args) -> int:
                 "epochs": run["stage1"]["epoch"], "fine_tune_epochs": args.smooth_epochs if arch in smooth_archs and la == 0 else 0,
                 "train_seconds": round(run["stage1"]["seconds"] + (run["state"]["seconds"] if arch in smooth_archs and la == 0 else 0), 1),
                 "loss": loss_description(velocity[arch], args if arch in smooth_archs and la == 0 else None,
-                                         run["state"].get("steady_sigma"), args.mouth_weight, args.expression_loss),
+                                         run["state"].get("steady_sigma"), args.mouth_weight, args.expression_loss,
+                                         args.saturation_weight),
                 "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if arch in smooth_archs and la == 0 else ""),
                 "batches": "4 crops of 64 frames", "architecture": arch,
                 "machine": f"{os.cpu_count()} cores ({platform.machine()}), {args.threads} torch threads, torch {torch.__version__}",
@@ -255,7 +260,7 @@ def train_cmd(args) -> int:
     train(args.arch, corpus_dir, Path(args.out), epochs=args.epochs, seed=args.seed, lr=args.lr,
           velocity_weight=args.velocity_weight, dropout=args.dropout, mouth_weight=args.mouth_weight,
           look_ahead_samples=look, max_minutes=args.minutes, on_epoch=on_epoch, progress=log,
-          expression_loss=args.expression_loss,
+          expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
           smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None)
     return 0
 
@@ -274,6 +279,8 @@ def main(argv=None) -> int:
                     help="stage 1 of the recurrent models: weight of the squared error of frame-to-frame differences")
     pp.add_argument("--mouth-weight", type=float, default=MOUTH_WEIGHT,
                     help="weight of the 13 mouth channels in the squared error, relative to the others")
+    pp.add_argument("--saturation-weight", type=float, default=SATURATION_WEIGHT,
+                    help="weight of the penalty on Dense1/Dense2 pre-activations beyond |x| = 2 (0: none)")
     pp.add_argument("--expression-loss", choices=["mse", "bce"], default=EXPRESSION_LOSS,
                     help="mse: squared error on the weights (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pp.add_argument("--look-ahead-samples", type=int, default=LOOK_AHEAD_SAMPLES,
@@ -327,6 +334,8 @@ def main(argv=None) -> int:
     pt.add_argument("--mouth-weight", type=float, default=1.0,
                     help="weight of the mouth channels in the squared error, relative to the others")
     pt.add_argument("--look-ahead-samples", type=int, default=0, help="window shift, whole hops of 128, at most 4410")
+    pt.add_argument("--saturation-weight", type=float, default=0.0,
+                    help="weight of the penalty on the dense layers' pre-activations beyond |x| = 2")
     pt.add_argument("--expression-loss", choices=["mse", "bce"], default="mse",
                     help="mse: squared error (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pt.add_argument("--synthetic-only", action="store_true", help="train without the real prompts")

@@ -76,14 +76,22 @@ class FrameNet(nn.Module):
         self.dense2 = nn.Linear(HIDDEN, HIDDEN)
         self.rotation = nn.Linear(HIDDEN, ROTATION)
         self.expression = nn.Linear(HIDDEN, EXPRESSION)
+        # When a list, the dense layers' pre-activations are appended to it (training
+        # reads them to keep the tanh layers out of saturation).
+        self.preactivations: list | None = None
 
     def encode(self, windows: torch.Tensor) -> torch.Tensor:
         """[N,256,1,32] -> [N,256] (everything before the recurrent layer)."""
-        x = self.temporal(windows).flatten(1)
-        return self.drop(torch.tanh(self.dense1(x)))
+        x = self.dense1(self.temporal(windows).flatten(1))
+        if self.preactivations is not None:
+            self.preactivations.append(x)
+        return self.drop(torch.tanh(x))
 
     def heads(self, h: torch.Tensor):
-        y = self.drop(torch.tanh(self.dense2(h)))
+        y = self.dense2(h)
+        if self.preactivations is not None:
+            self.preactivations.append(y)
+        y = self.drop(torch.tanh(y))
         return torch.tanh(self.rotation(y)), torch.sigmoid(self.expression(y))
 
     def recur(self, x: torch.Tensor, state: torch.Tensor | None):

@@ -138,6 +138,20 @@ def output_weights(mouth_weight: float) -> torch.Tensor:
     return w * (49 / w.sum())
 
 
+SATURATION_KNEE = 2.0
+
+
+def saturation(preactivations: list) -> torch.Tensor:
+    """Mean squared excess of the tanh layers' pre-activations over |x| = 2 (tanh 0.96).
+
+    Conv8 has no batch norm, so nothing bounds what Dense1 receives: within two epochs
+    its pre-activations grow to |x| ~ 20, tanh saturates, and the gradient to every
+    layer below it (the convolutions that would learn what a /m/ or an /u/ sounds like)
+    vanishes; the model is left with loudness. This term is zero in tanh's working
+    range and pulls back only what saturates."""
+    return sum((torch.relu(p.abs() - SATURATION_KNEE) ** 2).mean() for p in preactivations) / max(len(preactivations), 1)
+
+
 def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0,
             steady: torch.Tensor | None = None, weights: torch.Tensor | None = None,
             expression_loss: str = "mse"):
@@ -186,7 +200,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
           smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
-          on_epoch=None, progress=print) -> dict:
+          saturation_weight: float = 0.0, on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer)."""
     if smooth_where not in ("steady", "everywhere"):
@@ -208,7 +222,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     recipe = {"velocity_weight": velocity_weight, "smooth_weight": smooth_weight,
               "smooth_where": smooth_where if smooth_weight > 0 else None, "dropout": dropout,
               "mouth_weight": mouth_weight, "look_ahead_samples": look_ahead_samples,
-              "expression_loss": expression_loss}
+              "expression_loss": expression_loss, "saturation_weight": saturation_weight}
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe}
     if ckpt.exists():
@@ -242,9 +256,13 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         total, count = 0.0, 0
         for k, bidx in enumerate(batches):
             cols, idx, targets, mask = collate([crop(items[i], crop_frames, rng) for i in bidx])
+            net.frame.preactivations = [] if saturation_weight > 0 else None
             rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
             steady = steadiness(cols, idx, sigma) if sigma is not None else None
             loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss)
+            if saturation_weight > 0:
+                loss = loss + saturation_weight * saturation(net.frame.preactivations)
+                net.frame.preactivations = None
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)

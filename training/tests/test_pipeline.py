@@ -133,3 +133,25 @@ def test_unknown_architectures_are_refused_before_any_work(tmp_path, capsys):
     rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--archs", "gru,cnn", "--small"])
     assert rc == 2 and not (tmp_path / "work").exists()
     assert "unknown architecture(s) cnn" in capsys.readouterr().err
+
+
+def test_saturation_penalises_only_what_leaves_tanhs_working_range():
+    import torch
+    inside = [torch.tensor([[-1.9, 0.0, 1.5]])]
+    assert train.saturation(inside).item() == 0.0
+    outside = [torch.tensor([[3.0, -4.0]]), torch.tensor([[0.0, 0.0]])]
+    # (1^2 + 2^2) / 2 for the first, 0 for the second, averaged over the two layers
+    assert abs(train.saturation(outside).item() - 1.25) < 1e-6
+
+
+def test_cross_entropy_is_zero_at_the_target_and_pulls_rare_channels_harder():
+    import torch
+    t = torch.full((1, 2, 49), 0.05)
+    m = torch.ones(1, 2)
+    exact = train.loss_fn(t[:, :, :3], t[:, :, 3:], t, m, 0.0, expression_loss="bce")
+    assert abs(exact.item()) < 1e-6
+    # The same error of 0.05 costs more where the target rests near 0 than near 0.5.
+    low = train.loss_fn(t[:, :, :3], t[:, :, 3:] + 0.05, t, m, 0.0, expression_loss="bce")
+    mid_t = torch.full((1, 2, 49), 0.5)
+    mid = train.loss_fn(mid_t[:, :, :3], mid_t[:, :, 3:] + 0.05, mid_t, m, 0.0, expression_loss="bce")
+    assert low.item() > 2 * mid.item() > 0

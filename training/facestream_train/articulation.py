@@ -154,6 +154,23 @@ def torch_predictor(net, look_ahead_samples: int = 0) -> Predictor:
     return predict
 
 
+def saturated_fraction(net, items: list[dict], look_ahead_samples: int = 0) -> float:
+    """Share of Dense1's units whose pre-activation is beyond |x| = 2 (tanh 0.96) over
+    `items`: where it is high, the gradient to the convolutions has vanished."""
+    import torch
+    net.frame.preactivations = []
+    try:
+        predict = torch_predictor(net, look_ahead_samples)
+        fractions = []
+        for it in items:
+            net.frame.preactivations.clear()
+            predict(it["audio"], len(it["targets"]))
+            fractions.append(float((net.frame.preactivations[0].abs() > 2).float().mean()))
+    finally:
+        net.frame.preactivations = None
+    return float(np.mean(fractions))
+
+
 def onnx_predictor(folder: Path) -> tuple[Predictor, dict]:
     """Runs an exported model folder as the server does: column.onnx once per column,
     frame.onnx frame by frame from a zero state (or window.onnx for window-only models)."""

@@ -66,7 +66,8 @@ def articulation_logger(sets, look_ahead_samples: int):
     the run's history."""
     def on_epoch(net):
         res = articulation.evaluate(articulation.torch_predictor(net, look_ahead_samples), sets)
-        log("articulation: " + "; ".join(f"{k} closure {v['closure_fraction']:.2f} jaw {v['jaw_fraction']:.2f} "
+        res["dense1_saturated"] = articulation.saturated_fraction(net, sets["real"][:20], look_ahead_samples)
+        log(f"Dense1 saturated: {res['dense1_saturated']:.2f}; articulation: " + "; ".join(f"{k} closure {v['closure_fraction']:.2f} jaw {v['jaw_fraction']:.2f} "
                                          f"rounding {v['rounding_fraction']:.2f} jitter {v['jitter_ratio']:.2f}"
                                          for k, v in res.items() if isinstance(v, dict))
             + f"; quiet jaw {res['quiet_jaw_open']:.3f}")

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from . import articulation, corpus, evaluate, export, features, realspeech, vectors
-from .train import load_trained, train
+from .train import fit_probe, load_trained, train
 
 
 # The fine-tune's smoothness weight, chosen on held-out jitter and on real recorded speech
@@ -341,7 +341,11 @@ def main(argv=None) -> int:
                     help="mse: squared error (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pt.add_argument("--synthetic-only", action="store_true", help="train without the real prompts")
     pt.add_argument("--init", help="start from this run folder's weights")
-    for q in (pa, pt):
+    pf = sub.add_parser("fit-probe", help="can the network fit a few training utterances' articulation at all?")
+    pf.add_argument("--work", default="training/work")
+    pf.add_argument("--utterances", type=int, default=8)
+    pf.add_argument("--steps", type=int, default=100)
+    for q in (pa, pt, pf):
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--threads", type=int, default=2)
         q.add_argument("--sentences-per-emotion", type=int, default=4)
@@ -351,6 +355,13 @@ def main(argv=None) -> int:
         return articulation_cmd(args)
     if args.cmd == "train":
         return train_cmd(args)
+    if args.cmd == "fit-probe":
+        torch.set_num_threads(args.threads)
+        cdir = ensure_corpus(Path(args.work), args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies)
+        r = fit_probe(cdir, args.utterances, args.steps, seed=args.seed, progress=log)
+        print(f"fit on {r['utterances']} training utterances after {args.steps} steps: closure {r['closure_fraction']:.2f}, "
+              f"jaw {r['jaw_fraction']:.2f}, rounding {r['rounding_fraction']:.2f} of the teacher's")
+        return 0
     if args.cmd == "pipeline":
         return pipeline(args)
     if args.cmd == "corpus":

@@ -289,3 +289,40 @@ def load_trained(arch: str, out: Path) -> FaceNet:
     net = FaceNet(arch)
     net.load_state_dict(torch.load(out / "checkpoint.pt", weights_only=False)["model"])
     return net.eval()
+
+
+def fit_probe(corpus: Path, utterances: int = 8, steps: int = 100, lr: float = 1e-3, mouth_weight: float = 4.0,
+              expression_loss: str = "bce", saturation_weight: float = 0.1, seed: int = 0, progress=print) -> dict:
+    """Can the network fit a handful of training utterances' articulation at all? Trains a
+    fresh CNN+GRU on the first `utterances` synthetic training utterances for `steps`
+    steps and returns the contrasts of its fit on them (fractions of the teacher's): a
+    capacity and optimiser check, apart from generalisation."""
+    from . import articulation
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    _, records = corpus_mod.load(corpus)
+    recs = [r for r in records if r["split"] == "train" and 0 <= r["actor"] < 100][:utterances]
+    items = prepare(corpus, recs)
+    net = FaceNet("gru", dropout=0.1)
+    init_heads(net, items)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    weights = output_weights(mouth_weight)
+    for k in range(steps):
+        batch = [crop(items[i], 64, rng) for i in rng.choice(len(items), min(4, len(items)), replace=False)]
+        cols, idx, targets, mask = collate(batch)
+        net.frame.preactivations = [] if saturation_weight > 0 else None
+        rot, expr = net.sequence(cols, idx, tbptt=50)
+        loss = loss_fn(rot, expr, targets, mask, 0.0, weights=weights, expression_loss=expression_loss)
+        if saturation_weight > 0:
+            loss = loss + saturation_weight * saturation(net.frame.preactivations)
+        net.frame.preactivations = None
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        opt.step()
+        if (k + 1) % 25 == 0:
+            progress(f"fit-probe: step {k + 1}/{steps} loss {loss.item():.5f}")
+    net.eval()
+    fit = [{"audio": corpus_mod.load_utterance(corpus, r["id"])[0], "targets": it["targets"],
+            "phones": corpus_mod.load_phones(corpus, r["id"])} for r, it in zip(recs, items)]
+    return articulation.score(articulation.torch_predictor(net), fit)

@@ -155,3 +155,10 @@ def test_cross_entropy_is_zero_at_the_target_and_pulls_rare_channels_harder():
     mid_t = torch.full((1, 2, 49), 0.5)
     mid = train.loss_fn(mid_t[:, :, :3], mid_t[:, :, 3:] + 0.05, mid_t, m, 0.0, expression_loss="bce")
     assert low.item() > 2 * mid.item() > 0
+
+
+def test_fit_probe_reports_the_contrasts_of_its_fit(tmp_path):
+    cdir = tmp_path / "corpus"
+    corpus.generate(cdir, sentences_per_emotion=1, actors=[0], silences=1, progress=lambda m: None)
+    r = train.fit_probe(cdir, utterances=2, steps=2, progress=lambda m: None)
+    assert r["utterances"] == 2 and {"closure_fraction", "jaw_fraction", "rounding_fraction"} <= set(r)

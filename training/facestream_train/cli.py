@@ -28,6 +28,8 @@ MOUTH_WEIGHT = 4.0
 LOOK_AHEAD_SAMPLES = 4352
 EXPRESSION_LOSS = "bce"
 SATURATION_WEIGHT = 0.1
+# Table IV's training error is measured on this many training utterances, spread evenly.
+TRAIN_ERROR_UTTERANCES = 200
 
 
 def log(msg: str) -> None:
@@ -132,7 +134,7 @@ def pipeline(args) -> int:
     log("evaluating")
     plain = {k: v for k, v in nets.items() if not k.endswith("-la")}
     test = evaluate.evaluate(plain, cdir, "test")
-    trainerr = evaluate.evaluate(plain, cdir, "train")
+    trainerr = evaluate.evaluate(plain, cdir, "train", most=TRAIN_ERROR_UTTERANCES)
     test1 = evaluate.evaluate(stage1, cdir, "test") if stage1 else None
     table = evaluate.tables(test, trainerr, test1)
     audio_min = sum(r["seconds"] for r in records if r["split"] == "train") / 60

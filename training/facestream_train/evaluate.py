@@ -30,9 +30,13 @@ def predict(net, items):
     return out
 
 
-def evaluate(nets: dict, corpus, split: str = "test", look_ahead_samples: int = 0) -> dict:
+def evaluate(nets: dict, corpus, split: str = "test", look_ahead_samples: int = 0, most: int | None = None) -> dict:
+    """`most`: at most this many utterances, spread evenly over the split (the training
+    split is large, and its error is a check on fitting, not a result)."""
     _, records = corpus_mod.load(corpus)
     recs = [r for r in records if r["split"] == split]
+    if most is not None and len(recs) > most:
+        recs = [recs[i] for i in np.linspace(0, len(recs) - 1, most).astype(int)]
     items = prepare(corpus, recs, look_ahead_samples)
     result = {}
     teacher_jitter = float(np.mean([np.abs(np.diff(it["targets"][:, 3:], axis=0)).mean() for it in items]))

@@ -15,14 +15,15 @@ def owed(samples, rate, fps=30.0):
     return math.ceil(samples * fps / rate - 1e-9)
 
 
-def test_grpcio_animate_streams_every_frame(server, pb, speech16k):
+def grpcio_session(server, pb, pcm, model=""):
+    """One Animate call over grpcio: 16 kHz s16 mono in 20 ms chunks; the responses and
+    the model list."""
     facestream_pb2, facestream_pb2_grpc = pb
-    pcm, n = speech16k
     chunk = 640  # 20 ms of s16 mono at 16 kHz
 
     def requests():
         yield facestream_pb2.AnimateRequest(config=facestream_pb2.SessionConfig(
-            sample_rate=16000, encoding=facestream_pb2.AUDIO_ENCODING_PCM_S16LE))
+            sample_rate=16000, encoding=facestream_pb2.AUDIO_ENCODING_PCM_S16LE, model=model))
         for i in range(0, len(pcm), chunk):
             yield facestream_pb2.AnimateRequest(audio=facestream_pb2.AudioChunk(pcm=pcm[i:i + chunk]))
         yield facestream_pb2.AnimateRequest(end=facestream_pb2.EndOfAudio())
@@ -31,6 +32,12 @@ def test_grpcio_animate_streams_every_frame(server, pb, speech16k):
         stub = facestream_pb2_grpc.FaceAnimationStub(ch)
         responses = list(stub.Animate(requests(), timeout=60))
         models = stub.ListModels(facestream_pb2.ListModelsRequest(), timeout=10)
+    return responses, models
+
+
+def test_grpcio_animate_streams_every_frame(server, pb, speech16k):
+    pcm, n = speech16k
+    responses, models = grpcio_session(server, pb, pcm)
     kinds = [r.WhichOneof("kind") for r in responses]
     assert kinds[0] == "started" and kinds[-1] == "ended"
     frames = [r.frame for r in responses if r.WhichOneof("kind") == "frame"]
@@ -42,6 +49,22 @@ def test_grpcio_animate_streams_every_frame(server, pb, speech16k):
         assert len(f.weights) == 46 and all(0 <= w <= 1 for w in f.weights)
     assert responses[-1].ended.frames == len(frames)
     assert models.default_model == "default"
+    assert responses[0].started.look_ahead_ms == 0
+
+
+def test_grpcio_picks_the_look_ahead_model_by_name(server, pb, speech16k):
+    pcm, n = speech16k
+    plain, models = grpcio_session(server, pb, pcm)
+    ahead, _ = grpcio_session(server, pb, pcm, model="lookahead")
+    listed = {m.name: m.look_ahead_ms for m in models.models}
+    assert listed["default"] == 0 and abs(listed["lookahead"] - 4352 / 44.1) < 1e-9
+    assert ahead[0].started.model == "lookahead"
+    assert abs(ahead[0].started.look_ahead_ms - 4352 / 44.1) < 1e-9
+    frames = [r.frame for r in ahead if r.WhichOneof("kind") == "frame"]
+    assert len(frames) == owed(n, 16000) == ahead[-1].ended.frames
+    assert [f.index for f in frames] == list(range(len(frames)))
+    other = [r.frame for r in plain if r.WhichOneof("kind") == "frame"]
+    assert sum(a.weights != b.weights for a, b in zip(frames, other)) > len(frames) // 2
 
 
 def test_grpcio_bad_input_is_invalid_argument(server, pb):

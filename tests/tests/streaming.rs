@@ -317,6 +317,24 @@ async fn a_look_ahead_model_is_chosen_by_name_and_keeps_the_frame_count() {
                 .any(|(x, y)| (x - y).abs() > 1e-3)
         })
         .count();
+    let (_, body) = http_get(server.http, "/v1/models").await.unwrap();
+    let listed: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let ahead: HashMap<String, f64> = listed["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            (
+                m["name"].as_str().unwrap().to_owned(),
+                m["look_ahead_ms"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(ahead["default"], 0.0);
+    assert!(
+        (ahead["look-ahead-test"] - 3_840.0 / 44.1).abs() < 1e-9,
+        "/v1/models: {listed}"
+    );
     assert!(
         moved > fd.len() / 2,
         "only {moved} of {} frames changed with the look-ahead",

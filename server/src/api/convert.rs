@@ -138,5 +138,6 @@ pub fn model_info(m: &Model) -> pb::ModelInfo {
         split: m.layout == crate::model::Layout::Split,
         state_size: m.state_size as u32,
         description: description.to_string(),
+        look_ahead_ms: m.look_ahead_ms(),
     }
 }

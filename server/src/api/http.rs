@@ -84,6 +84,7 @@ async fn models(State(s): State<AppState>) -> Json<serde_json::Value> {
             serde_json::json!({
                 "name": info.name, "architecture": info.architecture, "channels": info.channels,
                 "split": info.split, "state_size": info.state_size,
+                "look_ahead_ms": info.look_ahead_ms,
                 "training": m.manifest.training, "evaluation": m.manifest.evaluation,
             })
         })

@@ -2,11 +2,11 @@
 
 No tracked faces exist for these recordings, so their face targets come from the same
 rule teacher as the synthetic corpus (teacher.py), fed the phones a forced aligner found
-in the real audio instead of the synthesiser's. That gives real voices (a professional
-US-English speaker on a telephone-band recording, a studio ARCTIC speaker) in training,
-and a held-out real set on which articulation is measured.
+in the real audio instead of the synthesiser's. That puts a real voice (a professional
+US-English speaker on a telephone-band recording) in training, and gives a held-out real
+set on which articulation is measured (her unseen prompts, and a studio ARCTIC speaker).
 
-Sources (see ../shared/REAL_SPEECH.md of the workplace):
+Sources:
 - Debian's `asterisk-core-sounds-en-wav`: ~570 prompts by Allison Smith, 8 kHz, with the
   transcripts in `core-sounds-en.txt.gz`. Every prompt whose file name starts with `vm-`
   is held out of training (the `real_test` split).

@@ -195,6 +195,26 @@ def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: flo
     return se
 
 
+def step(net: FaceNet, opt, batch, tbptt: int, velocity_weight: float = 0.0, smooth_weight: float = 0.0,
+         steady: torch.Tensor | None = None, weights: torch.Tensor | None = None, expression_loss: str = "mse",
+         saturation_weight: float = 0.0) -> float:
+    """One optimiser step on a `collate`d batch; returns the loss."""
+    cols, idx, targets, mask = batch
+    net.frame.preactivations = [] if saturation_weight > 0 else None
+    try:
+        rot, expr = net.sequence(cols, idx, tbptt=tbptt)
+        loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss)
+        if saturation_weight > 0:
+            loss = loss + saturation_weight * saturation(net.frame.preactivations)
+    finally:
+        net.frame.preactivations = None
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+    opt.step()
+    return loss.item()
+
+
 def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, lr: float = 1e-3,
           tbptt: int = 50, seed: int = 0, velocity_weight: float = 1.0, dropout: float = 0.1,
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
@@ -255,19 +275,12 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         rng.shuffle(batches)
         total, count = 0.0, 0
         for k, bidx in enumerate(batches):
-            cols, idx, targets, mask = collate([crop(items[i], crop_frames, rng) for i in bidx])
-            net.frame.preactivations = [] if saturation_weight > 0 else None
-            rot, expr = net.sequence(cols, idx, tbptt=tbptt if arch != "static" else 0)
-            steady = steadiness(cols, idx, sigma) if sigma is not None else None
-            loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss)
-            if saturation_weight > 0:
-                loss = loss + saturation_weight * saturation(net.frame.preactivations)
-                net.frame.preactivations = None
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-            opt.step()
-            total += loss.item() * len(bidx)
+            batch = collate([crop(items[i], crop_frames, rng) for i in bidx])
+            steady = steadiness(batch[0], batch[1], sigma) if sigma is not None else None
+            loss = step(net, opt, batch, tbptt if arch != "static" else 0, velocity_weight=velocity_weight,
+                        smooth_weight=smooth_weight, steady=steady, weights=weights,
+                        expression_loss=expression_loss, saturation_weight=saturation_weight)
+            total += loss * len(bidx)
             count += len(bidx)
             if (k + 1) % 50 == 0:
                 progress(f"train {arch} ({out.name}): epoch {epoch + 1}/{epochs} batch {k + 1}/{len(batches)} loss {total / count:.5f}")
@@ -308,20 +321,11 @@ def fit_probe(corpus: Path, utterances: int = 8, steps: int = 100, lr: float = 1
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     weights = output_weights(mouth_weight)
     for k in range(steps):
-        batch = [crop(items[i], 64, rng) for i in rng.choice(len(items), min(4, len(items)), replace=False)]
-        cols, idx, targets, mask = collate(batch)
-        net.frame.preactivations = [] if saturation_weight > 0 else None
-        rot, expr = net.sequence(cols, idx, tbptt=50)
-        loss = loss_fn(rot, expr, targets, mask, 0.0, weights=weights, expression_loss=expression_loss)
-        if saturation_weight > 0:
-            loss = loss + saturation_weight * saturation(net.frame.preactivations)
-        net.frame.preactivations = None
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
+        batch = collate([crop(items[i], 64, rng) for i in rng.choice(len(items), min(4, len(items)), replace=False)])
+        loss = step(net, opt, batch, 50, weights=weights, expression_loss=expression_loss,
+                    saturation_weight=saturation_weight)
         if (k + 1) % 25 == 0:
-            progress(f"fit-probe: step {k + 1}/{steps} loss {loss.item():.5f}")
+            progress(f"fit-probe: step {k + 1}/{steps} loss {loss:.5f}")
     net.eval()
     fit = [{"audio": corpus_mod.load_utterance(corpus, r["id"])[0], "targets": it["targets"],
             "phones": corpus_mod.load_phones(corpus, r["id"])} for r, it in zip(recs, items)]

@@ -22,12 +22,13 @@ from .train import fit_probe, load_trained, train
 # The fine-tune's smoothness weight, chosen on held-out jitter and on real recorded speech
 # (training/EVALUATION.md).
 SMOOTH_WEIGHT = 60.0
-# The squared error's weight on the mouth channels, and the shipped look-ahead model's
-# window shift (98.7 ms): chosen on articulation of held-out real speech (EVALUATION.md).
-MOUTH_WEIGHT = 4.0
-LOOK_AHEAD_SAMPLES = 4352
+# The recipe of the shipped models (EVALUATION.md has the runs that led to it): the loss on
+# the weights, the mouth channels' weight in it, and the saturation penalty.
 EXPRESSION_LOSS = "bce"
+MOUTH_WEIGHT = 4.0
 SATURATION_WEIGHT = 0.1
+# The look-ahead model's window shift: the most whole hops within 100 ms (34 x 128 samples).
+LOOK_AHEAD_SAMPLES = 4352
 # Table IV's training error is measured on this many training utterances, spread evenly.
 TRAIN_ERROR_UTTERANCES = 200
 

@@ -251,9 +251,6 @@ pub struct Session {
     decoder: PcmDecoder,
     resampler: Resampler,
     columns: ColumnStream,
-    /// The model's look-ahead in 44.1 kHz samples: every window ends this far past its
-    /// frame's time, so every frame waits for this much more audio.
-    look_ahead: u64,
     /// The engine step, present between frames (it travels to the engine and back).
     /// Made at the first frame: an idle session holds no ring (21 KiB for a split model
     /// at 30 fps).
@@ -289,7 +286,6 @@ impl Session {
             resampler,
             // Columns up to 0 are silence, which the step's ring supplies.
             columns: ColumnStream::new(Arc::clone(&model.stft), 1),
-            look_ahead: model.manifest.look_ahead_samples,
             step: None,
             next_frame: 0,
             resampled: 0,
@@ -338,12 +334,18 @@ impl Session {
         });
         let owed = self.owed();
         if owed > 0 {
-            let need = clock::window_end(owed - 1, self.settings.fps, self.look_ahead);
+            let need = clock::window_end(owed - 1, self.settings.fps, self.look_ahead());
             let have = self.columns.available();
             if need > have {
                 self.columns.push(&vec![0.0; (need - have) as usize]);
             }
         }
+    }
+
+    /// The model's look-ahead in 44.1 kHz samples: every window ends this far past its
+    /// frame's time, so every frame waits for this much more audio.
+    fn look_ahead(&self) -> u64 {
+        self.model.manifest.look_ahead_samples
     }
 
     /// Frames owed for the audio received so far.
@@ -358,7 +360,7 @@ impl Session {
     /// Whether the next frame can be made now.
     pub fn frame_ready(&self) -> bool {
         self.next_frame < self.owed()
-            && clock::window_end(self.next_frame, self.settings.fps, self.look_ahead)
+            && clock::window_end(self.next_frame, self.settings.fps, self.look_ahead())
                 <= self.columns.available() + self.resampler.ready()
     }
 
@@ -373,9 +375,9 @@ impl Session {
             );
             Step::new(self.settings.model, &self.model, self.settings.fps)
         });
-        let end = clock::window_end(self.next_frame, self.settings.fps, self.look_ahead);
+        let end = clock::window_end(self.next_frame, self.settings.fps, self.look_ahead());
         self.pull_audio(end.saturating_sub(self.columns.available()));
-        let last = clock::newest_column(self.next_frame, self.settings.fps, self.look_ahead);
+        let last = clock::newest_column(self.next_frame, self.settings.fps, self.look_ahead());
         let keep_from = last - WINDOW_COLUMNS as i64 + 1;
         debug_assert!(columns.is_empty());
         step.new_columns = columns;

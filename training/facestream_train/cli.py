@@ -256,7 +256,8 @@ def train_cmd(args) -> int:
         corpus_dir = work / "corpus-synthetic"
         if not (corpus_dir / "index.json").exists():
             corpus_dir.mkdir(parents=True, exist_ok=True)
-            (corpus_dir / "utt").exists() or (corpus_dir / "utt").symlink_to((cdir / "utt").resolve())
+            if not (corpus_dir / "utt").exists():
+                (corpus_dir / "utt").symlink_to((cdir / "utt").resolve())
             index, records = corpus.load(cdir)
             index = {k: v for k, v in index.items() if k != "real"}
             index["utterances"] = [r for r in records if not r["id"].startswith("real-") or r["split"] != "train"]

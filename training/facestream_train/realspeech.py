@@ -141,11 +141,11 @@ def _sdist_member(download: Path, package: str, member: str) -> Path:
 
 
 def read_audio(path: Path) -> tuple[np.ndarray, int]:
-    rate, x = wavfile.read(path)
-    x = x.astype(np.float32)
+    rate, raw = wavfile.read(path)
+    x = raw.astype(np.float32)
     if x.ndim == 2:
         x = x.mean(axis=1)
-    if np.issubdtype(wavfile.read(path)[1].dtype, np.integer):
+    if np.issubdtype(raw.dtype, np.integer):
         x /= 32768.0
     return x, rate
 

@@ -373,6 +373,7 @@ pub fn client_config(rate: u32) -> facestream_client::conn::ClientConfig {
         fps: 30.0,
         model: String::new(),
         smoothing: 0.0,
+        arkit52: false,
         protobuf_frames: false,
         api_key: None,
     }

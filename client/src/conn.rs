@@ -117,6 +117,8 @@ pub struct Frame {
     pub index: u64,
     pub timestamp: f64,
     pub rotation: [f64; 4],
+    /// The same rotation as (yaw, pitch, roll), radians, as the server sent it.
+    pub head_angles: [f64; 3],
     pub weights: Vec<f32>,
     /// The server's own latency for this frame, seconds.
     pub server_latency: f64,
@@ -157,6 +159,8 @@ pub struct ClientConfig {
     pub fps: f64,
     pub model: String,
     pub smoothing: f32,
+    /// Ask for ARKit's 52 blendshapes instead of the model's own channels.
+    pub arkit52: bool,
     /// WebSocket only: ask for binary protobuf frames.
     pub protobuf_frames: bool,
     /// Sent as `authorization: Bearer …` when set.
@@ -179,7 +183,11 @@ fn pb_config(c: &ClientConfig) -> pb::SessionConfig {
         channels: c.channels,
         fps: c.fps,
         model: c.model.clone(),
-        rig: pb::OutputRig::Facewarehouse46 as i32,
+        rig: if c.arkit52 {
+            pb::OutputRig::Arkit52
+        } else {
+            pb::OutputRig::Facewarehouse46
+        } as i32,
         smoothing: c.smoothing,
         frame_encoding: if c.protobuf_frames {
             pb::FrameEncoding::Protobuf
@@ -187,6 +195,7 @@ fn pb_config(c: &ClientConfig) -> pb::SessionConfig {
             pb::FrameEncoding::Json
         } as i32,
         client_label: "facestream-client".into(),
+        output: None,
     }
 }
 
@@ -207,6 +216,10 @@ fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
                 index: f.index,
                 timestamp: f.timestamp,
                 rotation: [q.w, q.x, q.y, q.z],
+                head_angles: f
+                    .head_angles
+                    .map(|a| [a.yaw, a.pitch, a.roll])
+                    .unwrap_or_default(),
                 weights: f.weights,
                 server_latency: f.latency,
             })
@@ -237,6 +250,8 @@ fn from_json(text: &str) -> anyhow::Result<Event> {
                 index: v["index"].as_u64().context("frame without index")?,
                 timestamp: f64_of("timestamp"),
                 rotation: ["w", "x", "y", "z"].map(|k| r[k].as_f64().unwrap_or_default()),
+                head_angles: ["yaw", "pitch", "roll"]
+                    .map(|k| v["head_angles"][k].as_f64().unwrap_or_default()),
                 weights: serde_json::from_value(v["weights"].clone()).context("frame weights")?,
                 server_latency: f64_of("latency"),
             })
@@ -348,6 +363,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
             let cfg = serde_json::json!({
                 "type": "config", "sample_rate": c.sample_rate, "encoding": if c.float { "pcm_f32le" } else { "pcm_s16le" },
                 "channels": c.channels, "fps": c.fps, "model": c.model, "smoothing": c.smoothing,
+                "rig": if c.arkit52 { "arkit_52" } else { "facewarehouse_46" },
                 "frame_encoding": if c.protobuf_frames { "protobuf" } else { "json" }, "client_label": "facestream-client",
             });
             sink.send(Message::text(cfg.to_string())).await?;

@@ -52,9 +52,18 @@ struct Common {
     /// WebSocket: ask for binary protobuf frames instead of JSON.
     #[arg(long, global = true)]
     protobuf_frames: bool,
+    /// Output rig to ask for: the model's own channels or ARKit's 52 blendshapes.
+    #[arg(long, global = true, value_enum, default_value_t = RigArg::Facewarehouse46)]
+    rig: RigArg,
     /// Print the summary as JSON on stdout.
     #[arg(long, global = true)]
     json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum RigArg {
+    Facewarehouse46,
+    Arkit52,
 }
 
 #[derive(Debug, Subcommand)]
@@ -145,6 +154,7 @@ fn client_config(c: &Common, pcm: &Pcm) -> ClientConfig {
         fps: c.fps,
         model: c.model.clone(),
         smoothing: 0.0,
+        arkit52: c.rig == RigArg::Arkit52,
         protobuf_frames: c.protobuf_frames,
         api_key: c.api_key.clone(),
     }

@@ -14,7 +14,7 @@ use crate::config::{AnimateArgs, OutputFormat};
 use crate::dsp::pcm::Encoding;
 use crate::engine::Engine;
 use crate::service::{Limits, Service};
-use crate::session::{self, ClientMessage, Rig, ServerMessage, SessionConfig, Transport};
+use crate::session::{self, ClientMessage, ServerMessage, SessionConfig, Transport};
 
 /// Reads any WAV hound understands as interleaved f32 samples.
 pub fn read_wav(path: &std::path::Path) -> anyhow::Result<(Vec<f32>, u32, u16)> {
@@ -68,8 +68,9 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
         channels: u32::from(channels),
         fps: args.fps,
         model: args.model.clone(),
-        rig: Rig::FaceWarehouse46,
+        rig: args.rig.into(),
         smoothing: args.smoothing,
+        output: Default::default(),
         client_label: "animate".into(),
     })];
     for c in samples.chunks(chunk) {
@@ -109,16 +110,19 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
                     s.look_ahead_ms,
                     serde_json::to_string(&*s.channels)?
                 )?,
-                OutputFormat::Csv => {
-                    writeln!(out, "index,timestamp,qw,qx,qy,qz,{}", s.channels.join(","))?
-                }
+                OutputFormat::Csv => writeln!(
+                    out,
+                    "index,timestamp,qw,qx,qy,qz,yaw,pitch,roll,{}",
+                    s.channels.join(",")
+                )?,
             },
             ServerMessage::Frame(f) => {
                 let [w, x, y, z] = f.rotation;
+                let [yaw, pitch, roll] = f.head_angles;
                 match format {
                     OutputFormat::Json => {
                         let sep = if written > 0 { "," } else { "" };
-                        let v = serde_json::json!({"index": f.index, "timestamp": f.timestamp, "rotation": [w, x, y, z], "weights": f.weights});
+                        let v = serde_json::json!({"index": f.index, "timestamp": f.timestamp, "rotation": [w, x, y, z], "head_angles": [yaw, pitch, roll], "weights": f.weights});
                         write!(out, "{sep}\n{v}")?;
                     }
                     OutputFormat::Csv => {
@@ -126,7 +130,7 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
                             f.weights.iter().map(|v| v.to_string()).collect();
                         writeln!(
                             out,
-                            "{},{},{w},{x},{y},{z},{}",
+                            "{},{},{w},{x},{y},{z},{yaw},{pitch},{roll},{}",
                             f.index,
                             f.timestamp,
                             weights.join(",")

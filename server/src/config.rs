@@ -156,6 +156,21 @@ pub enum OutputFormat {
     Csv,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RigArg {
+    Facewarehouse46,
+    Arkit52,
+}
+
+impl From<RigArg> for crate::rig::Rig {
+    fn from(r: RigArg) -> Self {
+        match r {
+            RigArg::Facewarehouse46 => crate::rig::Rig::FaceWarehouse46,
+            RigArg::Arkit52 => crate::rig::Rig::Arkit52,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Args)]
 pub struct AnimateArgs {
     /// WAV file to animate (any rate from 8 to 96 kHz, mono or multichannel, int or float).
@@ -175,6 +190,9 @@ pub struct AnimateArgs {
     /// Exponential smoothing of the weights, 0 to 0.95.
     #[arg(long, default_value_t = 0.0)]
     pub smoothing: f32,
+    /// Output rig: the model's own channels, or ARKit's 52 through the model's map.
+    #[arg(long, value_enum, default_value_t = RigArg::Facewarehouse46)]
+    pub rig: RigArg,
     #[command(flatten)]
     pub models: ModelConfig,
     #[command(flatten)]

@@ -22,6 +22,7 @@ pub mod engine;
 pub mod error;
 pub mod metrics;
 pub mod model;
+pub mod rig;
 pub mod service;
 pub mod session;
 

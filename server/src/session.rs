@@ -28,6 +28,8 @@ use crate::engine::Step;
 use crate::error::{Error, ErrorKind};
 use crate::metrics as m;
 use crate::model::Model;
+pub use crate::rig::{ControlRequest, Rig};
+use crate::rig::{OutputControls, RigMap};
 use crate::service::Service;
 
 /// Highest smoothing factor: above it the face lags the voice visibly.
@@ -58,14 +60,6 @@ impl Transport {
     }
 }
 
-/// Output rig of the expression weights.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Rig {
-    #[default]
-    FaceWarehouse46,
-    Arkit52,
-}
-
 /// A session's configuration as the client sent it (0 and "" mean "default").
 #[derive(Debug, Clone, Default)]
 pub struct SessionConfig {
@@ -76,13 +70,25 @@ pub struct SessionConfig {
     pub model: String,
     pub rig: Rig,
     pub smoothing: f32,
+    /// Per-channel strength, offset and clamping of the output rig's weights.
+    pub output: ControlRequest,
     pub client_label: String,
+}
+
+/// A change of a live session's output: frames made after it use it.
+#[derive(Debug, Clone, Default)]
+pub struct OutputUpdate {
+    /// Replaces the session's controls as a whole when present.
+    pub output: Option<ControlRequest>,
+    /// Replaces the smoothing factor when present.
+    pub smoothing: Option<f32>,
 }
 
 #[derive(Debug, Clone)]
 pub enum ClientMessage {
     Config(SessionConfig),
     Audio(Bytes),
+    Update(OutputUpdate),
     End,
 }
 
@@ -103,6 +109,8 @@ pub struct FrameOut {
     pub timestamp: f64,
     /// Unit quaternion (w, x, y, z), w >= 0.
     pub rotation: [f64; 4],
+    /// The same rotation as yaw, pitch, roll in radians ([`head_angles`]).
+    pub head_angles: [f64; 3],
     pub weights: Vec<f32>,
     /// When the audio that completed this frame arrived: the start of its latency.
     pub audio_arrived: Instant,
@@ -143,7 +151,35 @@ struct Settings {
     fps: f64,
     model: usize,
     smoothing: f32,
+    rig: Rig,
+    controls: OutputControls,
     label: String,
+}
+
+fn check_smoothing(value: f32, field: &str) -> Result<f32, Error> {
+    if !(0.0..=MAX_SMOOTHING).contains(&value) {
+        return Err(Error::invalid(format!(
+            "{field} {value} is out of range: 0 to {MAX_SMOOTHING}"
+        )));
+    }
+    Ok(value)
+}
+
+/// Output channel names of `rig` on `model`, or why the model does not serve it.
+fn rig_channels(model: &Model, rig: Rig) -> Result<Arc<[String]>, Error> {
+    model.rig_channels(rig).map(|(c, _)| c).ok_or_else(|| {
+        Error::invalid(format!(
+            "config.rig {}: model {:?} has no map to it; it serves {}",
+            rig.name(),
+            model.name,
+            model
+                .rigs()
+                .iter()
+                .map(|r| r.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))
+    })
 }
 
 fn validate(service: &Service, c: SessionConfig) -> Result<Settings, Error> {
@@ -177,30 +213,25 @@ fn validate(service: &Service, c: SessionConfig) -> Result<Settings, Error> {
             FPS_RANGE.end()
         )));
     }
-    if c.rig == Rig::Arkit52 {
-        return Err(Error::invalid(
-            "config.rig ARKIT_52 is not served yet; use FACEWAREHOUSE_46",
-        ));
-    }
-    if !(0.0..=MAX_SMOOTHING).contains(&c.smoothing) {
-        return Err(Error::invalid(format!(
-            "config.smoothing {} is out of range: 0 to {MAX_SMOOTHING}",
-            c.smoothing
-        )));
-    }
+    let smoothing = check_smoothing(c.smoothing, "config.smoothing")?;
     if c.client_label.len() > MAX_LABEL_BYTES {
         return Err(Error::invalid(format!(
             "config.client_label is longer than {MAX_LABEL_BYTES} bytes"
         )));
     }
     let model = service.find_model(&c.model)?;
+    let outputs = rig_channels(&service.models()[model], c.rig)?;
+    let controls =
+        OutputControls::new(&c.output, &outputs, "config.output").map_err(Error::invalid)?;
     Ok(Settings {
         sample_rate: c.sample_rate,
         encoding,
         channels: channels as u16,
         fps,
         model,
-        smoothing: c.smoothing,
+        smoothing,
+        rig: c.rig,
+        controls,
         label: c.client_label,
     })
 }
@@ -261,6 +292,10 @@ pub struct Session {
     /// Smoothed rotation parameters and weights of the previous frame.
     smooth_rotation: [f32; 3],
     smooth_weights: Vec<f32>,
+    /// The retarget to the session's rig; `None` sends the model's own channels.
+    retarget: Option<Arc<RigMap>>,
+    /// The output rig's channel names, in frame order.
+    output_channels: Arc<[String]>,
     ended: bool,
 }
 
@@ -281,7 +316,14 @@ impl Session {
         let resampler = resamplers
             .resampler(settings.sample_rate)
             .map_err(|e| Error::invalid(e.to_string()))?;
+        let retarget = match settings.rig {
+            Rig::FaceWarehouse46 => None,
+            Rig::Arkit52 => model.arkit52.clone(),
+        };
+        let output_channels = rig_channels(&model, settings.rig)?;
         Ok(Self {
+            retarget,
+            output_channels,
             decoder: PcmDecoder::new(settings.encoding, settings.channels),
             resampler,
             // Columns up to 0 are silence, which the step's ring supplies.
@@ -389,26 +431,57 @@ impl Session {
         step
     }
 
+    /// The output rig's channel names, in the order of each frame's weights.
+    pub fn output_channels(&self) -> &Arc<[String]> {
+        &self.output_channels
+    }
+
+    /// Applies an update to the frames made from now on; on error nothing changes.
+    pub fn update(&mut self, update: &OutputUpdate) -> Result<(), Error> {
+        let smoothing = update
+            .smoothing
+            .map(|s| check_smoothing(s, "update.smoothing"))
+            .transpose()?;
+        if let Some(request) = &update.output {
+            self.settings.controls =
+                OutputControls::new(request, &self.output_channels, "update.output")
+                    .map_err(Error::invalid)?;
+        }
+        if let Some(s) = smoothing {
+            self.settings.smoothing = s;
+        }
+        Ok(())
+    }
+
     /// Takes the step back from the engine and turns its outputs into the frame.
     pub fn finish_frame(&mut self, step: Step, audio_arrived: Instant) -> FrameOut {
         let a = self.settings.smoothing;
-        let (rot, weights) = if a > 0.0 && self.next_frame > 0 {
+        if a > 0.0 && self.next_frame > 0 {
             for (s, x) in self.smooth_rotation.iter_mut().zip(step.rotation) {
                 *s = a * *s + (1.0 - a) * x;
             }
             for (s, x) in self.smooth_weights.iter_mut().zip(&step.expression) {
                 *s = a * *s + (1.0 - a) * x;
             }
-            (self.smooth_rotation, self.smooth_weights.clone())
         } else {
             self.smooth_rotation = step.rotation;
             self.smooth_weights.copy_from_slice(&step.expression);
-            (step.rotation, step.expression.clone())
+        }
+        let mut weights = match &self.retarget {
+            Some(map) => {
+                let mut out = Vec::with_capacity(map.channels.len());
+                map.apply(&self.smooth_weights, &mut out);
+                out
+            }
+            None => self.smooth_weights.clone(),
         };
+        self.settings.controls.apply(&mut weights);
+        let rotation = quaternion(self.smooth_rotation);
         let frame = FrameOut {
             index: self.next_frame,
             timestamp: self.next_frame as f64 / self.settings.fps,
-            rotation: quaternion(rot),
+            rotation,
+            head_angles: head_angles(rotation),
             weights,
             audio_arrived,
             model: Arc::clone(&self.model_name),
@@ -441,6 +514,18 @@ pub fn quaternion(v: [f32; 3]) -> [f64; 4] {
     };
     let norm = (w * w + x * x + y * y + z * z).sqrt();
     [w / norm, x / norm, y / norm, z / norm]
+}
+
+/// A unit quaternion (w, x, y, z) as head angles (yaw, pitch, roll) in radians: the
+/// rotation is `Ry(yaw) · Rx(pitch) · Rz(roll)` about the quaternion's axes: x across the
+/// head (a nod is pitch), y up (a turn is yaw), z forward (a tilt is roll). Pitch lies in
+/// [-π/2, π/2]; for small rotations each angle is twice the matching vector component.
+pub fn head_angles(q: [f64; 4]) -> [f64; 3] {
+    let [w, x, y, z] = q;
+    let pitch = (2.0 * (w * x - y * z)).clamp(-1.0, 1.0).asin();
+    let yaw = (2.0 * (x * z + w * y)).atan2(1.0 - 2.0 * (x * x + y * y));
+    let roll = (2.0 * (x * y + w * z)).atan2(1.0 - 2.0 * (x * x + z * z));
+    [yaw, pitch, roll]
 }
 
 /// How a session ended, for `facestream_sessions_total{outcome}`.
@@ -516,6 +601,11 @@ where
                 "end before config: the first message must be the session config",
             )))
         }
+        Ok(Some(Ok(ClientMessage::Update(_)))) => {
+            return Ok(Err(Error::invalid(
+                "update before config: the first message must be the session config",
+            )))
+        }
     };
     let permit = match service.admit() {
         Ok(p) => p,
@@ -542,7 +632,7 @@ where
         ServerMessage::Started(SessionStarted {
             session_id: id,
             model: model.name.clone(),
-            channels: Arc::clone(&model.channels),
+            channels: Arc::clone(session.output_channels()),
             fps: session.settings.fps,
             look_ahead_ms: model.look_ahead_ms(),
             resampler_delay_ms: session.resampler.delay_seconds() * 1000.0,
@@ -624,6 +714,11 @@ where
                     return Ok(Err(e));
                 }
             }
+            Some(Ok(ClientMessage::Update(u))) => {
+                if let Err(e) = session.update(&u) {
+                    return Ok(Err(e));
+                }
+            }
             // End of audio, or the server is draining: flush what is owed and end.
             Some(Ok(ClientMessage::End)) | None => session.end(),
         }
@@ -667,6 +762,8 @@ mod tests {
             fps: 30.0,
             model: 0,
             smoothing: 0.0,
+            rig: Rig::FaceWarehouse46,
+            controls: OutputControls::identity(46),
             label: String::new(),
         };
         Session::new(settings, model, bank).unwrap()
@@ -700,6 +797,50 @@ mod tests {
         drain(&mut s, None, &mut ready_at);
         assert_eq!(s.frames_made(), s.owed());
         ready_at
+    }
+
+    /// Ry(yaw) · Rx(pitch) · Rz(roll) as a quaternion (w, x, y, z).
+    fn from_angles([yaw, pitch, roll]: [f64; 3]) -> [f64; 4] {
+        let mul = |a: [f64; 4], b: [f64; 4]| {
+            [
+                a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+                a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+                a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+                a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
+            ]
+        };
+        let (y, p, r) = (yaw / 2.0, pitch / 2.0, roll / 2.0);
+        let q = mul(
+            mul([y.cos(), 0.0, y.sin(), 0.0], [p.cos(), p.sin(), 0.0, 0.0]),
+            [r.cos(), 0.0, 0.0, r.sin()],
+        );
+        if q[0] < 0.0 {
+            q.map(|v| -v)
+        } else {
+            q
+        }
+    }
+
+    #[test]
+    fn head_angles_rebuild_the_quaternion_and_are_twice_the_vector_part_when_small() {
+        for angles in [
+            [0.3, -0.2, 0.1],
+            [-1.2, 0.7, -0.4],
+            [2.5, 0.1, 3.0],
+            [0.0, 1.4, 0.0],
+        ] {
+            let got = head_angles(from_angles(angles));
+            for (g, w) in got.iter().zip(angles) {
+                assert!((g - w).abs() < 1e-9, "{angles:?} -> {got:?}");
+            }
+        }
+        let q = quaternion([0.01, 0.02, -0.005]);
+        let [yaw, pitch, roll] = head_angles(q);
+        assert!(
+            (pitch - 0.02).abs() < 1e-3 && (yaw - 0.04).abs() < 1e-3 && (roll + 0.01).abs() < 1e-3,
+            "{:?}",
+            [yaw, pitch, roll]
+        );
     }
 
     #[test]

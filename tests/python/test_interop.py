@@ -67,6 +67,49 @@ def test_grpcio_picks_the_look_ahead_model_by_name(server, pb, speech16k):
     assert sum(a.weights != b.weights for a, b in zip(frames, other)) > len(frames) // 2
 
 
+def test_grpcio_arkit_rig_with_controls_and_a_mid_session_update(server, pb, speech16k):
+    facestream_pb2, facestream_pb2_grpc = pb
+    pcm, n = speech16k
+    chunk = 640
+    half = (len(pcm) // chunk // 2) * chunk
+
+    def requests():
+        yield facestream_pb2.AnimateRequest(config=facestream_pb2.SessionConfig(
+            sample_rate=16000, encoding=facestream_pb2.AUDIO_ENCODING_PCM_S16LE,
+            rig=facestream_pb2.OUTPUT_RIG_ARKIT_52,
+            output=facestream_pb2.OutputControls(offsets={"tongueOut": 0.25})))
+        for i in range(0, len(pcm), chunk):
+            if i == half:
+                yield facestream_pb2.AnimateRequest(update=facestream_pb2.OutputUpdate(
+                    output=facestream_pb2.OutputControls(multipliers={"jawOpen": 0.0}), smoothing=0.5))
+            yield facestream_pb2.AnimateRequest(audio=facestream_pb2.AudioChunk(pcm=pcm[i:i + chunk]))
+        yield facestream_pb2.AnimateRequest(end=facestream_pb2.EndOfAudio())
+
+    with grpc.insecure_channel(server["grpc"]) as ch:
+        stub = facestream_pb2_grpc.FaceAnimationStub(ch)
+        responses = list(stub.Animate(requests(), timeout=60))
+        models = stub.ListModels(facestream_pb2.ListModelsRequest(), timeout=10)
+    started = responses[0].started
+    assert len(started.channels) == 52
+    assert started.channels[0] == "eyeBlinkLeft" and started.channels[51] == "tongueOut"
+    jaw, tongue = list(started.channels).index("jawOpen"), 51
+    frames = [r.frame for r in responses if r.WhichOneof("kind") == "frame"]
+    assert len(frames) == owed(n, 16000)
+    # Before the update: the config's offset; after: the update's controls replace it.
+    switch = next(i for i, f in enumerate(frames) if abs(f.weights[tongue] - 0.25) > 1e-6)
+    assert 0 < switch < len(frames)
+    assert all(abs(f.weights[tongue] - 0.25) < 1e-6 for f in frames[:switch])
+    assert all(f.weights[tongue] == 0 and f.weights[jaw] == 0 for f in frames[switch:])
+    assert max(f.weights[jaw] for f in frames[:switch]) > 0.05
+    for f in frames:
+        a = f.head_angles
+        assert abs(a.yaw) < 0.5 and abs(a.pitch) < 0.5 and abs(a.roll) < 0.5
+        assert abs(a.pitch - 2 * f.rotation.x) < 0.01
+    rigs = {r.rig: r for r in models.models[0].rigs}
+    assert list(rigs[facestream_pb2.OUTPUT_RIG_ARKIT_52].unmapped) == [
+        "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft", "noseSneerRight", "tongueOut"]
+
+
 def test_grpcio_bad_input_is_invalid_argument(server, pb):
     facestream_pb2, facestream_pb2_grpc = pb
     with grpc.insecure_channel(server["grpc"]) as ch:

@@ -22,6 +22,26 @@ fn cfg(f: impl FnOnce(&mut pb::SessionConfig)) -> pb::AnimateRequest {
     }
 }
 
+fn controls(multipliers: &[(&str, f32)], offsets: &[(&str, f32)]) -> pb::OutputControls {
+    pb::OutputControls {
+        multipliers: multipliers
+            .iter()
+            .map(|(k, v)| (k.to_string(), *v))
+            .collect(),
+        offsets: offsets.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+        clamp: None,
+    }
+}
+
+fn update(output: Option<pb::OutputControls>, smoothing: Option<f32>) -> pb::AnimateRequest {
+    pb::AnimateRequest {
+        kind: Some(pb::animate_request::Kind::Update(pb::OutputUpdate {
+            output,
+            smoothing,
+        })),
+    }
+}
+
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
@@ -111,10 +131,62 @@ fn cases() -> Vec<(
             "smoothing",
         ),
         (
-            "arkit not served yet",
-            vec![cfg(|c| c.rig = pb::OutputRig::Arkit52 as i32)],
-            vec![ws_cfg(r#","rig":"arkit_52""#)],
-            "ARKIT_52",
+            "unknown channel in the multipliers",
+            vec![cfg(|c| c.output = Some(controls(&[("nope", 1.0)], &[])))],
+            vec![ws_cfg(r#","output":{"multipliers":{"nope":1}}"#)],
+            "config.output.multipliers: \"nope\" is not an output channel",
+        ),
+        (
+            "a FaceWarehouse name on the ARKit rig",
+            vec![cfg(|c| {
+                c.rig = pb::OutputRig::Arkit52 as i32;
+                c.output = Some(controls(&[], &[("JawOpen", 0.1)]));
+            })],
+            vec![ws_cfg(
+                r#","rig":"arkit_52","output":{"offsets":{"JawOpen":0.1}}"#,
+            )],
+            "config.output.offsets: \"JawOpen\" is not an output channel",
+        ),
+        (
+            "NaN or negative strength",
+            vec![cfg(|c| {
+                c.output = Some(controls(&[("JawOpen", f32::NAN)], &[]))
+            })],
+            vec![ws_cfg(r#","output":{"multipliers":{"JawOpen":-1}}"#)],
+            "is outside 0 to 10",
+        ),
+        (
+            "offset out of range",
+            vec![cfg(|c| c.output = Some(controls(&[], &[("JawOpen", 2.0)])))],
+            vec![ws_cfg(r#","output":{"offsets":{"JawOpen":2}}"#)],
+            "config.output.offsets[JawOpen] = 2 is outside -1 to 1",
+        ),
+        (
+            "update before config",
+            vec![update(None, Some(0.5))],
+            vec![Message::text(r#"{"type":"update","smoothing":0.5}"#)],
+            "update before config",
+        ),
+        (
+            "update with bad smoothing",
+            vec![cfg(|_| {}), update(None, Some(2.0))],
+            vec![
+                ws_cfg(""),
+                Message::text(r#"{"type":"update","smoothing":2}"#),
+            ],
+            "update.smoothing 2 is out of range",
+        ),
+        (
+            "update with an unknown channel",
+            vec![
+                cfg(|_| {}),
+                update(Some(controls(&[("mouthClose", 1.0)], &[])), None),
+            ],
+            vec![
+                ws_cfg(""),
+                Message::text(r#"{"type":"update","output":{"multipliers":{"mouthClose":1}}}"#),
+            ],
+            "update.output.multipliers: \"mouthClose\" is not an output channel",
         ),
         (
             "odd byte count",

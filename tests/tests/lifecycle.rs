@@ -160,6 +160,15 @@ fn animate_writes_every_frame_of_a_file() {
         la["frames"][expected / 2]["weights"],
         v["frames"][expected / 2]["weights"]
     );
+    // ARKit's 52 from the same run: the one-to-one map carries the jaw over.
+    let ar = animate_json(&["--rig", "arkit52"]);
+    assert_eq!(ar["channels"].as_array().unwrap().len(), 52);
+    assert_eq!(ar["channels"][17], "jawOpen");
+    assert_eq!(ar["frames"].as_array().unwrap().len(), expected);
+    for t in [0, expected / 2, expected - 1] {
+        assert_eq!(ar["frames"][t]["weights"][17], v["frames"][t]["weights"][19], "frame {t}");
+        assert_eq!(ar["frames"][t]["head_angles"], v["frames"][t]["head_angles"]);
+    }
     let csv = dir.join("frames.csv");
     let st = Command::new(binary("facestream-server"))
         .arg("animate")
@@ -175,7 +184,7 @@ fn animate_writes_every_frame_of_a_file() {
         expected + 1,
         "header + one line per frame"
     );
-    assert!(text.starts_with("index,timestamp,qw,qx,qy,qz,EyeBlink_L"));
+    assert!(text.starts_with("index,timestamp,qw,qx,qy,qz,yaw,pitch,roll,EyeBlink_L"));
     let st = Command::new(binary("facestream-server"))
         .arg("animate")
         .arg(dir.join("missing.wav"))

@@ -6,7 +6,9 @@ use facestream_proto::v1 as pb;
 use crate::dsp::pcm::Encoding;
 use crate::error::{Error, ErrorKind};
 use crate::model::Model;
-use crate::session::{ClientMessage, FrameOut, Rig, ServerMessage, SessionConfig};
+use crate::session::{
+    ClientMessage, ControlRequest, FrameOut, OutputUpdate, Rig, ServerMessage, SessionConfig,
+};
 
 pub fn grpc_code(kind: ErrorKind) -> tonic::Code {
     match kind {
@@ -79,8 +81,32 @@ pub fn session_config(c: pb::SessionConfig) -> Result<SessionConfig, Error> {
         model: c.model,
         rig: rig(c.rig)?,
         smoothing: c.smoothing,
+        output: c.output.map(controls).unwrap_or_default(),
         client_label: c.client_label,
     })
+}
+
+/// Map order is not meaningful; sorting by name makes the first error reported the same
+/// from one run to the next.
+fn sorted(map: std::collections::HashMap<String, f32>) -> Vec<(String, f32)> {
+    let mut v: Vec<_> = map.into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+pub fn controls(c: pb::OutputControls) -> ControlRequest {
+    ControlRequest {
+        multipliers: sorted(c.multipliers),
+        offsets: sorted(c.offsets),
+        clamp: c.clamp,
+    }
+}
+
+pub fn rig_value(rig: Rig) -> pb::OutputRig {
+    match rig {
+        Rig::FaceWarehouse46 => pb::OutputRig::Facewarehouse46,
+        Rig::Arkit52 => pb::OutputRig::Arkit52,
+    }
 }
 
 pub fn client_message(req: pb::AnimateRequest) -> Result<ClientMessage, Error> {
@@ -88,8 +114,12 @@ pub fn client_message(req: pb::AnimateRequest) -> Result<ClientMessage, Error> {
         Some(pb::animate_request::Kind::Config(c)) => Ok(ClientMessage::Config(session_config(c)?)),
         Some(pb::animate_request::Kind::Audio(a)) => Ok(ClientMessage::Audio(a.pcm.into())),
         Some(pb::animate_request::Kind::End(_)) => Ok(ClientMessage::End),
+        Some(pb::animate_request::Kind::Update(u)) => Ok(ClientMessage::Update(OutputUpdate {
+            output: u.output.map(controls),
+            smoothing: u.smoothing,
+        })),
         None => Err(Error::invalid(
-            "empty AnimateRequest: set one of config, audio, end",
+            "empty AnimateRequest: set one of config, audio, update, end",
         )),
     }
 }
@@ -102,6 +132,11 @@ pub fn frame(f: &FrameOut, latency: f64) -> pb::Frame {
         rotation: Some(pb::Quaternion { w, x, y, z }),
         weights: f.weights.clone(),
         latency,
+        head_angles: Some(pb::HeadAngles {
+            yaw: f.head_angles[0],
+            pitch: f.head_angles[1],
+            roll: f.head_angles[2],
+        }),
     }
 }
 
@@ -139,5 +174,17 @@ pub fn model_info(m: &Model) -> pb::ModelInfo {
         state_size: m.state_size as u32,
         description: description.to_string(),
         look_ahead_ms: m.look_ahead_ms(),
+        rigs: m
+            .rigs()
+            .into_iter()
+            .filter_map(|r| {
+                let (channels, unmapped) = m.rig_channels(r)?;
+                Some(pb::RigInfo {
+                    rig: rig_value(r) as i32,
+                    channels: channels.to_vec(),
+                    unmapped: unmapped.to_vec(),
+                })
+            })
+            .collect(),
     }
 }

@@ -85,6 +85,10 @@ async fn models(State(s): State<AppState>) -> Json<serde_json::Value> {
                 "name": info.name, "architecture": info.architecture, "channels": info.channels,
                 "split": info.split, "state_size": info.state_size,
                 "look_ahead_ms": info.look_ahead_ms,
+                "rigs": m.rigs().into_iter().filter_map(|r| {
+                    let (channels, unmapped) = m.rig_channels(r)?;
+                    Some(serde_json::json!({ "rig": r.name(), "channels": &*channels, "unmapped": unmapped }))
+                }).collect::<Vec<_>>(),
                 "training": m.manifest.training, "evaluation": m.manifest.evaluation,
             })
         })

@@ -16,14 +16,44 @@ use super::convert;
 use crate::dsp::pcm::Encoding;
 use crate::error::Error;
 use crate::service::Service;
-use crate::session::{self, ClientMessage, Rig, ServerMessage, SessionConfig, Transport};
+use crate::session::{
+    self, ClientMessage, ControlRequest, OutputUpdate, Rig, ServerMessage, SessionConfig, Transport,
+};
 
 /// Client text messages.
 #[derive(Debug, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 enum Control {
     Config(JsonConfig),
+    Update(JsonUpdate),
     End(JsonEnd),
+}
+
+/// `OutputControls` under its proto names.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct JsonControls {
+    multipliers: std::collections::BTreeMap<String, f32>,
+    offsets: std::collections::BTreeMap<String, f32>,
+    clamp: Option<bool>,
+}
+
+impl From<JsonControls> for ControlRequest {
+    fn from(c: JsonControls) -> Self {
+        ControlRequest {
+            multipliers: c.multipliers.into_iter().collect(),
+            offsets: c.offsets.into_iter().collect(),
+            clamp: c.clamp,
+        }
+    }
+}
+
+/// `OutputUpdate` under its proto names.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct JsonUpdate {
+    output: Option<JsonControls>,
+    smoothing: Option<f32>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -43,6 +73,7 @@ struct JsonConfig {
     smoothing: f32,
     frame_encoding: Option<String>,
     client_label: String,
+    output: Option<JsonControls>,
 }
 
 /// Enum names are accepted as the proto spells them (`AUDIO_ENCODING_PCM_S16LE`) or
@@ -103,6 +134,7 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
         model: c.model,
         rig,
         smoothing: c.smoothing,
+        output: c.output.map(Into::into).unwrap_or_default(),
         client_label: c.client_label,
     };
     Ok((config, protobuf))
@@ -118,8 +150,12 @@ fn decode(msg: Message, protobuf: &AtomicBool) -> Option<Result<ClientMessage, E
                 ClientMessage::Config(config)
             }),
             Ok(Control::End(_)) => Ok(ClientMessage::End),
+            Ok(Control::Update(u)) => Ok(ClientMessage::Update(OutputUpdate {
+                output: u.output.map(Into::into),
+                smoothing: u.smoothing,
+            })),
             Err(e) => Err(Error::invalid(format!(
-                "bad control message ({e}); text messages are JSON with \"type\": \"config\" or \"end\""
+                "bad control message ({e}); text messages are JSON with \"type\": \"config\", \"update\" or \"end\""
             ))),
         }),
         // Close ends the inbound stream before decoding (see `serve_socket`).
@@ -139,6 +175,7 @@ pub fn frame_json(msg: &ServerMessage) -> serde_json::Value {
             json!({
                 "type": "frame", "index": f.index, "timestamp": f.timestamp,
                 "rotation": { "w": w, "x": x, "y": y, "z": z }, "weights": f.weights,
+                "head_angles": { "yaw": f.head_angles[0], "pitch": f.head_angles[1], "roll": f.head_angles[2] },
                 "latency": f.finish_latency(Transport::WebSocket),
             })
         }

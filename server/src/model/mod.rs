@@ -26,6 +26,7 @@ use std::sync::Arc;
 pub use manifest::{Architecture, Manifest};
 
 use crate::dsp::{self, stft::StftPlan};
+use crate::rig::{self, Rig, RigMap};
 
 /// Channels of Conv5's output: the width of a cached column feature.
 pub const FEATURE_CHANNELS: usize = 256;
@@ -156,6 +157,9 @@ pub struct Model {
     pub manifest: Manifest,
     pub layout: Layout,
     pub channels: Arc<[String]>,
+    /// The retarget to ARKit's 52 (the folder's `rigs/arkit52.map`, else the built-in map
+    /// for FaceWarehouse-46 models); `None`: this model serves only its own channels.
+    pub arkit52: Option<Arc<RigMap>>,
     pub state_size: usize,
     pub stft: Arc<StftPlan>,
     /// The ring entry of a silent column (Conv1-5 of zeros, or zeros for a window model):
@@ -254,11 +258,13 @@ impl Model {
                 out
             }
         };
+        let arkit52 = load_arkit_map(folder, &manifest)?;
         Ok(Self {
             name: manifest.name.clone(),
             folder: folder.to_owned(),
             layout,
             channels: manifest.outputs.expression.channels.clone().into(),
+            arkit52,
             state_size: manifest.state_size,
             stft: StftPlan::new(manifest.scaling()),
             silent_column,
@@ -286,6 +292,49 @@ impl Model {
     pub fn expression_channels(&self) -> usize {
         self.channels.len()
     }
+
+    /// The rigs this model serves: its own, and ARKit's 52 when it has a map.
+    pub fn rigs(&self) -> Vec<Rig> {
+        let mut rigs = vec![Rig::FaceWarehouse46];
+        if self.arkit52.is_some() {
+            rigs.push(Rig::Arkit52);
+        }
+        rigs
+    }
+
+    /// Output channel names of `rig`, and those of them no model channel feeds.
+    pub fn rig_channels(&self, rig: Rig) -> Option<(Arc<[String]>, &[String])> {
+        match rig {
+            Rig::FaceWarehouse46 => Some((Arc::clone(&self.channels), &[])),
+            Rig::Arkit52 => self
+                .arkit52
+                .as_ref()
+                .map(|m| (Arc::clone(&m.channels), m.unmapped.as_slice())),
+        }
+    }
+}
+
+/// The folder's own ARKit map, else the built-in one when the model's rig is
+/// FaceWarehouse 46, else none.
+fn load_arkit_map(folder: &Path, manifest: &Manifest) -> Result<Option<Arc<RigMap>>, ModelError> {
+    let channels = &manifest.outputs.expression.channels;
+    let own = folder.join(rig::MODEL_ARKIT_MAP);
+    let (text, origin) = if own.is_file() {
+        let text = std::fs::read_to_string(&own).map_err(|e| {
+            ModelError::invalid(folder, format!("cannot read {}: {e}", own.display()))
+        })?;
+        (text, own.display().to_string())
+    } else if manifest.outputs.expression.rig == "facewarehouse46" {
+        (
+            rig::BUILTIN_ARKIT_MAP.to_owned(),
+            rig::BUILTIN_ARKIT_MAP_NAME.to_owned(),
+        )
+    } else {
+        return Ok(None);
+    };
+    RigMap::parse(&text, &origin, channels)
+        .map(|m| Some(Arc::new(m)))
+        .map_err(|e| ModelError::invalid(folder, e))
 }
 
 /// Every model folder under `path`: `path` itself if it holds a manifest, else each

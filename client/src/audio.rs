@@ -42,6 +42,29 @@ fn to_s16(samples: impl Iterator<Item = f32>) -> Vec<u8> {
         .collect()
 }
 
+/// A raw file of interleaved f32le samples, held as s16le like everything else.
+pub fn read_raw_f32(path: &Path, rate: u32, channels: u32) -> anyhow::Result<Pcm> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    anyhow::ensure!(
+        channels >= 1 && bytes.len() % (4 * channels as usize) == 0,
+        "{}: raw f32le length is not a whole number of sample frames",
+        path.display()
+    );
+    let samples = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+    anyhow::ensure!(
+        samples.clone().all(f32::is_finite),
+        "{}: raw f32le holds NaN or infinite samples",
+        path.display()
+    );
+    Ok(Pcm {
+        bytes: to_s16(samples),
+        rate,
+        channels,
+    })
+}
+
 /// A WAV file (integer or float samples), or raw s16le when `raw` gives (rate, channels).
 pub fn read(path: &Path, raw: Option<(u32, u32)>) -> anyhow::Result<Pcm> {
     if let Some((rate, channels)) = raw {

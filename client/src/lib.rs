@@ -6,12 +6,14 @@
 //! - [`session`]: one session run to its end, with send and receive times;
 //! - [`report`]: latency histograms and the load report;
 //! - [`load`], [`capacity`]: many real-time sessions, and the search for how many fit;
+//! - [`livelink`]: frames as Live Link Face UDP datagrams, for Unreal;
 //! - [`audio`]: WAV/raw input and the generated speech-like signal;
 //! - [`tls`]: the roots `grpcs://` and `wss://` targets are verified against.
 
 pub mod audio;
 pub mod capacity;
 pub mod conn;
+pub mod livelink;
 pub mod load;
 pub mod report;
 pub mod session;

@@ -52,12 +52,19 @@ struct Common {
     /// WebSocket: ask for binary protobuf frames instead of JSON.
     #[arg(long, global = true)]
     protobuf_frames: bool,
-    /// Output rig to ask for: the model's own channels or ARKit's 52 blendshapes.
-    #[arg(long, global = true, value_enum, default_value_t = RigArg::Facewarehouse46)]
-    rig: RigArg,
+    /// Output rig to ask for: the model's own channels (default) or ARKit's 52
+    /// blendshapes (the default with --live-link).
+    #[arg(long, global = true, value_enum)]
+    rig: Option<RigArg>,
     /// Print the summary as JSON on stdout.
     #[arg(long, global = true)]
     json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum RawEncoding {
+    S16le,
+    F32le,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -78,17 +85,30 @@ enum Command {
 
 #[derive(Debug, Args)]
 struct StreamArgs {
-    /// WAV file (any rate, any channels), or raw s16le with --raw-rate.
+    /// WAV file (any rate, any channels), a raw PCM file with --rate, or `-`: raw PCM from
+    /// standard input (with --rate), sent as it arrives, e.g. from `arecord`.
     file: PathBuf,
-    /// Treat FILE as raw s16le at this rate.
-    #[arg(long)]
-    raw_rate: Option<u32>,
-    /// Channels of raw input.
-    #[arg(long, default_value_t = 1)]
-    raw_channels: u32,
-    /// Send as fast as possible instead of in real time.
+    /// Raw input (a file or `-`): its sample rate, Hz.
+    #[arg(long, alias = "raw-rate")]
+    rate: Option<u32>,
+    /// Raw input: interleaved channels.
+    #[arg(long, alias = "raw-channels", default_value_t = 1)]
+    channels: u32,
+    /// Raw input: sample encoding.
+    #[arg(long, value_enum, default_value_t = RawEncoding::S16le)]
+    encoding: RawEncoding,
+    /// Send as fast as possible instead of in real time (files; standard input is sent as
+    /// it arrives).
     #[arg(long)]
     fast: bool,
+    /// Also send each frame to this Live Link Face receiver (Unreal's Apple ARKit Face
+    /// plugin, default port 11111) as a UDP datagram, at the frame cadence; the session
+    /// asks for the ARKit-52 rig.
+    #[arg(long, value_name = "HOST:PORT")]
+    live_link: Option<String>,
+    /// The Live Link subject name Unreal lists.
+    #[arg(long, default_value = "facestream")]
+    subject: String,
     /// Write frames here: .csv for CSV, anything else JSON lines; `-` is stdout.
     #[arg(short, long)]
     output: Option<PathBuf>,
@@ -154,7 +174,7 @@ fn client_config(c: &Common, pcm: &Pcm) -> ClientConfig {
         fps: c.fps,
         model: c.model.clone(),
         smoothing: 0.0,
-        arkit52: c.rig == RigArg::Arkit52,
+        arkit52: c.rig == Some(RigArg::Arkit52),
         protobuf_frames: c.protobuf_frames,
         api_key: c.api_key.clone(),
     }
@@ -183,10 +203,61 @@ fn load_options(c: &Common, a: &LoadArgs, pcm: &Pcm) -> LoadOptions {
 }
 
 async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
-    let pcm = audio::read(&a.file, a.raw_rate.map(|r| (r, a.raw_channels)))?;
+    let stdin = a.file.as_os_str() == "-";
+    let (source, mut config) = if stdin {
+        let rate = a
+            .rate
+            .context("`stream -` reads raw PCM: give its --rate (and --channels, --encoding)")?;
+        anyhow::ensure!(a.channels >= 1, "--channels must be at least 1");
+        let config = ClientConfig {
+            sample_rate: rate,
+            channels: a.channels,
+            float: a.encoding == RawEncoding::F32le,
+            ..client_config(
+                c,
+                &Pcm {
+                    bytes: vec![],
+                    rate,
+                    channels: a.channels,
+                },
+            )
+        };
+        let reader: Box<dyn tokio::io::AsyncRead + Send + Unpin> = Box::new(tokio::io::stdin());
+        (session::Source::Reader(reader), config)
+    } else {
+        let raw = a.rate.map(|r| (r, a.channels));
+        anyhow::ensure!(
+            raw.is_some() || a.encoding == RawEncoding::S16le,
+            "--encoding is for raw input (with --rate); a WAV file says its own"
+        );
+        let pcm = match a.encoding {
+            RawEncoding::S16le => audio::read(&a.file, raw)?,
+            RawEncoding::F32le => {
+                audio::read_raw_f32(&a.file, a.rate.unwrap_or_default(), a.channels)?
+            }
+        };
+        let config = client_config(c, &pcm);
+        (session::Source::Memory(pcm), config)
+    };
+    let live_link = match &a.live_link {
+        None => None,
+        Some(addr) => {
+            anyhow::ensure!(
+                c.rig != Some(RigArg::Facewarehouse46),
+                "--live-link sends ARKit's 52 blendshapes: leave out --rig facewarehouse46"
+            );
+            config.arkit52 = true;
+            let to = tokio::net::lookup_host(addr.as_str())
+                .await
+                .with_context(|| format!("--live-link {addr:?} is not HOST:PORT"))?
+                .next()
+                .with_context(|| format!("--live-link {addr:?} resolves to no address"))?;
+            Some(facestream_client::livelink::LiveLink::start(to, a.subject.clone(), c.fps).await?)
+        }
+    };
     let opts = SessionOptions {
         target: c.target.clone(),
-        config: client_config(c, &pcm),
+        config,
         chunk_ms: c.chunk_ms,
         realtime: !a.fast,
     };
@@ -203,7 +274,10 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
         .is_some_and(|p| p.extension().is_some_and(|e| e == "csv"));
     let mut header_done = false;
     let mut write_err = None;
-    let r = session::run(&opts, &pcm, |f| {
+    let r = session::run_source(&opts, source, |f| {
+        if let Some(l) = &live_link {
+            l.send(f);
+        }
         let Some(w) = out.as_mut() else { return };
         let res = if csv {
             let mut line = String::new();
@@ -221,7 +295,7 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
             }
             writeln!(w, "{line}")
         } else {
-            let v = serde_json::json!({"index": f.index, "timestamp": f.timestamp, "rotation": f.rotation, "weights": f.weights, "server_latency": f.server_latency});
+            let v = serde_json::json!({"index": f.index, "timestamp": f.timestamp, "rotation": f.rotation, "head_angles": f.head_angles, "weights": f.weights, "server_latency": f.server_latency});
             writeln!(w, "{v}")
         };
         if let Err(e) = res {
@@ -235,6 +309,14 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
     if let Some(e) = write_err {
         return Err(e).context("writing frames");
     }
+    let live_link_packets = match live_link {
+        Some(l) => Some(l.finish().await?),
+        None => None,
+    };
+    for w in &r.warnings {
+        eprintln!("warning: {w}");
+    }
+
     let rep = load::summarize(&c.target.to_string(), 1, std::slice::from_ref(&r), 0.0);
     let mut e2e = report::histogram();
     r.end_to_end
@@ -242,7 +324,8 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
         .for_each(|v| report::record(&mut e2e, *v));
     let summary = serde_json::json!({
         "session_id": r.session_id, "frames_expected": r.expected, "frames_received": r.indices.len(),
-        "frames_missing": r.missing(), "frames_duplicated": r.duplicated(), "audio_seconds": pcm.seconds(),
+        "frames_missing": r.missing(), "frames_duplicated": r.duplicated(), "audio_seconds": r.audio_seconds,
+        "live_link_packets": live_link_packets,
         "time_to_first_frame_ms": r.first_frame.map(|v| v * 1000.0), "end_to_end": Percentiles::of(&e2e),
         "server": rep.server, "error": r.error,
     });
@@ -253,7 +336,7 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
             "stream: {} frames of {} expected for {:.2} s of audio; first frame after {:.1} ms\nend-to-end  {}\nserver      {}",
             r.indices.len(),
             r.expected,
-            pcm.seconds(),
+            r.audio_seconds,
             r.first_frame.unwrap_or(f64::NAN) * 1000.0,
             Percentiles::of(&e2e).row(),
             rep.server.row()

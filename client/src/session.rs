@@ -38,6 +38,10 @@ pub struct SessionResult {
     pub server_latency: Vec<f64>,
     /// From the first chunk sent to the first frame received.
     pub first_frame: Option<f64>,
+    /// Audio sent: sample frames / rate.
+    pub audio_seconds: f64,
+    /// Things the user should know that did not fail the session.
+    pub warnings: Vec<String>,
 }
 
 impl SessionResult {
@@ -90,15 +94,40 @@ fn refused_code(code: &str) -> bool {
     )
 }
 
-pub async fn run(
+/// Where a session's audio comes from.
+pub enum Source {
+    /// Audio held in memory, sent in chunks (paced at real time when `realtime`).
+    Memory(Pcm),
+    /// A live stream (a pipe from a microphone): each chunk is sent as soon as it has
+    /// been read, in the config's encoding, unpaced (the source keeps its own time).
+    Reader(Box<dyn tokio::io::AsyncRead + Send + Unpin>),
+}
+
+/// What the sender did: each chunk's cumulative end (in sample frames) and send time.
+#[derive(Default)]
+struct Sent {
+    sends: Vec<(u64, Instant)>,
+    frames: u64,
+    /// Bytes at the end of a stream that did not make a whole sample frame.
+    trailing: usize,
+    /// Reading the stream failed.
+    read_error: Option<String>,
+}
+
+/// Streams `pcm` (s16le, as [`crate::audio`] holds it; `opts.config` says s16 at its rate
+/// and channels) and collects what comes back.
+pub async fn run(opts: &SessionOptions, pcm: &Pcm, on_frame: impl FnMut(&Frame)) -> SessionResult {
+    run_source(opts, Source::Memory(pcm.clone()), on_frame).await
+}
+
+/// Streams `source` at the config's rate, channels and encoding, and collects what comes
+/// back; the frames expected are those owed for the audio actually sent.
+pub async fn run_source(
     opts: &SessionOptions,
-    pcm: &Pcm,
+    source: Source,
     mut on_frame: impl FnMut(&Frame),
 ) -> SessionResult {
-    let mut result = SessionResult {
-        expected: frame_count(pcm.frames(), pcm.rate, opts.config.fps),
-        ..Default::default()
-    };
+    let mut result = SessionResult::default();
     let conn = match conn::open(&opts.target, &opts.config).await {
         Ok(c) => c,
         Err(e) => {
@@ -107,32 +136,69 @@ pub async fn run(
         }
     };
     let conn::Conn { tx, mut rx } = conn;
-    let chunk_frames = ((opts.chunk_ms / 1000.0 * f64::from(pcm.rate)).round() as usize).max(1);
-    let chunk_bytes = chunk_frames * pcm.frame_bytes();
-    let bytes = pcm.bytes.clone();
-    let frame_bytes = pcm.frame_bytes();
+    let rate = opts.config.sample_rate;
+    let frame_bytes = opts.config.channels.max(1) as usize * if opts.config.float { 4 } else { 2 };
+    let chunk_frames = ((opts.chunk_ms / 1000.0 * f64::from(rate)).round() as usize).max(1);
+    let chunk_bytes = chunk_frames * frame_bytes;
     let realtime = opts.realtime;
-    let chunk_dur = Duration::from_secs_f64(chunk_frames as f64 / f64::from(pcm.rate));
-    let start = Instant::now();
-    // Each chunk's cumulative end (in sample frames) and send time.
+    let chunk_dur = Duration::from_secs_f64(chunk_frames as f64 / f64::from(rate));
     let sender = tokio::spawn(async move {
-        let mut sends: Vec<(u64, Instant)> =
-            Vec::with_capacity(bytes.len() / chunk_bytes.max(1) + 1);
-        let mut sent = 0u64;
-        for (k, c) in bytes.chunks(chunk_bytes).enumerate() {
-            if realtime {
-                sleep_until((start + chunk_dur * k as u32).into()).await;
+        let mut sent = Sent::default();
+        match source {
+            Source::Memory(pcm) => {
+                let start = Instant::now();
+                for (k, c) in pcm.bytes.chunks(chunk_bytes).enumerate() {
+                    if realtime {
+                        sleep_until((start + chunk_dur * k as u32).into()).await;
+                    }
+                    sent.frames += (c.len() / frame_bytes) as u64;
+                    sent.sends.push((sent.frames, Instant::now()));
+                    if tx.send(Outgoing::Audio(c.to_vec())).await.is_err() {
+                        return sent;
+                    }
+                }
             }
-            sent += (c.len() / frame_bytes) as u64;
-            sends.push((sent, Instant::now()));
-            if tx.send(Outgoing::Audio(c.to_vec())).await.is_err() {
-                return sends;
+            Source::Reader(mut reader) => {
+                use tokio::io::AsyncReadExt;
+                let mut buf = vec![0u8; chunk_bytes];
+                let mut filled = 0;
+                loop {
+                    let n = match reader.read(&mut buf[filled..]).await {
+                        Ok(n) => n,
+                        Err(e) => {
+                            sent.read_error = Some(format!("reading the audio failed: {e}"));
+                            break;
+                        }
+                    };
+                    filled += n;
+                    // A chunk goes once it holds `chunk_ms` of audio, or at the end.
+                    let whole = filled / frame_bytes * frame_bytes;
+                    if n == 0 || filled == buf.len() {
+                        if whole > 0 {
+                            sent.frames += (whole / frame_bytes) as u64;
+                            sent.sends.push((sent.frames, Instant::now()));
+                            if tx
+                                .send(Outgoing::Audio(buf[..whole].to_vec()))
+                                .await
+                                .is_err()
+                            {
+                                return sent;
+                            }
+                            buf.copy_within(whole..filled, 0);
+                            filled -= whole;
+                        }
+                        if n == 0 {
+                            sent.trailing = filled;
+                            break;
+                        }
+                    }
+                }
             }
         }
         let _ = tx.send(Outgoing::End).await;
-        sends
+        sent
     });
-    let mut received: Vec<(u64, Instant, f64)> = Vec::with_capacity(result.expected as usize);
+    let mut received: Vec<(u64, Instant, f64)> = Vec::new();
     let mut delay = 0.0;
     while let Some((at, ev)) = rx.recv().await {
         match ev {
@@ -171,24 +237,34 @@ pub async fn run(
         }
     }
     drop(rx);
-    let sends = if result.error.is_some() {
+    if result.error.is_some() {
         sender.abort();
-        sender.await.unwrap_or_default()
-    } else {
-        sender.await.unwrap_or_default()
-    };
+    }
+    let sent = sender.await.unwrap_or_default();
+    if let Some(e) = sent.read_error {
+        result.error.get_or_insert(e);
+    }
+    if sent.trailing > 0 {
+        result.warnings.push(format!(
+            "the audio ended {} bytes into a sample frame of {frame_bytes} bytes; those bytes were not sent",
+            sent.trailing
+        ));
+    }
+    result.expected = frame_count(sent.frames, rate, opts.config.fps);
+    result.audio_seconds = sent.frames as f64 / f64::from(rate);
+    let sends = sent.sends;
     let first_send = sends.first().map(|s| s.1);
     for (index, at, server) in &received {
         result.indices.push(*index);
         result.server_latency.push(*server);
         let need = samples_needed(
             *index,
-            pcm.rate,
+            rate,
             opts.config.fps,
             result.look_ahead_ms / 1000.0,
             delay,
         )
-        .min(pcm.frames());
+        .min(sent.frames);
         // The chunk whose end first covers `need` completed this frame's window.
         let pos = sends.partition_point(|(end, _)| *end < need);
         if let Some((_, sent_at)) = sends.get(pos) {

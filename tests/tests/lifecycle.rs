@@ -166,8 +166,14 @@ fn animate_writes_every_frame_of_a_file() {
     assert_eq!(ar["channels"][17], "jawOpen");
     assert_eq!(ar["frames"].as_array().unwrap().len(), expected);
     for t in [0, expected / 2, expected - 1] {
-        assert_eq!(ar["frames"][t]["weights"][17], v["frames"][t]["weights"][19], "frame {t}");
-        assert_eq!(ar["frames"][t]["head_angles"], v["frames"][t]["head_angles"]);
+        assert_eq!(
+            ar["frames"][t]["weights"][17], v["frames"][t]["weights"][19],
+            "frame {t}"
+        );
+        assert_eq!(
+            ar["frames"][t]["head_angles"],
+            v["frames"][t]["head_angles"]
+        );
     }
     let csv = dir.join("frames.csv");
     let st = Command::new(binary("facestream-server"))

@@ -3,9 +3,13 @@
 use std::{env, path::PathBuf};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let proto = "proto/facestream/v1/facestream.proto";
-    println!("cargo:rerun-if-changed={proto}");
-    let fds = protox::compile([proto], ["proto"])?;
+    // facestream's own API, and the Audio2Face-3D interface it also serves.
+    let protos = [
+        "proto/facestream/v1/facestream.proto",
+        "proto/nvidia_audio2face_3d/audio2face.proto",
+    ];
+    println!("cargo:rerun-if-changed=proto");
+    let fds = protox::compile(protos, ["proto"])?;
     let out = PathBuf::from(env::var("OUT_DIR")?);
     std::fs::write(
         out.join("facestream_descriptor.bin"),

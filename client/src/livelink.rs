@@ -153,7 +153,7 @@ mod tests {
             s.to_vec()
         };
         let version = take(1)[0];
-        let mut string = |take: &mut dyn FnMut(usize) -> Vec<u8>| {
+        let string = |take: &mut dyn FnMut(usize) -> Vec<u8>| {
             let n = i32::from_be_bytes(take(4).try_into().unwrap()) as usize;
             String::from_utf8(take(n)).unwrap()
         };

@@ -39,6 +39,10 @@ pub struct ServeConfig {
     /// Address for HTTP: WebSocket /v1/animate, /healthz, /readyz, /v1/models, /metrics.
     #[arg(long, env = "FACESTREAM_HTTP_ADDR", default_value = "0.0.0.0:8080")]
     pub http_addr: SocketAddr,
+    /// Also serve the Audio2Face-3D-compatible endpoint (and gRPC health) on this address,
+    /// e.g. 0.0.0.0:52000 where A2F-3D clients expect it; it is on the gRPC address always.
+    #[arg(long, env = "FACESTREAM_A2F_ADDR")]
+    pub a2f_addr: Option<SocketAddr>,
     #[command(flatten)]
     pub models: ModelConfig,
     #[command(flatten)]

@@ -149,6 +149,8 @@ pub fn limits(l: &LimitsConfig) -> anyhow::Result<Limits> {
 pub struct Server {
     service: Arc<Service>,
     engine: Engine,
+    /// The extra listener of the Audio2Face-3D endpoint, when one is bound.
+    a2f: Option<TcpListener>,
     metrics: metrics_exporter_prometheus::PrometheusHandle,
     shutdown_timeout: Duration,
 }
@@ -171,6 +173,7 @@ impl Server {
         Ok(Self {
             service,
             engine,
+            a2f: None,
             metrics,
             shutdown_timeout: seconds(
                 "shutdown-timeout-secs",
@@ -183,15 +186,22 @@ impl Server {
         &self.service
     }
 
+    /// Also serve the Audio2Face-3D endpoint (and health) on `listener`.
+    pub fn with_a2f_listener(mut self, listener: TcpListener) -> Self {
+        self.a2f = Some(listener);
+        self
+    }
+
     /// Serves until `shutdown` completes, then drains in order: readiness goes false and
     /// new sessions are refused, live sessions flush and end, their tasks are awaited
     /// under the shutdown timeout, and the engine stops.
     pub async fn run(
-        self,
+        mut self,
         grpc: TcpListener,
         http: TcpListener,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> anyhow::Result<()> {
+        use facestream_proto::a2f::controller::a2f_controller_service_server::A2fControllerServiceServer;
         use facestream_proto::v1::face_animation_server::FaceAnimationServer;
 
         let tracker = TaskTracker::new();
@@ -216,6 +226,13 @@ impl Server {
             tracker.clone(),
         ))
         .max_decoding_message_size(max_message);
+        let a2f = || {
+            A2fControllerServiceServer::new(api::a2f::A2fApi::new(
+                Arc::clone(&service),
+                tracker.clone(),
+            ))
+            .max_decoding_message_size(max_message)
+        };
 
         let drain = service.draining().clone();
         let drain_trigger = {
@@ -227,20 +244,34 @@ impl Server {
                 health
                     .set_not_serving::<FaceAnimationServer<api::grpc::GrpcApi>>()
                     .await;
+                // The empty name is the whole server's health: what A2F-3D clients check.
+                health
+                    .set_service_status("", tonic_health::ServingStatus::NotServing)
+                    .await;
                 service.start_drain();
             }
         };
         tokio::spawn(drain_trigger);
 
         let grpc_server = tonic::transport::Server::builder()
-            .add_service(health_service)
+            .add_service(health_service.clone())
             .add_service(reflection)
             .add_service(reflection_alpha)
             .add_service(animation)
+            .add_service(a2f())
             .serve_with_incoming_shutdown(nodelay(grpc), {
                 let drain = drain.clone();
                 async move { drain.cancelled().await }
             });
+        let a2f_server = self.a2f.take().map(|listener| {
+            tonic::transport::Server::builder()
+                .add_service(health_service.clone())
+                .add_service(a2f())
+                .serve_with_incoming_shutdown(nodelay(listener), {
+                    let drain = drain.clone();
+                    async move { drain.cancelled().await }
+                })
+        });
         let app = api::http::router(Arc::clone(&service), self.metrics.clone(), tracker.clone());
         // Frames are small and latency-bound: no Nagle delay on the sockets.
         use axum::serve::ListenerExt;
@@ -252,9 +283,15 @@ impl Server {
             async move { drain.cancelled().await }
         });
         let grace = self.shutdown_timeout;
-        let (g, h) = tokio::join!(
+        let (g, h, a) = tokio::join!(
             bounded(async move { grpc_server.await }, drain.clone(), grace),
             bounded(async move { http_server.await }, drain.clone(), grace),
+            async {
+                match a2f_server {
+                    Some(s) => bounded(s, drain.clone(), grace).await,
+                    None => Some(Ok(())),
+                }
+            },
         );
         tracker.close();
         if tokio::time::timeout(Duration::from_secs(1), tracker.wait())
@@ -274,6 +311,10 @@ impl Server {
         match h {
             Some(r) => r.context("HTTP server")?,
             None => tracing::warn!("HTTP connections still open after the shutdown timeout"),
+        }
+        match a {
+            Some(r) => r.context("Audio2Face-3D server")?,
+            None => tracing::warn!("A2F connections still open after the shutdown timeout"),
         }
         tracing::info!("stopped");
         Ok(())
@@ -316,4 +357,16 @@ pub async fn bind(config: &ServeConfig) -> anyhow::Result<(TcpListener, TcpListe
     tracing::info!("grpc listening on {}", grpc.local_addr()?);
     tracing::info!("http listening on {}", http.local_addr()?);
     Ok((grpc, http))
+}
+
+/// Binds the Audio2Face-3D listener when `--a2f-addr` asks for one.
+pub async fn bind_a2f(config: &ServeConfig) -> anyhow::Result<Option<TcpListener>> {
+    let Some(addr) = config.a2f_addr else {
+        return Ok(None);
+    };
+    let l = TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("binding the Audio2Face-3D endpoint to {addr}"))?;
+    tracing::info!("a2f listening on {}", l.local_addr()?);
+    Ok(Some(l))
 }

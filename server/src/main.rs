@@ -51,6 +51,10 @@ async fn main() -> anyhow::Result<()> {
     let shutdown = shutdown_signal()?;
     let server = facestream_server::Server::build(&config)?;
     let (grpc, http) = facestream_server::bind(&config).await?;
+    let server = match facestream_server::bind_a2f(&config).await? {
+        Some(l) => server.with_a2f_listener(l),
+        None => server,
+    };
     tracing::info!(ms = started.elapsed().as_millis() as u64, "ready");
     server.run(grpc, http, shutdown).await
 }

@@ -48,6 +48,8 @@ pub enum Transport {
     WebSocket,
     /// The offline `animate` command.
     File,
+    /// The Audio2Face-3D-compatible gRPC endpoint.
+    A2f,
 }
 
 impl Transport {
@@ -56,6 +58,7 @@ impl Transport {
             Transport::Grpc => "grpc",
             Transport::WebSocket => "websocket",
             Transport::File => "file",
+            Transport::A2f => "a2f",
         }
     }
 }

@@ -31,7 +31,7 @@ impl GrpcApi {
 
 /// A failed request stream: a message too large to decode is the client's error; any
 /// other failure (reset, cancel) means the client is gone, and ends the stream.
-fn inbound_error(status: &Status) -> Option<Error> {
+pub(super) fn inbound_error(status: &Status) -> Option<Error> {
     let msg = status.message();
     (msg.contains("message length too large") || msg.contains("decode"))
         .then(|| Error::invalid(format!("bad request message: {msg}")))

@@ -4,8 +4,11 @@
 //! - [`grpc`]: `facestream.v1.FaceAnimation` (Animate, ListModels), health, reflection;
 //! - [`ws`]: the same session over WebSocket at `GET /v1/animate` (PROTOCOL.md);
 //! - [`http`]: the axum router: `/v1/animate`, `/healthz`, `/readyz`, `/v1/models`, `/metrics`;
+//! - [`a2f`]: NVIDIA Audio2Face-3D's `ProcessAudioStream`, on the gRPC listener and on
+//!   `--a2f-addr`;
 //! - [`convert`]: protobuf <-> session types, and the error mappings.
 
+pub mod a2f;
 pub mod convert;
 pub mod grpc;
 pub mod http;

@@ -17,17 +17,18 @@ BIN = Path(os.environ.get("FACESTREAM_SERVER_BIN", ROOT / "target" / "debug" / "
 
 @pytest.fixture(scope="session")
 def server():
-    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--max-sessions", "8"],
+    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--a2f-addr", "127.0.0.1:0",
+                             "--max-sessions", "8"],
                             stderr=subprocess.PIPE, text=True)
     found = {}
     def read():
         for line in proc.stderr:
-            m = re.search(r"(grpc|http) listening on (\S+)", line)
+            m = re.search(r"(grpc|http|a2f) listening on (\S+)", line)
             if m:
                 found[m.group(1)] = m.group(2)
     threading.Thread(target=read, daemon=True).start()
     deadline = time.time() + 60
-    while len(found) < 2:
+    while len(found) < 3:
         if time.time() > deadline or proc.poll() is not None:
             proc.kill()
             pytest.fail(f"server did not start: {found}")

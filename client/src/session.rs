@@ -137,6 +137,12 @@ pub async fn run_source(
     };
     let conn::Conn { tx, mut rx } = conn;
     let rate = opts.config.sample_rate;
+    // Audio in memory is owed its frames whether or not it all got sent (a failed session
+    // misses the rest); a stream is owed those of what it delivered.
+    let intended = match &source {
+        Source::Memory(pcm) => Some(pcm.frames()),
+        Source::Reader(_) => None,
+    };
     let frame_bytes = opts.config.channels.max(1) as usize * if opts.config.float { 4 } else { 2 };
     let chunk_frames = ((opts.chunk_ms / 1000.0 * f64::from(rate)).round() as usize).max(1);
     let chunk_bytes = chunk_frames * frame_bytes;
@@ -250,7 +256,7 @@ pub async fn run_source(
             sent.trailing
         ));
     }
-    result.expected = frame_count(sent.frames, rate, opts.config.fps);
+    result.expected = frame_count(intended.unwrap_or(sent.frames), rate, opts.config.fps);
     result.audio_seconds = sent.frames as f64 / f64::from(rate);
     let sends = sent.sends;
     let first_send = sends.first().map(|s| s.1);
@@ -264,7 +270,7 @@ pub async fn run_source(
             result.look_ahead_ms / 1000.0,
             delay,
         )
-        .min(sent.frames);
+        .min(intended.unwrap_or(sent.frames));
         // The chunk whose end first covers `need` completed this frame's window.
         let pos = sends.partition_point(|(end, _)| *end < need);
         if let Some((_, sent_at)) = sends.get(pos) {

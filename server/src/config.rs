@@ -43,6 +43,9 @@ pub struct ServeConfig {
     /// e.g. 0.0.0.0:52000 where A2F-3D clients expect it; it is on the gRPC address always.
     #[arg(long, env = "FACESTREAM_A2F_ADDR")]
     pub a2f_addr: Option<SocketAddr>,
+    /// Do not serve the demo page at `/` on the HTTP address.
+    #[arg(long, env = "FACESTREAM_NO_DEMO")]
+    pub no_demo: bool,
     #[command(flatten)]
     pub models: ModelConfig,
     #[command(flatten)]

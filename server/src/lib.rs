@@ -151,6 +151,8 @@ pub struct Server {
     engine: Engine,
     /// The extra listener of the Audio2Face-3D endpoint, when one is bound.
     a2f: Option<TcpListener>,
+    /// Serve the demo page at `/`.
+    demo: bool,
     metrics: metrics_exporter_prometheus::PrometheusHandle,
     shutdown_timeout: Duration,
 }
@@ -174,6 +176,7 @@ impl Server {
             service,
             engine,
             a2f: None,
+            demo: !config.no_demo,
             metrics,
             shutdown_timeout: seconds(
                 "shutdown-timeout-secs",
@@ -272,7 +275,12 @@ impl Server {
                     async move { drain.cancelled().await }
                 })
         });
-        let app = api::http::router(Arc::clone(&service), self.metrics.clone(), tracker.clone());
+        let app = api::http::router(
+            Arc::clone(&service),
+            self.metrics.clone(),
+            tracker.clone(),
+            self.demo,
+        );
         // Frames are small and latency-bound: no Nagle delay on the sockets.
         use axum::serve::ListenerExt;
         let http = http.tap_io(|tcp| {

@@ -1,5 +1,5 @@
-//! The HTTP side: the WebSocket endpoint, health and readiness, the model list and the
-//! Prometheus scrape.
+//! The HTTP side: the WebSocket endpoint, health and readiness, the model list, the
+//! Prometheus scrape, and the demo page.
 
 use std::sync::Arc;
 
@@ -22,8 +22,18 @@ struct AppState {
     tracker: TaskTracker,
 }
 
-pub fn router(service: Arc<Service>, metrics: PrometheusHandle, tracker: TaskTracker) -> Router {
-    Router::new()
+pub fn router(
+    service: Arc<Service>,
+    metrics: PrometheusHandle,
+    tracker: TaskTracker,
+    demo: bool,
+) -> Router {
+    let pages = if demo {
+        super::demo::routes()
+    } else {
+        Router::new()
+    };
+    pages
         .route("/v1/animate", get(animate))
         .route("/v1/models", get(models))
         .route("/healthz", get(|| async { "ok\n" }))

@@ -6,10 +6,12 @@
 //! - [`http`]: the axum router: `/v1/animate`, `/healthz`, `/readyz`, `/v1/models`, `/metrics`;
 //! - [`a2f`]: NVIDIA Audio2Face-3D's `ProcessAudioStream`, on the gRPC listener and on
 //!   `--a2f-addr`;
+//! - [`demo`]: the demo page at `/` (`server/demo/`, compiled in);
 //! - [`convert`]: protobuf <-> session types, and the error mappings.
 
 pub mod a2f;
 pub mod convert;
+pub mod demo;
 pub mod grpc;
 pub mod http;
 pub mod ws;

@@ -108,3 +108,31 @@ def test_a_full_server_is_said_in_words_with_a_retry(tmp_path, speech_wav):
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+def test_a_file_plays_and_a_refused_microphone_is_said_in_words(server, speech_wav):
+    url = f"http://{server['http']}/"
+    errors = []
+    with sync_playwright() as p:
+        # No fake UI: the permission prompt is refused, as a person clicking "Block" does.
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=[
+            "--use-fake-device-for-media-stream", "--autoplay-policy=no-user-gesture-required",
+            "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-sandbox"])
+        context = b.new_context()
+        context.clear_permissions()
+        page = context.new_page()
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url)
+        page.wait_for_function("document.querySelectorAll('#model option').length > 0", timeout=15000)
+        page.click("#start")
+        page.wait_for_function("window.facestreamDemo.state === 'error'", timeout=30000)
+        assert "Microphone access was refused" in page.inner_text("#status")
+        assert page.is_visible("#retry")
+        # Without a microphone, a file: it plays and animates the face.
+        page.select_option("#model", "lookahead")
+        page.set_input_files("#file", str(speech_wav))
+        page.wait_for_function("window.facestreamDemo.frames > 20", timeout=30000)
+        assert "Playing mic.wav" in page.inner_text("#status")
+        assert page.inner_text("#look-ahead") == "98.7 ms"
+        b.close()
+    assert not errors, errors

@@ -540,3 +540,27 @@ async fn a_missing_onnxruntime_library_is_a_clear_start_up_error() {
         "{e:#}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_demo_page_is_served_and_can_be_turned_off() {
+    let server = TestServer::start(&[]).await.unwrap();
+    let (status, body) = http_get(server.http, "/").await.unwrap();
+    assert_eq!(status, 200);
+    assert!(body.contains("<title>facestream") && body.contains("/demo/app.js"));
+    for path in [
+        "/demo/app.js",
+        "/demo/capture-worklet.js",
+        "/demo/vendor/three.min.js",
+        "/demo/vendor/THREE-LICENSE",
+    ] {
+        let (status, body) = http_get(server.http, path).await.unwrap();
+        assert_eq!(status, 200, "{path}");
+        assert!(!body.is_empty(), "{path}");
+    }
+    server.stop().await.unwrap();
+    let server = TestServer::start(&["--no-demo"]).await.unwrap();
+    assert_eq!(http_get(server.http, "/").await.unwrap().0, 404);
+    assert_eq!(http_get(server.http, "/demo/app.js").await.unwrap().0, 404);
+    assert_eq!(http_get(server.http, "/healthz").await.unwrap().0, 200);
+    server.stop().await.unwrap();
+}

@@ -27,8 +27,14 @@ fn file(body: &'static str, content_type: &'static str) -> impl IntoResponse {
 /// The page's routes, to merge into the HTTP router.
 pub fn routes<S: Clone + Send + Sync + 'static>() -> Router<S> {
     Router::new()
-        .route("/", get(|| async { file(INDEX, "text/html; charset=utf-8") }))
-        .route("/demo/app.js", get(|| async { file(APP, "text/javascript; charset=utf-8") }))
+        .route(
+            "/",
+            get(|| async { file(INDEX, "text/html; charset=utf-8") }),
+        )
+        .route(
+            "/demo/app.js",
+            get(|| async { file(APP, "text/javascript; charset=utf-8") }),
+        )
         .route(
             "/demo/capture-worklet.js",
             get(|| async { file(WORKLET, "text/javascript; charset=utf-8") }),

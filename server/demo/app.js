@@ -23,10 +23,13 @@ const FW46_TO_ARKIT = {
 const CLOSE_REASONS = {
   4429: "The server is full: every session is in use. Try again in a moment.",
   4503: "The server is shutting down (a restart or a deploy). Try again in a moment.",
-  4401: "The server wants an API key, which this page does not have.",
+  4401: "The server wants an API key: open this page as /?access_token=YOUR_KEY.",
 };
 
 const $ = (id) => document.getElementById(id);
+// A server with API keys: open the page as /?access_token=KEY and it passes the key on.
+const TOKEN = new URLSearchParams(location.search).get("access_token");
+const withToken = (path) => (TOKEN ? `${path}?access_token=${encodeURIComponent(TOKEN)}` : path);
 // What a test (or a curious person in the console) can read.
 const demo = (window.facestreamDemo = { state: "idle", frames: 0, sessions: 0, errors: [], weights: {} });
 
@@ -274,7 +277,7 @@ requestAnimationFrame(render);
 let models = [];
 async function loadModels() {
   try {
-    const r = await fetch("/v1/models");
+    const r = await fetch(withToken("/v1/models"));
     if (!r.ok) throw new Error(`/v1/models answered ${r.status}`);
     const body = await r.json();
     models = body.models;
@@ -352,7 +355,7 @@ async function start(fromFile) {
   const model = models.find((m) => m.name === $("model").value);
   const arkit = !model || (model.rigs || []).some((r) => r.rig === "arkit_52");
   const rate = ctx.sampleRate;
-  const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/v1/animate`;
+  const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${withToken("/v1/animate")}`;
   const ws = new WebSocket(url);
   ws.binaryType = "arraybuffer";
   const s = (session = { ws, ctx, source, rate, sent: [], sentSamples: 0, pending: [], pendingLen: 0, channels: null, lookAhead: 0, delay: 0, ended: false });

@@ -82,6 +82,7 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
     let driver = tokio::spawn(session::drive(
         service,
         Transport::File,
+        None,
         stream::iter(messages.into_iter().map(Ok)),
         tx,
     ));

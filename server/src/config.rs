@@ -43,6 +43,11 @@ pub struct ServeConfig {
     /// e.g. 0.0.0.0:52000 where A2F-3D clients expect it; it is on the gRPC address always.
     #[arg(long, env = "FACESTREAM_A2F_ADDR")]
     pub a2f_addr: Option<SocketAddr>,
+    /// API keys every session needs (one per line: KEY, NAME:KEY or NAME:KEY:MAX_SESSIONS;
+    /// NAME:sha256:HEX for a key's digest; `#` comments). Reloaded on SIGHUP. Without it
+    /// the server is open to anyone who can reach it.
+    #[arg(long, env = "FACESTREAM_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
     /// Do not serve the demo page at `/` on the HTTP address.
     #[arg(long, env = "FACESTREAM_NO_DEMO")]
     pub no_demo: bool,

@@ -16,6 +16,7 @@
 
 pub mod animate;
 pub mod api;
+pub mod auth;
 pub mod config;
 pub mod dsp;
 pub mod engine;
@@ -171,7 +172,23 @@ impl Server {
         let models = load_models(&config.models, &config.engine)?;
         let default = default_model_index(&models, config.models.default_model.as_deref())?;
         let engine = Engine::start(models, engine_options(&config.engine)?)?;
-        let service = Service::new(engine.handle(), default, limits(&config.limits)?);
+        let limits = limits(&config.limits)?;
+        let service = match &config.api_keys_file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("--api-keys-file: cannot read {}", path.display()))?;
+                let keys = auth::KeyRing::parse(&text, &path.display().to_string())
+                    .map_err(|e| anyhow::anyhow!("--api-keys-file: {e}"))?;
+                tracing::info!(keys = keys.len(), file = %path.display(), "API keys in force");
+                Service::with_keys(engine.handle(), default, limits, keys, path.clone())
+            }
+            None => {
+                tracing::warn!(
+                    "no --api-keys-file: anyone who can reach this server may open sessions"
+                );
+                Service::new(engine.handle(), default, limits)
+            }
+        };
         Ok(Self {
             service,
             engine,

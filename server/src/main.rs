@@ -55,6 +55,23 @@ async fn main() -> anyhow::Result<()> {
         Some(l) => server.with_a2f_listener(l),
         None => server,
     };
+    #[cfg(unix)]
+    {
+        // SIGHUP reloads the API keys; live sessions keep going either way.
+        let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?;
+        let service = std::sync::Arc::clone(server.service());
+        tokio::spawn(async move {
+            while hup.recv().await.is_some() {
+                match service.reload_keys() {
+                    Ok(n) if service.needs_keys() => tracing::info!(keys = n, "API keys reloaded"),
+                    Ok(_) => tracing::info!("SIGHUP: no --api-keys-file to reload"),
+                    Err(e) => {
+                        tracing::error!(error = %e, "API keys not reloaded; the old ones stay in force")
+                    }
+                }
+            }
+        });
+    }
     tracing::info!(ms = started.elapsed().as_millis() as u64, "ready");
     server.run(grpc, http, shutdown).await
 }

@@ -1,13 +1,16 @@
 //! What both transports share: the engine handle, the model registry, the limits, the
 //! session permits and the drain signal. Transports hold an `Arc<Service>` and nothing else.
 
+use std::collections::HashMap;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 
+use crate::auth::KeyRing;
 use crate::dsp::resample::ResamplerBank;
 use crate::engine::EngineHandle;
 use crate::error::Error;
@@ -36,6 +39,30 @@ pub struct Service {
     drain: CancellationToken,
     /// Sessions at the same input rate share resampler instances (a channel each).
     resamplers: ResamplerBank,
+    /// The API keys sessions need; `None`: the server is open. Swapped whole on reload.
+    keys: RwLock<Option<Arc<KeyRing>>>,
+    /// Where the keys are read from, for reloads.
+    keys_file: Option<PathBuf>,
+    /// Open sessions per tenant, for the key file's per-tenant caps.
+    tenants: Arc<Mutex<HashMap<String, usize>>>,
+}
+
+/// A tenant's place among its capped sessions, given back on drop.
+pub struct TenantSlot {
+    tenant: String,
+    tenants: Arc<Mutex<HashMap<String, usize>>>,
+}
+
+impl Drop for TenantSlot {
+    fn drop(&mut self) {
+        let mut t = self.tenants.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = t.get_mut(&self.tenant) {
+            *n -= 1;
+            if *n == 0 {
+                t.remove(&self.tenant);
+            }
+        }
+    }
 }
 
 impl std::fmt::Debug for Service {
@@ -56,7 +83,89 @@ impl Service {
             ready: AtomicBool::new(true),
             drain: CancellationToken::new(),
             resamplers: ResamplerBank::new(),
+            keys: RwLock::new(None),
+            keys_file: None,
+            tenants: Arc::default(),
         })
+    }
+
+    /// The same, with sessions needing a key of `keys`, read from `file` (reloaded by
+    /// [`Self::reload_keys`]).
+    pub fn with_keys(
+        engine: EngineHandle,
+        default_model: usize,
+        limits: Limits,
+        keys: KeyRing,
+        file: PathBuf,
+    ) -> Arc<Self> {
+        let s = Self::new(engine, default_model, limits);
+        let mut s = Arc::into_inner(s).expect("just made");
+        s.keys = RwLock::new(Some(Arc::new(keys)));
+        s.keys_file = Some(file);
+        Arc::new(s)
+    }
+
+    /// Whether sessions need a key.
+    pub fn needs_keys(&self) -> bool {
+        self.keys_file.is_some()
+    }
+
+    /// Reads the key file again and swaps it in; live sessions keep going. On error the
+    /// keys in force stay. Returns how many keys are now in force.
+    pub fn reload_keys(&self) -> Result<usize, String> {
+        let Some(path) = &self.keys_file else {
+            return Ok(0);
+        };
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        let ring = KeyRing::parse(&text, &path.display().to_string())?;
+        let n = ring.len();
+        *self.keys.write().unwrap_or_else(|p| p.into_inner()) = Some(Arc::new(ring));
+        Ok(n)
+    }
+
+    /// The tenant a presented key belongs to (`None` on an open server), or why the
+    /// caller may not in.
+    pub fn authenticate(&self, key: Option<&str>) -> Result<Option<String>, Error> {
+        let keys = self.keys.read().unwrap_or_else(|p| p.into_inner()).clone();
+        let Some(keys) = keys else {
+            return Ok(None);
+        };
+        let Some(key) = key else {
+            return Err(Error::unauthenticated(
+                "this server needs an API key: send `authorization: Bearer KEY` (WebSocket: or ?access_token=KEY)",
+            ));
+        };
+        keys.tenant(key)
+            .map(|t| Some(t.to_owned()))
+            .ok_or_else(|| Error::unauthenticated("the API key is not valid"))
+    }
+
+    /// A place for one more session of `tenant` under its cap, if the key file gives one.
+    pub fn admit_tenant(&self, tenant: Option<&str>) -> Result<Option<TenantSlot>, Error> {
+        let Some(tenant) = tenant else {
+            return Ok(None);
+        };
+        let cap = self
+            .keys
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .as_ref()
+            .and_then(|k| k.cap(tenant));
+        let mut t = self.tenants.lock().unwrap_or_else(|p| p.into_inner());
+        let n = t.entry(tenant.to_owned()).or_insert(0);
+        if let Some(cap) = cap {
+            if *n >= cap {
+                return Err(Error::exhausted(format!(
+                    "tenant {tenant} holds its maximum of {cap} sessions; end one or try later"
+                )));
+            }
+        }
+        *n += 1;
+        Ok(Some(TenantSlot {
+            tenant: tenant.to_owned(),
+            tenants: Arc::clone(&self.tenants),
+        }))
     }
 
     pub fn resamplers(&self) -> &ResamplerBank {

@@ -549,14 +549,20 @@ pub type Outbound = mpsc::Sender<Result<ServerMessage, Error>>;
 /// Why the driver stopped early without an error for the client.
 struct ClientGone;
 
-/// Runs one session from its first message to its end: validates the config, streams
-/// frames as audio arrives, flushes at end of audio (or when the server drains), and
-/// sends the error, if any, as the last message. Returns when the session is over.
-pub async fn drive<S>(service: Arc<Service>, transport: Transport, inbound: S, outbound: Outbound)
-where
+/// Runs one session from its first message to its end: checks the caller's API key
+/// (`key`, from the transport's credentials), validates the config, streams frames as
+/// audio arrives, flushes at end of audio (or when the server drains), and sends the
+/// error, if any, as the last message. Returns when the session is over.
+pub async fn drive<S>(
+    service: Arc<Service>,
+    transport: Transport,
+    key: Option<String>,
+    inbound: S,
+    outbound: Outbound,
+) where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
 {
-    let result = run(&service, transport, inbound, &outbound).await;
+    let result = run(&service, transport, key, inbound, &outbound).await;
     let label = match &result {
         Ok(Ok(())) => "completed",
         Ok(Err(e)) => outcome(e),
@@ -578,12 +584,19 @@ async fn send(outbound: &Outbound, msg: ServerMessage) -> Result<(), ClientGone>
 async fn run<S>(
     service: &Arc<Service>,
     transport: Transport,
+    key: Option<String>,
     mut inbound: S,
     outbound: &Outbound,
 ) -> Result<Result<(), Error>, ClientGone>
 where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
 {
+    // Before anything else: a caller without a valid key gets nothing, not even the
+    // config timeout's hold on a connection.
+    let tenant = match service.authenticate(key.as_deref()) {
+        Ok(t) => t,
+        Err(e) => return Ok(Err(e)),
+    };
     let first = match tokio::time::timeout(service.limits.config_timeout, inbound.next()).await {
         Err(_) => {
             return Ok(Err(Error::invalid(format!(
@@ -614,6 +627,10 @@ where
         Ok(p) => p,
         Err(e) => return Ok(Err(e)),
     };
+    let _tenant_slot = match service.admit_tenant(tenant.as_deref()) {
+        Ok(t) => t,
+        Err(e) => return Ok(Err(e)),
+    };
     let settings = match validate(service, first) {
         Ok(s) => s,
         Err(e) => return Ok(Err(e)),
@@ -625,8 +642,11 @@ where
         Err(e) => return Ok(Err(e)),
     };
     let id = uuid::Uuid::new_v4().to_string();
-    let span =
-        tracing::info_span!("session", %id, transport = transport.label(), model = %model.name);
+    let tenant = tenant.unwrap_or_default();
+    if !tenant.is_empty() {
+        ::metrics::counter!(m::TENANT_SESSIONS_TOTAL, "tenant" => tenant.clone()).increment(1);
+    }
+    let span = tracing::info_span!("session", %id, transport = transport.label(), model = %model.name, %tenant);
     let _enter = span.enter();
     tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = %session.settings.label, "session started");
     drop(_enter);

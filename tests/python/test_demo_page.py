@@ -67,10 +67,14 @@ def test_the_page_streams_the_microphone_and_the_face_moves(server, speech_wav):
 
 
 def test_a_full_server_is_said_in_words_with_a_retry(tmp_path, speech_wav):
+    """Also: a server with API keys, the page opened with ?access_token=KEY."""
     import re
     import threading
     from conftest import BIN
-    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--max-sessions", "1"],
+    keys = tmp_path / "keys.txt"
+    keys.write_text("demo:page-key\n")
+    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--max-sessions", "1",
+                             "--api-keys-file", str(keys)],
                             stderr=subprocess.PIPE, text=True)
     found = {}
 
@@ -84,9 +88,13 @@ def test_a_full_server_is_said_in_words_with_a_retry(tmp_path, speech_wav):
         deadline = time.time() + 60
         while len(found) < 2 and time.time() < deadline:
             time.sleep(0.05)
-        url = f"http://{found['http']}/"
+        url = f"http://{found['http']}/?access_token=page-key"
         with sync_playwright() as p:
             b = browser(p, speech_wav)
+            locked = b.new_page()
+            locked.goto(f"http://{found['http']}/")
+            locked.wait_for_function("window.facestreamDemo.state === 'error'", timeout=15000)
+            assert "/v1/models answered 401" in locked.inner_text("#status")
             holder = b.new_page()
             holder.goto(url)
             holder.wait_for_function("document.querySelectorAll('#model option').length > 0", timeout=15000)

@@ -336,6 +336,7 @@ impl controller::a2f_controller_service_server::A2fControllerService for A2fApi 
         &self,
         request: Request<Streaming<messages::AudioWithEmotionStream>>,
     ) -> Result<Response<ResponseStream>, Status> {
+        let key = super::grpc::bearer_key(request.metadata());
         let call = Arc::new(Mutex::new(Call::default()));
         let inbound_call = Arc::clone(&call);
         let inbound = request
@@ -350,6 +351,7 @@ impl controller::a2f_controller_service_server::A2fControllerService for A2fApi 
         self.tracker.spawn(session::drive(
             Arc::clone(&self.service),
             Transport::A2f,
+            key,
             Box::pin(inbound),
             tx,
         ));

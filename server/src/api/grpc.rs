@@ -37,6 +37,13 @@ pub(super) fn inbound_error(status: &Status) -> Option<Error> {
         .then(|| Error::invalid(format!("bad request message: {msg}")))
 }
 
+/// The API key of a call's `authorization: Bearer KEY` metadata. A value that is not
+/// valid text or not a bearer token is no key at all.
+pub(super) fn bearer_key(metadata: &tonic::metadata::MetadataMap) -> Option<String> {
+    let value = metadata.get("authorization")?.to_str().ok()?;
+    crate::auth::bearer(value).map(str::to_owned)
+}
+
 type ResponseStream = Pin<Box<dyn Stream<Item = Result<pb::AnimateResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -47,6 +54,7 @@ impl FaceAnimation for GrpcApi {
         &self,
         request: Request<Streaming<pb::AnimateRequest>>,
     ) -> Result<Response<ResponseStream>, Status> {
+        let key = bearer_key(request.metadata());
         let inbound = request
             .into_inner()
             .map(|r| match r {
@@ -59,6 +67,7 @@ impl FaceAnimation for GrpcApi {
         self.tracker.spawn(session::drive(
             Arc::clone(&self.service),
             Transport::Grpc,
+            key,
             Box::pin(inbound),
             tx,
         ));
@@ -71,8 +80,15 @@ impl FaceAnimation for GrpcApi {
 
     async fn list_models(
         &self,
-        _: Request<pb::ListModelsRequest>,
+        request: Request<pb::ListModelsRequest>,
     ) -> Result<Response<pb::ListModelsResponse>, Status> {
+        self.service
+            .authenticate(bearer_key(request.metadata()).as_deref())
+            .map_err(|e| {
+                ::metrics::counter!(crate::metrics::ERRORS_TOTAL, "kind" => e.kind.label())
+                    .increment(1);
+                convert::status(e)
+            })?;
         Ok(Response::new(pb::ListModelsResponse {
             models: self
                 .service

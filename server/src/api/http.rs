@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use axum::extract::{State, WebSocketUpgrade};
-use axum::http::{header, StatusCode};
+use axum::http::{header, HeaderMap, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
@@ -54,7 +54,28 @@ impl IntoResponse for Error {
     }
 }
 
-async fn animate(State(s): State<AppState>, upgrade: WebSocketUpgrade) -> Response {
+/// The API key of a request: `Authorization: Bearer KEY`, else (for browsers, which
+/// cannot set headers on a WebSocket) the `access_token` query parameter. Neither is
+/// ever logged.
+fn request_key(headers: &HeaderMap, uri: &Uri) -> Option<String> {
+    if let Some(v) = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+    {
+        return crate::auth::bearer(v).map(str::to_owned);
+    }
+    url::form_urlencoded::parse(uri.query()?.as_bytes())
+        .find(|(k, _)| k == "access_token")
+        .map(|(_, v)| v.into_owned())
+}
+
+async fn animate(
+    State(s): State<AppState>,
+    headers: HeaderMap,
+    uri: Uri,
+    upgrade: WebSocketUpgrade,
+) -> Response {
+    let key = request_key(&headers, &uri);
     if !s.service.is_ready() {
         return Error::unavailable("the server is shutting down; connect to another instance")
             .into_response();
@@ -73,7 +94,7 @@ async fn animate(State(s): State<AppState>, upgrade: WebSocketUpgrade) -> Respon
         .write_buffer_size(4 << 10)
         .max_message_size(max)
         .max_frame_size(max)
-        .on_upgrade(move |socket| tracker.track_future(ws::serve_socket(socket, service, max)))
+        .on_upgrade(move |socket| tracker.track_future(ws::serve_socket(socket, service, max, key)))
 }
 
 async fn readyz(State(s): State<AppState>) -> Response {
@@ -84,7 +105,14 @@ async fn readyz(State(s): State<AppState>) -> Response {
     }
 }
 
-async fn models(State(s): State<AppState>) -> Json<serde_json::Value> {
+async fn models(State(s): State<AppState>, headers: HeaderMap, uri: Uri) -> Response {
+    if let Err(e) = s
+        .service
+        .authenticate(request_key(&headers, &uri).as_deref())
+    {
+        ::metrics::counter!(crate::metrics::ERRORS_TOTAL, "kind" => e.kind.label()).increment(1);
+        return e.into_response();
+    }
     let models: Vec<serde_json::Value> = s
         .service
         .models()
@@ -104,6 +132,7 @@ async fn models(State(s): State<AppState>) -> Json<serde_json::Value> {
         })
         .collect();
     Json(serde_json::json!({ "models": models, "default_model": s.service.default_model().name }))
+        .into_response()
 }
 
 async fn scrape(State(s): State<AppState>) -> Response {

@@ -186,7 +186,12 @@ pub fn frame_json(msg: &ServerMessage) -> serde_json::Value {
 }
 
 /// Runs one WebSocket session to its end.
-pub async fn serve_socket(socket: WebSocket, service: Arc<Service>, max_message: usize) {
+pub async fn serve_socket(
+    socket: WebSocket,
+    service: Arc<Service>,
+    max_message: usize,
+    key: Option<String>,
+) {
     let (mut sink, stream) = socket.split();
     let protobuf = Arc::new(AtomicBool::new(false));
     let flag = Arc::clone(&protobuf);
@@ -207,7 +212,7 @@ pub async fn serve_socket(socket: WebSocket, service: Arc<Service>, max_message:
         })
         .filter_map(std::future::ready);
     let (tx, mut rx) = mpsc::channel(64);
-    let driver = session::drive(service, Transport::WebSocket, Box::pin(inbound), tx);
+    let driver = session::drive(service, Transport::WebSocket, key, Box::pin(inbound), tx);
     let writer = async move {
         while let Some(msg) = rx.recv().await {
             let sent = match msg {

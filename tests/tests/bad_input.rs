@@ -445,3 +445,31 @@ async fn a_client_that_vanishes_frees_its_session_at_once() {
     );
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn huge_floats_at_a_resampled_rate_are_clamped_not_a_panic() {
+    let server = TestServer::start(&[]).await.unwrap();
+    let pcm: Vec<f32> = (0..22_050)
+        .map(|i| if i % 100 < 50 { 1e37 } else { -3e38 })
+        .collect();
+    let reqs = vec![
+        cfg(|c| {
+            c.sample_rate = 22_050;
+            c.encoding = pb::AudioEncoding::PcmF32le as i32;
+        }),
+        audio_request(f32_bytes(&pcm)),
+        end_request(),
+    ];
+    let (resp, status) = grpc_raw(server.grpc, reqs).await.unwrap();
+    assert!(status.is_none(), "{status:?}");
+    let frames = resp
+        .iter()
+        .filter(|r| matches!(r.kind, Some(pb::animate_response::Kind::Frame(_))))
+        .count();
+    assert_eq!(frames, 30, "one second, every frame");
+    assert!(matches!(
+        resp.last().unwrap().kind,
+        Some(pb::animate_response::Kind::Ended(_))
+    ));
+    server.stop().await.unwrap();
+}

@@ -94,10 +94,12 @@ impl PcmDecoder {
                         return Err(PcmError::NonFinite { index: i, value: v });
                     }
                 }
+                // Clamped before anything else sees them: a sample of 1e37 is a client's
+                // mistake, and unclamped it overflows the downmix and the resampler.
                 for frame in bytes.chunks_exact(frame_bytes) {
                     let sum: f32 = frame
                         .chunks_exact(4)
-                        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).clamp(-1.0, 1.0))
                         .sum();
                     out.push(sum * scale);
                 }
@@ -110,6 +112,18 @@ impl PcmDecoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f32_beyond_full_scale_is_clamped_before_the_downmix() {
+        let d = PcmDecoder::new(Encoding::F32le, 2);
+        let bytes: Vec<u8> = [3.0e38f32, 3.0e38, -1e37, 0.5, 0.25, 0.25]
+            .iter()
+            .flat_map(|s| s.to_le_bytes())
+            .collect();
+        let mut out = vec![];
+        assert_eq!(d.decode(&bytes, &mut out).unwrap(), 3);
+        assert_eq!(out, [1.0, -0.25, 0.25]);
+    }
 
     #[test]
     fn s16_stereo_is_averaged() {

@@ -55,6 +55,8 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
         max_chunk_bytes: usize::MAX,
         config_timeout: Duration::from_secs(3600),
         idle_timeout: Duration::from_secs(3600),
+        send_timeout: Duration::from_secs(3600),
+        max_session: None,
     };
     let service = Service::new(engine.handle(), default, limits);
 

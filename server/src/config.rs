@@ -138,9 +138,17 @@ pub struct LimitsConfig {
     /// Seconds a new stream may take to send its config.
     #[arg(long, env = "FACESTREAM_CONFIG_TIMEOUT_SECS", default_value_t = 10.0)]
     pub config_timeout_secs: f64,
-    /// Seconds a session may go without a message before it is ended.
+    /// Seconds a session may go without audio before it is ended (other messages and
+    /// empty chunks do not keep it alive).
     #[arg(long, env = "FACESTREAM_IDLE_TIMEOUT_SECS", default_value_t = 60.0)]
     pub idle_timeout_secs: f64,
+    /// A session whose client has not taken a frame for this long is ended ("client is
+    /// not reading") and its place freed.
+    #[arg(long, env = "FACESTREAM_SEND_TIMEOUT_SECS", default_value_t = 10.0)]
+    pub send_timeout_secs: f64,
+    /// Longest a session may last (default: no limit).
+    #[arg(long, env = "FACESTREAM_MAX_SESSION_SECS")]
+    pub max_session_secs: Option<f64>,
     /// Seconds live sessions get to flush and end at shutdown.
     #[arg(long, env = "FACESTREAM_SHUTDOWN_TIMEOUT_SECS", default_value_t = 10.0)]
     pub shutdown_timeout_secs: f64,

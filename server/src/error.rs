@@ -13,6 +13,8 @@ pub enum ErrorKind {
     Unauthenticated,
     /// The server is draining; retry elsewhere.
     Unavailable,
+    /// A time limit ran out: no config, no audio, or the session's maximum length.
+    DeadlineExceeded,
     /// A bug or a failed model run.
     Internal,
 }
@@ -25,6 +27,7 @@ impl ErrorKind {
             ErrorKind::ResourceExhausted => "resource_exhausted",
             ErrorKind::Unauthenticated => "unauthenticated",
             ErrorKind::Unavailable => "unavailable",
+            ErrorKind::DeadlineExceeded => "deadline_exceeded",
             ErrorKind::Internal => "internal",
         }
     }
@@ -52,6 +55,9 @@ impl Error {
     }
     pub fn unavailable(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Unavailable, message)
+    }
+    pub fn deadline(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::DeadlineExceeded, message)
     }
     pub fn unauthenticated(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Unauthenticated, message)

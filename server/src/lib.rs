@@ -143,6 +143,11 @@ pub fn limits(l: &LimitsConfig) -> anyhow::Result<Limits> {
         max_chunk_bytes: l.max_chunk_bytes,
         config_timeout: seconds("config-timeout-secs", l.config_timeout_secs)?,
         idle_timeout: seconds("idle-timeout-secs", l.idle_timeout_secs)?,
+        send_timeout: seconds("send-timeout-secs", l.send_timeout_secs)?,
+        max_session: l
+            .max_session_secs
+            .map(|v| seconds("max-session-secs", v))
+            .transpose()?,
     })
 }
 

@@ -25,8 +25,13 @@ pub struct Limits {
     pub max_chunk_bytes: usize,
     /// How long a new stream may take to send its config.
     pub config_timeout: Duration,
-    /// How long a session may go without a message before it is ended.
+    /// How long a session may go without audio before it is ended (other messages, and
+    /// empty chunks, do not keep it).
     pub idle_timeout: Duration,
+    /// How long the driver waits for the client to take a message.
+    pub send_timeout: Duration,
+    /// Longest a session may last.
+    pub max_session: Option<Duration>,
 }
 
 pub struct Service {

@@ -11,7 +11,7 @@
 //! signal reaches the window's end. No frame waits for later audio than that.
 
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use futures::{Stream, StreamExt};
@@ -537,6 +537,7 @@ fn outcome(e: &Error) -> &'static str {
         ErrorKind::InvalidArgument => "invalid",
         ErrorKind::ResourceExhausted => "refused",
         ErrorKind::Unavailable => "draining",
+        ErrorKind::DeadlineExceeded => "timeout",
         ErrorKind::Unauthenticated => "unauthenticated",
         ErrorKind::Internal => "failed",
     }
@@ -573,12 +574,46 @@ pub async fn drive<S>(
     if let Ok(Err(e)) = result {
         ::metrics::counter!(m::ERRORS_TOTAL, "kind" => e.kind.label()).increment(1);
         tracing::info!(transport = transport.label(), kind = e.kind.label(), error = %e.message, "session refused or failed");
-        let _ = outbound.send(Err(e)).await;
+        // A client that is not reading cannot take the error either: bounded like a frame.
+        let _ = tokio::time::timeout(service.limits.send_timeout, outbound.send(Err(e))).await;
     }
 }
 
-async fn send(outbound: &Outbound, msg: ServerMessage) -> Result<(), ClientGone> {
-    outbound.send(Ok(msg)).await.map_err(|_| ClientGone)
+/// Why a message could not be handed to the transport.
+enum SendFailed {
+    /// The transport is gone (the client disconnected).
+    Gone,
+    /// The client took nothing for the send timeout.
+    Stalled,
+}
+
+async fn send_within(
+    outbound: &Outbound,
+    msg: ServerMessage,
+    limit: Duration,
+) -> Result<(), SendFailed> {
+    match tokio::time::timeout(limit, outbound.send(Ok(msg))).await {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(_)) => Err(SendFailed::Gone),
+        Err(_) => Err(SendFailed::Stalled),
+    }
+}
+
+/// A message out, or the session's end: a vanished client ends it quietly, one that
+/// stopped reading with RESOURCE_EXHAUSTED (its place goes to someone who reads).
+macro_rules! send {
+    ($service:expr, $outbound:expr, $msg:expr) => {
+        match send_within($outbound, $msg, $service.limits.send_timeout).await {
+            Ok(()) => {}
+            Err(SendFailed::Gone) => return Err(ClientGone),
+            Err(SendFailed::Stalled) => {
+                return Ok(Err(Error::exhausted(format!(
+                    "client is not reading: no message taken for {} s; the session is closed",
+                    $service.limits.send_timeout.as_secs_f64()
+                ))))
+            }
+        }
+    };
 }
 
 async fn run<S>(
@@ -599,7 +634,7 @@ where
     };
     let first = match tokio::time::timeout(service.limits.config_timeout, inbound.next()).await {
         Err(_) => {
-            return Ok(Err(Error::invalid(format!(
+            return Ok(Err(Error::deadline(format!(
                 "no config within {} s: the first message must be the session config",
                 service.limits.config_timeout.as_secs_f64()
             ))))
@@ -650,7 +685,8 @@ where
     let _enter = span.enter();
     tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = %session.settings.label, "session started");
     drop(_enter);
-    send(
+    send!(
+        service,
         outbound,
         ServerMessage::Started(SessionStarted {
             session_id: id,
@@ -660,22 +696,21 @@ where
             look_ahead_ms: model.look_ahead_ms(),
             resampler_delay_ms: session.resampler.delay_seconds() * 1000.0,
             sample_rate: session.settings.sample_rate,
-        }),
-    )
-    .await?;
+        })
+    );
 
     let result = stream_frames(service, transport, &mut session, &mut inbound, outbound).await;
     metrics_for(&session, transport);
     let result = result?;
     if result.is_ok() {
-        send(
+        send!(
+            service,
             outbound,
             ServerMessage::Ended(SessionEnded {
                 frames: session.frames_made(),
                 audio_seconds: session.audio_seconds(),
-            }),
-        )
-        .await?;
+            })
+        );
     }
     span.in_scope(|| {
         tracing::info!(
@@ -706,13 +741,22 @@ where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
 {
     let frames_counter = ::metrics::counter!(m::FRAMES_TOTAL, "transport" => transport.label(), "model" => session.model.name.clone());
+    let started = tokio::time::Instant::now();
+    let mut last_audio = started;
     loop {
+        // Only audio keeps a session: updates and empty chunks do not.
+        let idle_end = last_audio + service.limits.idle_timeout;
+        let session_end = service.limits.max_session.map(|m| started + m);
+        let deadline = session_end.map_or(idle_end, |e| e.min(idle_end));
         let msg = tokio::select! {
             biased;
             _ = service.draining().cancelled() => None,
-            msg = tokio::time::timeout(service.limits.idle_timeout, inbound.next()) => match msg {
-                Err(_) => return Ok(Err(Error::invalid(format!(
-                    "no message for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64())))),
+            msg = tokio::time::timeout_at(deadline, inbound.next()) => match msg {
+                Err(_) if session_end.is_some_and(|e| e <= idle_end) => return Ok(Err(Error::deadline(format!(
+                    "the session reached its maximum length of {} s; start a new one",
+                    service.limits.max_session.unwrap_or_default().as_secs_f64())))),
+                Err(_) => return Ok(Err(Error::deadline(format!(
+                    "no audio for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64())))),
                 Ok(None) => return Err(ClientGone),
                 Ok(Some(m)) => Some(m),
             },
@@ -736,6 +780,9 @@ where
                 if let Err(e) = session.feed(&pcm) {
                     return Ok(Err(e));
                 }
+                if !pcm.is_empty() {
+                    last_audio = tokio::time::Instant::now();
+                }
             }
             Some(Ok(ClientMessage::Update(u))) => {
                 if let Err(e) = session.update(&u) {
@@ -752,7 +799,7 @@ where
                 Err(e) => return Ok(Err(e.into())),
             };
             let frame = session.finish_frame(step, arrived);
-            send(outbound, ServerMessage::Frame(frame)).await?;
+            send!(service, outbound, ServerMessage::Frame(frame));
             frames_counter.increment(1);
         }
         if session.ended {

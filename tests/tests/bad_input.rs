@@ -473,3 +473,149 @@ async fn huge_floats_at_a_resampled_rate_are_clamped_not_a_panic() {
     ));
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn time_limits_end_sessions_with_deadline_exceeded_and_cannot_be_gamed() {
+    let server = TestServer::start(&[
+        "--config-timeout-secs",
+        "0.5",
+        "--idle-timeout-secs",
+        "1",
+        "--max-session-secs",
+        "2.5",
+    ])
+    .await
+    .unwrap();
+    // No config.
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::AnimateRequest>(4);
+    let mut client =
+        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", server.grpc))
+            .await
+            .unwrap();
+    let mut resp = client
+        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let status = resp.message().await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{status:?}");
+    assert!(status.message().contains("no config within 0.5 s"));
+    drop(tx);
+    let (texts, close) = ws_raw(&server.ws_target(), vec![]).await.unwrap();
+    assert_eq!(close, Some(4408), "{texts:?}");
+
+    // Empty chunks (and updates) every 200 ms do not keep a session: audio does.
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::AnimateRequest>(64);
+    tx.send(cfg(|_| {})).await.unwrap();
+    let mut resp = client
+        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let t0 = Instant::now();
+    let feeder = tokio::spawn(async move {
+        for _ in 0..40 {
+            if tx.send(audio_request(vec![])).await.is_err() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    });
+    let status = loop {
+        match resp.message().await {
+            Ok(Some(_)) => continue,
+            Ok(None) => panic!("ended without a status"),
+            Err(s) => break s,
+        }
+    };
+    assert_eq!(status.code(), tonic::Code::DeadlineExceeded);
+    assert!(
+        status.message().contains("no audio for 1 s"),
+        "{}",
+        status.message()
+    );
+    let waited = t0.elapsed();
+    assert!(
+        waited >= Duration::from_millis(900) && waited < Duration::from_secs(4),
+        "{waited:?}"
+    );
+    feeder.abort();
+
+    // Real-time audio keeps it, up to --max-session-secs.
+    let pcm = audio::speech_like(16_000, 10.0, 3);
+    let opts = SessionOptions {
+        target: server.grpc_target().parse().unwrap(),
+        config: client_config(16_000),
+        chunk_ms: 20.0,
+        realtime: true,
+    };
+    let t0 = Instant::now();
+    let r = session::run(&opts, &pcm, |_| {}).await;
+    let e = r.error.unwrap();
+    assert!(
+        e.contains("DeadlineExceeded") && e.contains("maximum length of 2.5 s"),
+        "{e}"
+    );
+    assert!(t0.elapsed() < Duration::from_secs(5));
+    assert!(
+        r.indices.len() >= 60,
+        "frames until the limit: {}",
+        r.indices.len()
+    );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_stops_reading_loses_its_slot() {
+    let server = TestServer::start(&["--max-sessions", "1", "--send-timeout-secs", "1"])
+        .await
+        .unwrap();
+    // Two minutes of audio sent as fast as it goes, and not one response read. HTTP/2's
+    // smallest windows, so that the server feels it soon (hyper's defaults hold 2 MiB).
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::AnimateRequest>(16);
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc))
+        .unwrap()
+        .initial_stream_window_size(65_535)
+        .initial_connection_window_size(65_535)
+        .connect()
+        .await
+        .unwrap();
+    let mut client = pb::face_animation_client::FaceAnimationClient::new(channel);
+    let pcm = audio::speech_like(16_000, 120.0, 8);
+    let feeder = tokio::spawn(async move {
+        let _ = tx.send(cfg(|_| {})).await;
+        for c in pcm.bytes.chunks(3200) {
+            if tx.send(audio_request(c.to_vec())).await.is_err() {
+                return;
+            }
+        }
+        // Keep the request stream open.
+        tokio::time::sleep(Duration::from_secs(60)).await;
+    });
+    let stalled = client
+        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        let r = good_session(server.grpc_target()).await;
+        if r.error.is_none() {
+            break;
+        }
+        assert!(r.refused, "{:?}", r.error);
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the stalled session kept its slot"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    eprintln!(
+        "slot freed {:.1} s after the stalled session began",
+        t0.elapsed().as_secs_f64()
+    );
+    let (_, metrics) = http_get(server.http, "/metrics").await.unwrap();
+    assert!(metrics.contains(r#"facestream_errors_total{kind="resource_exhausted"}"#));
+    drop(stalled);
+    feeder.abort();
+    server.stop().await.unwrap();
+}

@@ -16,6 +16,7 @@ pub fn grpc_code(kind: ErrorKind) -> tonic::Code {
         ErrorKind::ResourceExhausted => tonic::Code::ResourceExhausted,
         ErrorKind::Unauthenticated => tonic::Code::Unauthenticated,
         ErrorKind::Unavailable => tonic::Code::Unavailable,
+        ErrorKind::DeadlineExceeded => tonic::Code::DeadlineExceeded,
         ErrorKind::Internal => tonic::Code::Internal,
     }
 }
@@ -27,6 +28,7 @@ pub fn http_status(kind: ErrorKind) -> axum::http::StatusCode {
         ErrorKind::ResourceExhausted => S::TOO_MANY_REQUESTS,
         ErrorKind::Unauthenticated => S::UNAUTHORIZED,
         ErrorKind::Unavailable => S::SERVICE_UNAVAILABLE,
+        ErrorKind::DeadlineExceeded => S::REQUEST_TIMEOUT,
         ErrorKind::Internal => S::INTERNAL_SERVER_ERROR,
     }
 }
@@ -43,6 +45,7 @@ pub fn code_name(kind: ErrorKind) -> &'static str {
         ErrorKind::ResourceExhausted => "RESOURCE_EXHAUSTED",
         ErrorKind::Unauthenticated => "UNAUTHENTICATED",
         ErrorKind::Unavailable => "UNAVAILABLE",
+        ErrorKind::DeadlineExceeded => "DEADLINE_EXCEEDED",
         ErrorKind::Internal => "INTERNAL",
     }
 }

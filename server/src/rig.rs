@@ -315,8 +315,9 @@ impl OutputControls {
     }
 }
 
-/// A client string cut to a length fit for an error message.
-fn truncate(s: &str) -> String {
+/// A client string cut to a length fit for an error message or a log line (escape it
+/// with `{:?}` where it is shown).
+pub fn truncate(s: &str) -> String {
     const MAX: usize = 64;
     if s.chars().count() <= MAX {
         s.to_owned()

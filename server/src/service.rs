@@ -200,7 +200,8 @@ impl Service {
             .ok_or_else(|| {
                 let names: Vec<&str> = self.models().iter().map(|m| m.name.as_str()).collect();
                 Error::invalid(format!(
-                    "unknown model {name:?}; this server serves: {}",
+                    "unknown model {:?}; this server serves: {}",
+                    crate::rig::truncate(name),
                     names.join(", ")
                 ))
             })

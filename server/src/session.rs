@@ -40,6 +40,8 @@ pub const FPS_RANGE: std::ops::RangeInclusive<f64> = 1.0..=120.0;
 pub const MAX_CHANNELS: u32 = 8;
 /// Longest client label kept for logs.
 pub const MAX_LABEL_BYTES: usize = 128;
+/// Longest model name a config may give.
+pub const MAX_MODEL_NAME_BYTES: usize = 128;
 
 /// Which transport a session arrived on: a metric label.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -217,6 +219,11 @@ fn validate(service: &Service, c: SessionConfig) -> Result<Settings, Error> {
         )));
     }
     let smoothing = check_smoothing(c.smoothing, "config.smoothing")?;
+    if c.model.len() > MAX_MODEL_NAME_BYTES {
+        return Err(Error::invalid(format!(
+            "config.model is longer than {MAX_MODEL_NAME_BYTES} bytes"
+        )));
+    }
     if c.client_label.len() > MAX_LABEL_BYTES {
         return Err(Error::invalid(format!(
             "config.client_label is longer than {MAX_LABEL_BYTES} bytes"
@@ -683,7 +690,7 @@ where
     }
     let span = tracing::info_span!("session", %id, transport = transport.label(), model = %model.name, %tenant);
     let _enter = span.enter();
-    tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = %session.settings.label, "session started");
+    tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = ?session.settings.label, "session started");
     drop(_enter);
     send!(
         service,

@@ -85,6 +85,18 @@ fn cases() -> Vec<(
             "unknown model \"nope\"",
         ),
         (
+            "a model name of 10 000 bytes",
+            vec![cfg(|c| c.model = "x".repeat(10_000))],
+            vec![ws_cfg(&format!(r#","model":"{}""#, "x".repeat(10_000)))],
+            "config.model is longer than 128 bytes",
+        ),
+        (
+            "an unknown model's name is cut in the error",
+            vec![cfg(|c| c.model = "y".repeat(100))],
+            vec![ws_cfg(&format!(r#","model":"{}""#, "y".repeat(100)))],
+            "yyyy…\"; this server serves",
+        ),
+        (
             "missing sample rate",
             vec![cfg(|c| c.sample_rate = 0)],
             vec![Message::text(r#"{"type":"config","encoding":"pcm_s16le"}"#)],

@@ -71,7 +71,7 @@ fn describe() {
     describe_gauge!(ACTIVE_SESSIONS, "Sessions open now");
     describe_counter!(
         SESSIONS_TOTAL,
-        "Sessions ended, by outcome (completed, cancelled, invalid, refused, draining, failed)"
+        "Sessions ended, by outcome (completed, cancelled, invalid, refused, draining, unauthenticated, timeout, failed)"
     );
     describe_counter!(
         TENANT_SESSIONS_TOTAL,

@@ -27,6 +27,8 @@ pub fn default_model_dir() -> PathBuf {
 pub struct TestServer {
     pub grpc: std::net::SocketAddr,
     pub http: std::net::SocketAddr,
+    /// The `/metrics` listener, when `extra` asked for `--metrics-addr`.
+    pub metrics: Option<std::net::SocketAddr>,
     shutdown: Option<oneshot::Sender<()>>,
     task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
 }
@@ -50,7 +52,13 @@ impl TestServer {
         }
         args.extend_from_slice(extra);
         let cli = Cli::try_parse_from(&args)?;
-        let server = facestream_server::Server::build(&cli.serve)?;
+        let mut server = facestream_server::Server::build(&cli.serve)?;
+        let mut metrics = None;
+        if cli.serve.metrics_addr.is_some() {
+            let l = TcpListener::bind("127.0.0.1:0").await?;
+            metrics = Some(l.local_addr()?);
+            server = server.with_metrics_listener(l);
+        }
         let grpc = TcpListener::bind("127.0.0.1:0").await?;
         let http = TcpListener::bind("127.0.0.1:0").await?;
         let (grpc_addr, http_addr) = (grpc.local_addr()?, http.local_addr()?);
@@ -61,6 +69,7 @@ impl TestServer {
         Ok(Self {
             grpc: grpc_addr,
             http: http_addr,
+            metrics,
             shutdown: Some(tx),
             task: Some(task),
         })

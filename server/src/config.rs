@@ -48,6 +48,15 @@ pub struct ServeConfig {
     /// the server is open to anyone who can reach it.
     #[arg(long, env = "FACESTREAM_API_KEYS_FILE")]
     pub api_keys_file: Option<PathBuf>,
+    /// Serve `/metrics` on this address instead of the HTTP address (keep it off the
+    /// public port).
+    #[arg(long, env = "FACESTREAM_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
+    /// Origins (e.g. `https://app.example.com`) browsers may open WebSocket sessions
+    /// from, comma-separated; others get 403. Default: any. Clients that send no Origin
+    /// header (not browsers) are not affected.
+    #[arg(long, env = "FACESTREAM_ALLOWED_ORIGINS", value_delimiter = ',')]
+    pub allowed_origins: Option<Vec<String>>,
     /// Do not serve the demo page at `/` on the HTTP address.
     #[arg(long, env = "FACESTREAM_NO_DEMO")]
     pub no_demo: bool,

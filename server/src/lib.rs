@@ -157,8 +157,10 @@ pub struct Server {
     engine: Engine,
     /// The extra listener of the Audio2Face-3D endpoint, when one is bound.
     a2f: Option<TcpListener>,
-    /// Serve the demo page at `/`.
-    demo: bool,
+    /// What the HTTP listener serves beyond the API.
+    http: api::http::HttpOptions,
+    /// `/metrics` on a listener of its own, when one is bound.
+    metrics_listener: Option<TcpListener>,
     metrics: metrics_exporter_prometheus::PrometheusHandle,
     shutdown_timeout: Duration,
 }
@@ -198,7 +200,12 @@ impl Server {
             service,
             engine,
             a2f: None,
-            demo: !config.no_demo,
+            http: api::http::HttpOptions {
+                demo: !config.no_demo,
+                metrics: config.metrics_addr.is_none(),
+                allowed_origins: config.allowed_origins.clone(),
+            },
+            metrics_listener: None,
             metrics,
             shutdown_timeout: seconds(
                 "shutdown-timeout-secs",
@@ -209,6 +216,12 @@ impl Server {
 
     pub fn service(&self) -> &Arc<Service> {
         &self.service
+    }
+
+    /// Serve `/metrics` on `listener` (bound for `--metrics-addr`).
+    pub fn with_metrics_listener(mut self, listener: TcpListener) -> Self {
+        self.metrics_listener = Some(listener);
+        self
     }
 
     /// Also serve the Audio2Face-3D endpoint (and health) on `listener`.
@@ -301,8 +314,16 @@ impl Server {
             Arc::clone(&service),
             self.metrics.clone(),
             tracker.clone(),
-            self.demo,
+            &self.http,
         );
+        let metrics_server = self.metrics_listener.take().map(|l| {
+            axum::serve(l, api::http::metrics_router(self.metrics.clone())).with_graceful_shutdown(
+                {
+                    let drain = drain.clone();
+                    async move { drain.cancelled().await }
+                },
+            )
+        });
         // Frames are small and latency-bound: no Nagle delay on the sockets.
         use axum::serve::ListenerExt;
         let http = http.tap_io(|tcp| {
@@ -313,13 +334,22 @@ impl Server {
             async move { drain.cancelled().await }
         });
         let grace = self.shutdown_timeout;
-        let (g, h, a) = tokio::join!(
+        let (g, h, a, _) = tokio::join!(
             bounded(async move { grpc_server.await }, drain.clone(), grace),
             bounded(async move { http_server.await }, drain.clone(), grace),
             async {
                 match a2f_server {
                     Some(s) => bounded(s, drain.clone(), grace).await,
                     None => Some(Ok(())),
+                }
+            },
+            async {
+                if let Some(m) = metrics_server {
+                    if let Some(Err(e)) =
+                        bounded(async move { m.await }, drain.clone(), grace).await
+                    {
+                        tracing::warn!(error = %e, "metrics listener failed");
+                    }
                 }
             },
         );
@@ -387,6 +417,18 @@ pub async fn bind(config: &ServeConfig) -> anyhow::Result<(TcpListener, TcpListe
     tracing::info!("grpc listening on {}", grpc.local_addr()?);
     tracing::info!("http listening on {}", http.local_addr()?);
     Ok((grpc, http))
+}
+
+/// Binds the metrics listener when `--metrics-addr` asks for one.
+pub async fn bind_metrics(config: &ServeConfig) -> anyhow::Result<Option<TcpListener>> {
+    let Some(addr) = config.metrics_addr else {
+        return Ok(None);
+    };
+    let l = TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("binding /metrics to {addr}"))?;
+    tracing::info!("metrics listening on {}", l.local_addr()?);
+    Ok(Some(l))
 }
 
 /// Binds the Audio2Face-3D listener when `--a2f-addr` asks for one.

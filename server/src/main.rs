@@ -55,6 +55,10 @@ async fn main() -> anyhow::Result<()> {
         Some(l) => server.with_a2f_listener(l),
         None => server,
     };
+    let server = match facestream_server::bind_metrics(&config).await? {
+        Some(l) => server.with_metrics_listener(l),
+        None => server,
+    };
     #[cfg(unix)]
     {
         // SIGHUP reloads the API keys; live sessions keep going either way.

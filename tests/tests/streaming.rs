@@ -564,3 +564,46 @@ async fn the_demo_page_is_served_and_can_be_turned_off() {
     assert_eq!(http_get(server.http, "/healthz").await.unwrap().0, 200);
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_can_live_apart_and_browser_origins_can_be_limited() {
+    let server = TestServer::start(&[
+        "--metrics-addr",
+        "127.0.0.1:0",
+        "--allowed-origins",
+        "https://app.example.com,http://localhost:3000",
+    ])
+    .await
+    .unwrap();
+    assert_eq!(http_get(server.http, "/metrics").await.unwrap().0, 404);
+    let (status, body) = http_get(server.metrics.unwrap(), "/metrics").await.unwrap();
+    assert_eq!(status, 200);
+    assert!(
+        body.contains("facestream_active_sessions") || body.contains("# TYPE"),
+        "{body}"
+    );
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let upgrade = |origin: Option<&'static str>| {
+        let url = server.ws_target();
+        async move {
+            let mut req = url.into_client_request().unwrap();
+            if let Some(o) = origin {
+                req.headers_mut().insert("origin", o.parse().unwrap());
+            }
+            match tokio_tungstenite::connect_async(req).await {
+                Ok(_) => 101,
+                Err(tokio_tungstenite::tungstenite::Error::Http(r)) => r.status().as_u16(),
+                Err(e) => panic!("{e}"),
+            }
+        }
+    };
+    assert_eq!(upgrade(Some("https://app.example.com")).await, 101);
+    assert_eq!(upgrade(Some("http://localhost:3000")).await, 101);
+    assert_eq!(upgrade(Some("https://evil.example.net")).await, 403);
+    assert_eq!(
+        upgrade(None).await,
+        101,
+        "no Origin: not a browser, not limited"
+    );
+    server.stop().await.unwrap();
+}

@@ -20,30 +20,63 @@ struct AppState {
     service: Arc<Service>,
     metrics: PrometheusHandle,
     tracker: TaskTracker,
+    /// Origins a browser's WebSocket upgrade may come from; `None`: any.
+    allowed_origins: Option<Arc<[String]>>,
+}
+
+/// What the HTTP listener serves beyond the API.
+#[derive(Debug, Clone, Default)]
+pub struct HttpOptions {
+    /// The demo page at `/`.
+    pub demo: bool,
+    /// `/metrics` here (else on a listener of its own, [`metrics_router`]).
+    pub metrics: bool,
+    /// Origins a browser's WebSocket upgrade may come from (`Origin` header); `None`: any.
+    /// Requests without an `Origin` (not from a browser) are not affected.
+    pub allowed_origins: Option<Vec<String>>,
 }
 
 pub fn router(
     service: Arc<Service>,
     metrics: PrometheusHandle,
     tracker: TaskTracker,
-    demo: bool,
+    options: &HttpOptions,
 ) -> Router {
-    let pages = if demo {
+    let pages = if options.demo {
         super::demo::routes()
     } else {
         Router::new()
     };
-    pages
+    let mut app = pages
         .route("/v1/animate", get(animate))
         .route("/v1/models", get(models))
         .route("/healthz", get(|| async { "ok\n" }))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(scrape))
-        .with_state(AppState {
-            service,
-            metrics,
-            tracker,
-        })
+        .route("/readyz", get(readyz));
+    if options.metrics {
+        app = app.route("/metrics", get(scrape));
+    }
+    app.with_state(AppState {
+        service,
+        metrics,
+        tracker,
+        allowed_origins: options.allowed_origins.clone().map(Into::into),
+    })
+}
+
+/// `/metrics` alone, for `--metrics-addr`.
+pub fn metrics_router(metrics: PrometheusHandle) -> Router {
+    Router::new().route(
+        "/metrics",
+        get(move || {
+            let metrics = metrics.clone();
+            async move {
+                (
+                    [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+                    crate::metrics::render(&metrics),
+                )
+            }
+        }),
+    )
 }
 
 impl IntoResponse for Error {
@@ -76,6 +109,19 @@ async fn animate(
     upgrade: WebSocketUpgrade,
 ) -> Response {
     let key = request_key(&headers, &uri);
+    if let (Some(allowed), Some(origin)) = (&s.allowed_origins, headers.get(header::ORIGIN)) {
+        let origin = origin.to_str().unwrap_or("");
+        if !allowed.iter().any(|a| a == origin) {
+            return (
+                StatusCode::FORBIDDEN,
+                Json(serde_json::json!({
+                    "code": "PERMISSION_DENIED",
+                    "message": format!("WebSocket upgrades from origin {:?} are not allowed (--allowed-origins)", crate::rig::truncate(origin)),
+                })),
+            )
+                .into_response();
+        }
+    }
     if !s.service.is_ready() {
         return Error::unavailable("the server is shutting down; connect to another instance")
             .into_response();

@@ -17,6 +17,7 @@ pub const QUEUE_DEPTH: &str = "facestream_queue_depth";
 pub const ACTIVE_SESSIONS: &str = "facestream_active_sessions";
 pub const SESSIONS_TOTAL: &str = "facestream_sessions_total";
 pub const TENANT_SESSIONS_TOTAL: &str = "facestream_tenant_sessions_total";
+pub const PANICS_TOTAL: &str = "facestream_panics_total";
 pub const FRAMES_TOTAL: &str = "facestream_frames_total";
 pub const AUDIO_SECONDS_TOTAL: &str = "facestream_audio_seconds_total";
 pub const ERRORS_TOTAL: &str = "facestream_errors_total";
@@ -76,6 +77,10 @@ fn describe() {
     describe_counter!(
         TENANT_SESSIONS_TOTAL,
         "Sessions admitted, by the tenant their API key names (only with --api-keys-file)"
+    );
+    describe_counter!(
+        PANICS_TOTAL,
+        "Panics caught, by where (session, inference): each is a bug; its sessions got INTERNAL"
     );
     describe_counter!(FRAMES_TOTAL, "Frames sent");
     describe_counter!(ERRORS_TOTAL, "Errors, by kind");

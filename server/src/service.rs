@@ -208,7 +208,9 @@ impl Service {
     }
 
     pub fn is_ready(&self) -> bool {
-        self.ready.load(Ordering::SeqCst) && !self.drain.is_cancelled()
+        self.ready.load(Ordering::SeqCst)
+            && !self.drain.is_cancelled()
+            && self.engine.live_workers() > 0
     }
 
     /// A place for one more session, or why there is none.

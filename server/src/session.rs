@@ -427,6 +427,10 @@ impl Session {
             );
             Step::new(self.settings.model, &self.model, self.settings.fps)
         });
+        #[cfg(feature = "fault-injection")]
+        {
+            step.panic_in_worker = self.settings.label == "fault:panic-in-inference";
+        }
         let end = clock::window_end(self.next_frame, self.settings.fps, self.look_ahead());
         self.pull_audio(end.saturating_sub(self.columns.available()));
         let last = clock::newest_column(self.next_frame, self.settings.fps, self.look_ahead());
@@ -570,7 +574,19 @@ pub async fn drive<S>(
 ) where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
 {
-    let result = run(&service, transport, key, inbound, &outbound).await;
+    use futures::FutureExt;
+    // A panic below is a bug; it must still end the session as a failure the client sees
+    // (INTERNAL), never as a stream that just stops.
+    let result = std::panic::AssertUnwindSafe(run(&service, transport, key, inbound, &outbound))
+        .catch_unwind()
+        .await
+        .unwrap_or_else(|_| {
+            ::metrics::counter!(m::PANICS_TOTAL, "where" => "session").increment(1);
+            tracing::error!(transport = transport.label(), "a session task panicked");
+            Ok(Err(Error::internal(
+                "the session failed inside the server; this is a bug (counted in facestream_panics_total)",
+            )))
+        });
     let label = match &result {
         Ok(Ok(())) => "completed",
         Ok(Err(e)) => outcome(e),
@@ -679,6 +695,10 @@ where
     };
     let model = Arc::clone(&service.models()[settings.model]);
     let _admission = Admission::new(permit, transport, &model.name);
+    #[cfg(feature = "fault-injection")]
+    if settings.label == "fault:panic-in-session" {
+        panic!("fault injection: a panic in a session task");
+    }
     let mut session = match Session::new(settings, Arc::clone(&model), service.resamplers()) {
         Ok(s) => s,
         Err(e) => return Ok(Err(e)),

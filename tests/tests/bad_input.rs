@@ -631,3 +631,50 @@ async fn a_client_that_stops_reading_loses_its_slot() {
     feeder.abort();
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panic_ends_only_its_session_with_internal_and_the_worker_restarts() {
+    // TestServer runs one worker: the second fault lands on the worker every later
+    // session needs.
+    let server = TestServer::start(&[]).await.unwrap();
+    let good = tokio::spawn(good_session(server.grpc_target()));
+    for label in ["fault:panic-in-session", "fault:panic-in-inference"] {
+        let pcm = audio::speech_like(16_000, 0.5, 2);
+        let reqs = vec![
+            cfg(|c| c.client_label = label.into()),
+            audio_request(pcm.bytes.clone()),
+            end_request(),
+        ];
+        let (_, status) = grpc_raw(server.grpc, reqs).await.unwrap();
+        let status = status.unwrap_or_else(|| panic!("{label}: a panic looked like success"));
+        assert_eq!(status.code(), tonic::Code::Internal, "{label}: {status:?}");
+        assert!(
+            status.message().contains("this is a bug"),
+            "{label}: {}",
+            status.message()
+        );
+        let ws = vec![
+            Message::text(format!(
+                r#"{{"type":"config","sample_rate":16000,"encoding":"pcm_s16le","client_label":"{label}"}}"#
+            )),
+            Message::binary(pcm.bytes.clone()),
+            Message::text(r#"{"type":"end"}"#),
+        ];
+        let (texts, close) = ws_raw(&server.ws_target(), ws).await.unwrap();
+        assert_eq!(close, Some(1011), "{label}: {texts:?}");
+        assert!(texts.last().unwrap().contains("INTERNAL"));
+    }
+    // The real-time session beside them never noticed, and the restarted worker serves.
+    let r = good.await.unwrap();
+    assert_eq!(r.error, None);
+    assert_eq!(r.indices.len() as u64, r.expected);
+    assert_eq!(good_session(server.grpc_target()).await.error, None);
+    assert_eq!(http_get(server.http, "/readyz").await.unwrap().0, 200);
+    let (_, metrics) = http_get(server.http, "/metrics").await.unwrap();
+    assert!(
+        metrics.contains(r#"facestream_panics_total{where="session"}"#),
+        "{metrics}"
+    );
+    assert!(metrics.contains(r#"facestream_panics_total{where="inference"}"#));
+    server.stop().await.unwrap();
+}

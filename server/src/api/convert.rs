@@ -33,9 +33,13 @@ pub fn http_status(kind: ErrorKind) -> axum::http::StatusCode {
     }
 }
 
-/// WebSocket close codes: the private range 4000-4999, 4000 + the HTTP status.
+/// WebSocket close codes: the private range 4000-4999, 4000 + the HTTP status; a failure
+/// inside the server is the protocol's own 1011 (internal error).
 pub fn ws_close_code(kind: ErrorKind) -> u16 {
-    4000 + http_status(kind).as_u16()
+    match kind {
+        ErrorKind::Internal => 1011,
+        _ => 4000 + http_status(kind).as_u16(),
+    }
 }
 
 /// The gRPC status name (`INVALID_ARGUMENT`, …), also used in WebSocket error messages.

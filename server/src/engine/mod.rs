@@ -126,6 +126,9 @@ pub struct Step {
     pub rotation: [f32; ROTATION_PARAMS],
     /// Out: expression weights in the model's channel order.
     pub expression: Vec<f32>,
+    /// Test-only: the worker panics on this step.
+    #[cfg(feature = "fault-injection")]
+    pub panic_in_worker: bool,
 }
 
 impl Step {
@@ -139,6 +142,8 @@ impl Step {
             state: vec![0.0; model.state_size],
             rotation: [0.0; ROTATION_PARAMS],
             expression: vec![0.0; model.expression_channels()],
+            #[cfg(feature = "fault-injection")]
+            panic_in_worker: false,
         }
     }
 }
@@ -167,6 +172,9 @@ struct Shared {
     /// Most spare column buffers kept: a full batch per worker. A
     /// burst beyond that (every session's step queued at once) frees its buffers again.
     spare_limit: usize,
+    /// Workers running: one that cannot restart after a panic leaves; at 0 the server is
+    /// not ready and steps fail at once.
+    live_workers: std::sync::atomic::AtomicUsize,
 }
 
 /// Engine settings.
@@ -226,6 +234,7 @@ impl Engine {
             capacity: options.queue_capacity,
             spare_columns: Mutex::new(Vec::new()),
             spare_limit: options.policy.max_batch * options.workers,
+            live_workers: std::sync::atomic::AtomicUsize::new(options.workers),
         });
         let mut workers: Vec<JoinHandle<()>> = Vec::new();
         for i in 0..options.workers {
@@ -244,7 +253,7 @@ impl Engine {
                     match backends {
                         Ok(b) => {
                             let _ = ready_tx.send(Ok(()));
-                            Worker::new(shared_w, b).run();
+                            run_restarting(shared_w, b);
                         }
                         Err(e) => {
                             let _ = ready_tx.send(Err(e));
@@ -258,7 +267,11 @@ impl Engine {
                 ))
             });
             if let Err(e) = ready {
-                shared.queue.lock().expect("engine queue poisoned").closed = true;
+                shared
+                    .queue
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .closed = true;
                 shared.available.notify_all();
                 for w in workers {
                     let _ = w.join();
@@ -284,7 +297,7 @@ impl Engine {
             .shared
             .queue
             .lock()
-            .expect("engine queue poisoned")
+            .unwrap_or_else(|p| p.into_inner())
             .closed = true;
         self.handle.shared.available.notify_all();
         for w in self.workers {
@@ -311,7 +324,7 @@ impl EngineHandle {
             .shared
             .spare_columns
             .lock()
-            .expect("column buffers poisoned")
+            .unwrap_or_else(|p| p.into_inner())
             .pop();
         spare.unwrap_or_default()
     }
@@ -321,9 +334,14 @@ impl EngineHandle {
         debug_assert!(
             step.new_columns.len() % BINS == 0 && step.new_columns.len() <= WINDOW_COLUMNS * BINS
         );
+        if self.live_workers() == 0 {
+            return Err(EngineError::Inference(
+                "no inference worker is left (they failed and could not restart)".into(),
+            ));
+        }
         let (reply, rx) = oneshot::channel();
         {
-            let mut q = self.shared.queue.lock().expect("engine queue poisoned");
+            let mut q = self.shared.queue.lock().unwrap_or_else(|p| p.into_inner());
             if q.closed {
                 return Err(EngineError::ShuttingDown);
             }
@@ -338,7 +356,56 @@ impl EngineHandle {
             ::metrics::gauge!(m::QUEUE_DEPTH).set(q.jobs.len() as f64);
         }
         self.shared.available.notify_one();
-        rx.await.map_err(|_| EngineError::ShuttingDown)?
+        // A reply dropped unsent: the engine stopped, or the worker running this batch
+        // panicked (and restarts).
+        rx.await.map_err(|_| {
+            if self.shared.queue.lock().unwrap_or_else(|p| p.into_inner()).closed {
+                EngineError::ShuttingDown
+            } else {
+                EngineError::Inference(
+                    "the inference worker failed on this frame; this is a bug (counted in facestream_panics_total)".into(),
+                )
+            }
+        })?
+    }
+
+    /// Inference workers running now.
+    pub fn live_workers(&self) -> usize {
+        self.shared
+            .live_workers
+            .load(std::sync::atomic::Ordering::SeqCst)
+    }
+}
+
+/// Runs a worker until the engine stops, starting it afresh (new backends) after a
+/// panic: the batch it held fails (its sessions get INTERNAL, since their reply senders
+/// are dropped in the unwind), the panic is counted, and the other sessions keep their
+/// worker. If new backends cannot be made the thread ends, and readiness follows the
+/// count of live workers.
+fn run_restarting(shared: Arc<Shared>, backends: Vec<Box<dyn Backend>>) {
+    let mut backends = Some(backends);
+    loop {
+        let b = match backends.take() {
+            Some(b) => b,
+            None => match shared.models.iter().map(|m| m.runtime.backend()).collect() {
+                Ok(b) => b,
+                Err(e) => {
+                    tracing::error!(error = %e, "an inference worker could not restart");
+                    shared
+                        .live_workers
+                        .fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+                    return;
+                }
+            },
+        };
+        let worker = Worker::new(Arc::clone(&shared), b);
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| worker.run())) {
+            Ok(()) => return,
+            Err(_) => {
+                ::metrics::counter!(m::PANICS_TOTAL, "where" => "inference").increment(1);
+                tracing::error!("an inference worker panicked; its batch failed and it restarts");
+            }
+        }
     }
 }
 
@@ -376,7 +443,7 @@ impl Worker {
 
     /// Blocks until the policy says run, then takes that many jobs of the head job's model.
     fn next_batch(&self) -> Option<Vec<Job>> {
-        let mut q = self.shared.queue.lock().expect("engine queue poisoned");
+        let mut q = self.shared.queue.lock().unwrap_or_else(|p| p.into_inner());
         loop {
             let Some(head) = q.jobs.front() else {
                 if q.closed {
@@ -386,7 +453,7 @@ impl Worker {
                     .shared
                     .available
                     .wait(q)
-                    .expect("engine queue poisoned");
+                    .unwrap_or_else(|p| p.into_inner());
                 continue;
             };
             let model = head.step.model;
@@ -427,7 +494,7 @@ impl Worker {
                         .shared
                         .available
                         .wait_timeout(q, d)
-                        .expect("engine queue poisoned")
+                        .unwrap_or_else(|p| p.into_inner())
                         .0
                 }
                 Decision::Idle => unreachable!("the queue is not empty"),
@@ -436,6 +503,10 @@ impl Worker {
     }
 
     fn execute(&mut self, mut jobs: Vec<Job>) {
+        #[cfg(feature = "fault-injection")]
+        if jobs.iter().any(|j| j.step.panic_in_worker) {
+            panic!("fault injection: a panic in an inference worker");
+        }
         let model_ix = jobs[0].step.model;
         let model = Arc::clone(&self.shared.models[model_ix]);
         let now = Instant::now();
@@ -522,7 +593,7 @@ impl Worker {
             .shared
             .spare_columns
             .lock()
-            .expect("column buffers poisoned");
+            .unwrap_or_else(|p| p.into_inner());
         for (i, job) in jobs.iter_mut().enumerate() {
             let step = &mut job.step;
             let mut columns = std::mem::take(&mut step.new_columns);

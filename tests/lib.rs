@@ -466,3 +466,37 @@ pub fn ort_dylib() -> anyhow::Result<PathBuf> {
     );
     Ok(PathBuf::from(String::from_utf8(out.stdout)?.trim()))
 }
+
+/// A session that holds its place: config sent (with `key` as its bearer token), started,
+/// and then nothing. It ends when the sender is dropped.
+pub async fn held_session(
+    addr: std::net::SocketAddr,
+    key: Option<&str>,
+) -> (
+    tokio::sync::mpsc::Sender<facestream_proto::v1::AnimateRequest>,
+    tonic::Streaming<facestream_proto::v1::AnimateResponse>,
+) {
+    use facestream_proto::v1 as pb;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
+        .await
+        .expect("the request stream is open");
+    let mut client =
+        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{addr}"))
+            .await
+            .expect("the server accepts connections");
+    let mut req = tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx));
+    if let Some(k) = key {
+        req.metadata_mut().insert(
+            "authorization",
+            format!("Bearer {k}").parse().expect("a valid header"),
+        );
+    }
+    let mut held = client
+        .animate(req)
+        .await
+        .expect("the call opens")
+        .into_inner();
+    assert!(held.message().await.expect("no error").is_some(), "started");
+    (tx, held)
+}

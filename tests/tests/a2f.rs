@@ -294,20 +294,7 @@ async fn a2f_bad_headers_get_an_error_status_and_emotions_an_info() {
 async fn a2f_sessions_count_against_max_sessions() {
     let server = TestServer::start(&["--max-sessions", "1"]).await.unwrap();
     // One facestream session holds the only place (config sent, no end).
-    let (tx, rx) = mpsc::channel(4);
-    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
-        .await
-        .unwrap();
-    let mut client =
-        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", server.grpc))
-            .await
-            .unwrap();
-    let mut held = client
-        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(held.message().await.unwrap().is_some(), "started");
+    let (tx, _held) = held_session(server.grpc, None).await;
     let (parts, status) = process(server.grpc, vec![header(16_000, 16, None), end()]).await;
     assert_eq!(status.unwrap().code(), tonic::Code::ResourceExhausted);
     assert!(matches!(parts.last(), Some(Out::Status(s)) if s.code == 3));

@@ -163,19 +163,7 @@ async fn sessions_and_model_lists_need_a_key_on_every_transport() {
     }
 
     // acme may hold one session: a second is refused, beta is not affected.
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
-        .await
-        .unwrap();
-    let mut client =
-        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", server.grpc))
-            .await
-            .unwrap();
-    let mut req = tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx));
-    req.metadata_mut()
-        .insert("authorization", "Bearer acme-key".parse().unwrap());
-    let mut held = client.animate(req).await.unwrap().into_inner();
-    assert!(held.message().await.unwrap().is_some(), "started");
+    let (tx, mut held) = held_session(server.grpc, Some("acme-key")).await;
     let e = session_with(&server.grpc_target(), Some("acme-key")).await;
     assert!(
         e.refused

@@ -500,3 +500,17 @@ pub async fn held_session(
     assert!(held.message().await.expect("no error").is_some(), "started");
     (tx, held)
 }
+
+/// `OutputControls` from (channel, value) pairs.
+pub fn output_controls(
+    multipliers: &[(&str, f32)],
+    offsets: &[(&str, f32)],
+    clamp: Option<bool>,
+) -> facestream_proto::v1::OutputControls {
+    let map = |pairs: &[(&str, f32)]| pairs.iter().map(|(k, v)| (k.to_string(), *v)).collect();
+    facestream_proto::v1::OutputControls {
+        multipliers: map(multipliers),
+        offsets: map(offsets),
+        clamp,
+    }
+}

@@ -195,21 +195,6 @@ async fn model_lists_show_the_rigs_and_the_unmapped_arkit_names() {
     server.stop().await.unwrap();
 }
 
-fn controls(
-    multipliers: &[(&str, f32)],
-    offsets: &[(&str, f32)],
-    clamp: Option<bool>,
-) -> pb::OutputControls {
-    pb::OutputControls {
-        multipliers: multipliers
-            .iter()
-            .map(|(k, v)| (k.to_string(), *v))
-            .collect(),
-        offsets: offsets.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
-        clamp,
-    }
-}
-
 fn request(kind: pb::animate_request::Kind) -> pb::AnimateRequest {
     pb::AnimateRequest { kind: Some(kind) }
 }
@@ -260,7 +245,7 @@ async fn output_controls_scale_offset_clamp_and_change_mid_session() {
     let a = |n: &str| ARKIT_52.iter().position(|c| *c == n).unwrap();
     let reference = grpc_weights(&server, &samples, None, None).await;
     let update = pb::OutputUpdate {
-        output: Some(controls(
+        output: Some(output_controls(
             &[("mouthClose", 0.5), ("jawOpen", 3.0)],
             &[("cheekPuff", -0.2)],
             Some(false),
@@ -270,7 +255,7 @@ async fn output_controls_scale_offset_clamp_and_change_mid_session() {
     let got = grpc_weights(
         &server,
         &samples,
-        Some(controls(
+        Some(output_controls(
             &[("jawOpen", 2.0)],
             &[("eyeBlinkLeft", 0.1)],
             None,

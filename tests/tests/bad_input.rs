@@ -22,17 +22,6 @@ fn cfg(f: impl FnOnce(&mut pb::SessionConfig)) -> pb::AnimateRequest {
     }
 }
 
-fn controls(multipliers: &[(&str, f32)], offsets: &[(&str, f32)]) -> pb::OutputControls {
-    pb::OutputControls {
-        multipliers: multipliers
-            .iter()
-            .map(|(k, v)| (k.to_string(), *v))
-            .collect(),
-        offsets: offsets.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
-        clamp: None,
-    }
-}
-
 fn update(output: Option<pb::OutputControls>, smoothing: Option<f32>) -> pb::AnimateRequest {
     pb::AnimateRequest {
         kind: Some(pb::animate_request::Kind::Update(pb::OutputUpdate {
@@ -144,7 +133,9 @@ fn cases() -> Vec<(
         ),
         (
             "unknown channel in the multipliers",
-            vec![cfg(|c| c.output = Some(controls(&[("nope", 1.0)], &[])))],
+            vec![cfg(|c| {
+                c.output = Some(output_controls(&[("nope", 1.0)], &[], None))
+            })],
             vec![ws_cfg(r#","output":{"multipliers":{"nope":1}}"#)],
             "config.output.multipliers: \"nope\" is not an output channel",
         ),
@@ -152,7 +143,7 @@ fn cases() -> Vec<(
             "a FaceWarehouse name on the ARKit rig",
             vec![cfg(|c| {
                 c.rig = pb::OutputRig::Arkit52 as i32;
-                c.output = Some(controls(&[], &[("JawOpen", 0.1)]));
+                c.output = Some(output_controls(&[], &[("JawOpen", 0.1)], None));
             })],
             vec![ws_cfg(
                 r#","rig":"arkit_52","output":{"offsets":{"JawOpen":0.1}}"#,
@@ -162,14 +153,16 @@ fn cases() -> Vec<(
         (
             "NaN or negative strength",
             vec![cfg(|c| {
-                c.output = Some(controls(&[("JawOpen", f32::NAN)], &[]))
+                c.output = Some(output_controls(&[("JawOpen", f32::NAN)], &[], None))
             })],
             vec![ws_cfg(r#","output":{"multipliers":{"JawOpen":-1}}"#)],
             "is outside 0 to 10",
         ),
         (
             "offset out of range",
-            vec![cfg(|c| c.output = Some(controls(&[], &[("JawOpen", 2.0)])))],
+            vec![cfg(|c| {
+                c.output = Some(output_controls(&[], &[("JawOpen", 2.0)], None))
+            })],
             vec![ws_cfg(r#","output":{"offsets":{"JawOpen":2}}"#)],
             "config.output.offsets[JawOpen] = 2 is outside -1 to 1",
         ),
@@ -192,7 +185,10 @@ fn cases() -> Vec<(
             "update with an unknown channel",
             vec![
                 cfg(|_| {}),
-                update(Some(controls(&[("mouthClose", 1.0)], &[])), None),
+                update(
+                    Some(output_controls(&[("mouthClose", 1.0)], &[], None)),
+                    None,
+                ),
             ],
             vec![
                 ws_cfg(""),

@@ -632,9 +632,17 @@ async fn a_client_that_stops_reading_loses_its_slot() {
 async fn a_panic_ends_only_its_session_with_internal_and_the_worker_restarts() {
     // TestServer runs one worker: the second fault lands on the worker every later
     // session needs.
+    // A session's panic touches no other session; a worker's fails its whole batch
+    // (whichever sessions were batched with the fault), so the bystander runs beside the
+    // first fault only.
     let server = TestServer::start(&[]).await.unwrap();
-    let good = tokio::spawn(good_session(server.grpc_target()));
+    let mut good = Some(tokio::spawn(good_session(server.grpc_target())));
     for label in ["fault:panic-in-session", "fault:panic-in-inference"] {
+        if label == "fault:panic-in-inference" {
+            let r = good.take().unwrap().await.unwrap();
+            assert_eq!(r.error, None, "beside a session's panic");
+            assert_eq!(r.indices.len() as u64, r.expected);
+        }
         let pcm = audio::speech_like(16_000, 0.5, 2);
         let reqs = vec![
             cfg(|c| c.client_label = label.into()),
@@ -660,10 +668,7 @@ async fn a_panic_ends_only_its_session_with_internal_and_the_worker_restarts() {
         assert_eq!(close, Some(1011), "{label}: {texts:?}");
         assert!(texts.last().unwrap().contains("INTERNAL"));
     }
-    // The real-time session beside them never noticed, and the restarted worker serves.
-    let r = good.await.unwrap();
-    assert_eq!(r.error, None);
-    assert_eq!(r.indices.len() as u64, r.expected);
+    // The restarted worker serves.
     assert_eq!(good_session(server.grpc_target()).await.error, None);
     assert_eq!(http_get(server.http, "/readyz").await.unwrap().0, 200);
     let (_, metrics) = http_get(server.http, "/metrics").await.unwrap();

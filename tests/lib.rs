@@ -476,9 +476,21 @@ pub async fn held_session(
     tokio::sync::mpsc::Sender<facestream_proto::v1::AnimateRequest>,
     tonic::Streaming<facestream_proto::v1::AnimateResponse>,
 ) {
+    held_session_at(addr, key, 16_000).await
+}
+
+/// [`held_session`] of s16 audio at `rate`.
+pub async fn held_session_at(
+    addr: std::net::SocketAddr,
+    key: Option<&str>,
+    rate: u32,
+) -> (
+    tokio::sync::mpsc::Sender<facestream_proto::v1::AnimateRequest>,
+    tonic::Streaming<facestream_proto::v1::AnimateResponse>,
+) {
     use facestream_proto::v1 as pb;
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
+    tx.send(config_request(rate, pb::AudioEncoding::PcmS16le))
         .await
         .expect("the request stream is open");
     let mut client =

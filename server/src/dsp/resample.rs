@@ -1,19 +1,32 @@
-//! Resampling of the client's rate to 44.1 kHz with rubato's FFT resampler (band-limited,
-//! fixed in and out chunk sizes), with its delay compensated: the first `delay` output
-//! samples are dropped and the stream is flushed with silence at its end, so output sample
-//! `j` is the signal at time `j / 44100` and timestamps hold at every rate.
+//! Resampling of the client's rate to 44.1 kHz, with its delay compensated: the first
+//! `delay` output samples are dropped and the stream is flushed with silence at its end,
+//! so output sample `j` is the signal at time `j / 44100` and timestamps hold at every rate.
 //!
-//! Streams share resamplers. A rubato FFT resampler keeps its filter, its two FFT plans
-//! and its work buffers once per instance, and per channel only the overlap of its last
-//! chunk: 23 KiB per instance at 16 kHz, 1.7 KiB per channel. So a [`ResamplerBank`]
+//! Two paths, chosen by the rate:
+//!
+//! - **Rates with a short period against 44.1 kHz** (8, 11.025, 12, 16, 22.05, 24, 32,
+//!   48, 88.2, 96 kHz and every other rate whose ratio to 44.1 kHz repeats within 10 ms):
+//!   rubato's FFT resampler (band-limited, fixed in and out chunk sizes). Its chunk is a
+//!   whole period of the ratio, so at a rate like 16001 Hz it would be a whole second of
+//!   audio, of delay and of buffers; those rates take the other path.
+//! - **Every other rate**: rubato's asynchronous sinc resampler, with a fixed input chunk
+//!   of about 5 ms whatever the ratio, so its delay stays a few milliseconds.
+//!
+//! Streams share what can be shared. A rubato FFT resampler keeps its filter, its two FFT
+//! plans and its work buffers once per instance, and per channel only the overlap of its
+//! last chunk: 23 KiB per instance at 16 kHz, 1.7 KiB per channel. So a [`ResamplerBank`]
 //! keeps instances of [`GROUP_CHANNELS`] channels per input rate, and each stream leases
 //! one channel of one. Processing a chunk locks that instance for its few microseconds.
-//! Output is bit for bit what a resampler of its own would give.
+//! Output is bit for bit what a resampler of its own would give. The sinc resampler keeps
+//! one fractional position for all its channels, so each stream has an instance of its
+//! own; what is large in it, the table of interpolated sincs, is shared by all streams at
+//! the rate. Everything a rate holds is freed when its last stream goes.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, Weak};
 
-use rubato::{FftFixedInOut, Resampler as _};
+use rubato::sinc_interpolator::{ScalarInterpolator, SincInterpolator};
+use rubato::{FftFixedInOut, Resampler as _, SincFixedIn, SincInterpolationType, WindowFunction};
 
 use super::SAMPLE_RATE;
 
@@ -25,6 +38,12 @@ pub const MAX_RATE: u32 = 96_000;
 /// under 1 KiB a stream, few enough that a server with a handful of sessions at a rate
 /// does not hold much more than it uses.
 pub const GROUP_CHANNELS: usize = 32;
+/// Taps of the sinc filter, at the lower of the two rates. Speech features need little
+/// more than the band below 8 kHz kept clean, and each tap is a multiply per output sample.
+const SINC_LEN: usize = 64;
+/// Sub-sample positions of the sinc table; the resampler interpolates linearly between
+/// two of them.
+const SINC_OVERSAMPLING: usize = 128;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ResampleError {
@@ -34,11 +53,23 @@ pub enum ResampleError {
     Construction { rate: u32, reason: String },
 }
 
-/// The shared resamplers of a process, by input rate. Instances go when their last
+/// Whether `rate` takes the FFT path: its ratio to 44.1 kHz repeats every
+/// `rate / gcd(rate, 44100)` input samples, the FFT resampler's smallest chunk, and that
+/// must be at most 10 ms of input.
+fn fft_path(rate: u32) -> bool {
+    let (mut a, mut b) = (rate, SAMPLE_RATE);
+    while b != 0 {
+        (a, b) = (b, a % b);
+    }
+    (rate / a) * 100 <= rate
+}
+
+/// The shared parts of a process's resamplers, by input rate. They go when their last
 /// stream does.
 #[derive(Default)]
 pub struct ResamplerBank {
     groups: Mutex<HashMap<u32, Vec<Weak<Group>>>>,
+    sincs: Mutex<HashMap<u32, Weak<ScalarInterpolator<f32>>>>,
 }
 
 impl std::fmt::Debug for ResamplerBank {
@@ -59,15 +90,21 @@ impl ResamplerBank {
         if !(MIN_RATE..=MAX_RATE).contains(&rate) {
             return Err(ResampleError::RateOutOfRange(rate));
         }
-        let lease = if rate == SAMPLE_RATE {
-            None
+        let path = if rate == SAMPLE_RATE {
+            Path::Through
+        } else if fft_path(rate) {
+            Path::Shared(self.lease(rate)?)
         } else {
-            Some(self.lease(rate)?)
+            Path::Own(Box::new(OwnSinc::new(rate, self.sinc_table(rate))?))
         };
-        let delay = lease.as_ref().map_or(0, |l| l.group.chunk_out / 2);
+        let delay = match &path {
+            Path::Through => 0,
+            Path::Shared(l) => l.group.chunk_out / 2,
+            Path::Own(s) => s.delay,
+        };
         Ok(Resampler {
             rate,
-            lease,
+            path,
             pending: Vec::new(),
             skip: delay,
             delay,
@@ -78,8 +115,11 @@ impl ResamplerBank {
 
     fn lease(&self, rate: u32) -> Result<Lease, ResampleError> {
         let mut groups = self.groups.lock().unwrap_or_else(|e| e.into_inner());
+        groups.retain(|_, list| {
+            list.retain(|g| g.strong_count() > 0);
+            !list.is_empty()
+        });
         let list = groups.entry(rate).or_default();
-        list.retain(|g| g.strong_count() > 0);
         for group in list.iter().filter_map(Weak::upgrade) {
             if let Some(channel) = group.claim() {
                 return Ok(Lease { group, channel });
@@ -91,14 +131,37 @@ impl ResamplerBank {
         Ok(Lease { group, channel })
     }
 
-    /// Live shared instances, over all rates.
+    /// The sinc table of `rate`, built by the first stream at that rate.
+    fn sinc_table(&self, rate: u32) -> Arc<ScalarInterpolator<f32>> {
+        let mut sincs = self.sincs.lock().unwrap_or_else(|e| e.into_inner());
+        sincs.retain(|_, t| t.strong_count() > 0);
+        if let Some(table) = sincs.get(&rate).and_then(Weak::upgrade) {
+            return table;
+        }
+        let ratio = f64::from(SAMPLE_RATE) / f64::from(rate);
+        let window = WindowFunction::BlackmanHarris2;
+        // Below the lower of the two Nyquist frequencies, whichever way the rate goes.
+        let cutoff = rubato::calculate_cutoff::<f32>(SINC_LEN, window) * (ratio.min(1.0) as f32);
+        let table = Arc::new(ScalarInterpolator::new(
+            SINC_LEN,
+            SINC_OVERSAMPLING,
+            cutoff,
+            window,
+        ));
+        sincs.insert(rate, Arc::downgrade(&table));
+        table
+    }
+
+    /// Live shared FFT instances and sinc tables, over all rates.
     pub fn instances(&self) -> usize {
         let groups = self.groups.lock().unwrap_or_else(|e| e.into_inner());
+        let sincs = self.sincs.lock().unwrap_or_else(|e| e.into_inner());
         groups
             .values()
             .flatten()
             .filter(|g| g.strong_count() > 0)
             .count()
+            + sincs.values().filter(|t| t.strong_count() > 0).count()
     }
 }
 
@@ -179,13 +242,17 @@ impl Group {
                 .process_into_buffer(&ins, &mut outs, Some(&mask))
                 .expect("buffers are sized by the resampler itself; this is a bug");
             used += self.chunk_in;
-            let produced = &chunk_out[..produced];
-            let drop = (*skip).min(produced.len());
-            *skip -= drop;
-            out.extend_from_slice(&produced[drop..]);
+            append_past_skip(&chunk_out[..produced], skip, out);
         }
         used
     }
+}
+
+/// Appends `produced` to `out`, less what of the delay is still to drop.
+fn append_past_skip(produced: &[f32], skip: &mut usize, out: &mut Vec<f32>) {
+    let drop = (*skip).min(produced.len());
+    *skip -= drop;
+    out.extend_from_slice(&produced[drop..]);
 }
 
 /// A stream's channel of a shared instance; handed back, cleared, on drop.
@@ -203,11 +270,103 @@ impl Drop for Lease {
     }
 }
 
+/// The rate's shared sinc table, as the sinc resampler wants its interpolator.
+struct SharedSincs(Arc<ScalarInterpolator<f32>>);
+
+impl SincInterpolator<f32> for SharedSincs {
+    fn get_sinc_interpolated(&self, wave: &[f32], index: usize, subindex: usize) -> f32 {
+        self.0.get_sinc_interpolated(wave, index, subindex)
+    }
+
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    fn nbr_sincs(&self) -> usize {
+        self.0.nbr_sincs()
+    }
+}
+
+/// A stream's own sinc resampler, run as input arrives: its output count per chunk varies
+/// with the fractional position, so what is ready is known only once it is made.
+struct OwnSinc {
+    sinc: SincFixedIn<f32>,
+    /// Output samples of delay to drop, in whole samples.
+    delay: usize,
+    chunk_in: usize,
+    /// One chunk's output.
+    chunk_out: Vec<f32>,
+    /// 44.1 kHz samples made and not yet drained.
+    done: Vec<f32>,
+}
+
+impl OwnSinc {
+    fn new(rate: u32, table: Arc<ScalarInterpolator<f32>>) -> Result<Self, ResampleError> {
+        // About 5 ms of input, and more than the filter's reach at every ratio (rubato
+        // makes no output from a chunk shorter than the filter and the step).
+        let chunk_in = (rate as usize / 200).max(SINC_LEN + 8);
+        let sinc = SincFixedIn::new_with_interpolator(
+            f64::from(SAMPLE_RATE) / f64::from(rate),
+            1.0,
+            SincInterpolationType::Linear,
+            Box::new(SharedSincs(table)),
+            chunk_in,
+            1,
+        )
+        .map_err(|e| ResampleError::Construction {
+            rate,
+            reason: e.to_string(),
+        })?;
+        let chunk_out = vec![0.0; sinc.output_frames_max()];
+        // Output sample n is the input at (n + 1) input steps less one input sample (not
+        // the half filter `output_delay` says), which makes it `ratio - 1` output samples
+        // late: dropped, rounded, when upsampling; when downsampling it is under one
+        // output sample early, which is left.
+        let ratio = f64::from(SAMPLE_RATE) / f64::from(rate);
+        let delay = (ratio - 1.0).max(0.0).round() as usize;
+        Ok(Self {
+            sinc,
+            delay,
+            chunk_in,
+            chunk_out,
+            done: Vec::new(),
+        })
+    }
+
+    /// Runs every whole chunk of `input` through, appending the output past the first
+    /// `*skip` samples to `out`. Returns how many input samples were used.
+    fn process(&mut self, input: &[f32], skip: &mut usize, out: &mut Vec<f32>) -> usize {
+        let mut used = 0;
+        while input.len() - used >= self.chunk_in {
+            let (_, produced) = self
+                .sinc
+                .process_into_buffer(
+                    &[&input[used..used + self.chunk_in]],
+                    &mut [&mut self.chunk_out[..]],
+                    None,
+                )
+                .expect("buffers are sized by the resampler itself; this is a bug");
+            used += self.chunk_in;
+            append_past_skip(&self.chunk_out[..produced], skip, out);
+        }
+        used
+    }
+}
+
+/// How one stream's audio reaches 44.1 kHz.
+enum Path {
+    /// The input is already at 44.1 kHz.
+    Through,
+    /// A channel of a shared FFT instance.
+    Shared(Lease),
+    /// A sinc resampler of its own.
+    Own(Box<OwnSinc>),
+}
+
 /// One stream's resampler; pass-through at 44.1 kHz.
 pub struct Resampler {
     rate: u32,
-    /// None when the input is already at 44.1 kHz.
-    lease: Option<Lease>,
+    path: Path,
     /// Input samples waiting for a whole resampler chunk.
     pending: Vec<f32>,
     /// Delay samples not yet dropped from the front of the output.
@@ -233,12 +392,16 @@ impl Resampler {
         self.delay as f64 / f64::from(SAMPLE_RATE)
     }
 
-    /// What compensation cannot remove: the FFT resampler delays by half its output chunk,
-    /// which is half a sample more than is dropped when that chunk is odd (11 µs at most).
-    pub fn residual_delay_samples(&self) -> f64 {
-        self.lease
-            .as_ref()
-            .map_or(0.0, |l| (l.group.chunk_out % 2) as f64 / 2.0)
+    /// What compensation cannot remove, in 44.1 kHz samples: the FFT path delays by half
+    /// its output chunk, half a sample more than is dropped when that chunk is odd; the
+    /// sinc path by a fraction of a sample below its whole delay.
+    #[cfg(test)]
+    fn residual_delay_samples(&self) -> f64 {
+        match &self.path {
+            Path::Through => 0.0,
+            Path::Shared(l) => (l.group.chunk_out % 2) as f64 / 2.0,
+            Path::Own(_) => f64::from(SAMPLE_RATE) / f64::from(self.rate) - 1.0 - self.delay as f64,
+        }
     }
 
     pub fn input_samples(&self) -> u64 {
@@ -250,22 +413,31 @@ impl Resampler {
         (self.input_samples * u64::from(SAMPLE_RATE)).div_ceil(u64::from(self.rate))
     }
 
-    /// Takes `input` without resampling it yet; [`Self::drain`] does, when the output is
-    /// wanted. Until then it waits at its own rate: at 8-22 kHz that is 2-5 times smaller
-    /// than the 44.1 kHz it becomes.
+    /// Takes `input`. The FFT path does not resample it yet ([`Self::drain`] does, when
+    /// the output is wanted): until then it waits at its own rate, at 8-22 kHz 2-5 times
+    /// smaller than the 44.1 kHz it becomes. The sinc path resamples every whole chunk now.
     pub fn defer(&mut self, input: &[f32]) {
         assert!(!self.finished, "input after finish; this is a bug");
         self.input_samples += input.len() as u64;
         super::extend_exact(&mut self.pending, input);
+        if let Path::Own(own) = &mut self.path {
+            let mut done = std::mem::take(&mut own.done);
+            let used = own.process(&self.pending, &mut self.skip, &mut done);
+            own.done = done;
+            self.pending.drain(..used);
+        }
     }
 
     /// 44.1 kHz samples that [`Self::drain`] would emit now.
     pub fn ready(&self) -> u64 {
-        let Some(lease) = &self.lease else {
-            return self.pending.len() as u64;
-        };
-        let chunks = (self.pending.len() / lease.group.chunk_in) as u64;
-        (chunks * lease.group.chunk_out as u64).saturating_sub(self.skip as u64)
+        match &self.path {
+            Path::Through => self.pending.len() as u64,
+            Path::Shared(lease) => {
+                let chunks = (self.pending.len() / lease.group.chunk_in) as u64;
+                (chunks * lease.group.chunk_out as u64).saturating_sub(self.skip as u64)
+            }
+            Path::Own(own) => own.done.len() as u64,
+        }
     }
 
     /// Resamples every whole chunk of deferred input, appending the output to `out`.
@@ -274,29 +446,35 @@ impl Resampler {
     }
 
     /// Resamples deferred input until `want` samples have been appended to `out` (or no
-    /// whole chunk is left); the rest keeps waiting at the input rate. Returns how many
-    /// were appended: at least `want.min(self.ready())`, less than a chunk more.
+    /// whole chunk is left); the rest keeps waiting. Returns how many were appended: at
+    /// least `want.min(self.ready())`, less than a chunk more.
     pub fn drain_at_least(&mut self, want: u64, out: &mut Vec<f32>) -> u64 {
         let start = out.len();
-        let Some(lease) = &self.lease else {
-            let n = self
-                .pending
-                .len()
-                .min(usize::try_from(want).unwrap_or(usize::MAX));
-            out.extend_from_slice(&self.pending[..n]);
-            self.pending.drain(..n);
-            return n as u64;
-        };
-        let (chunk_in, chunk_out) = (lease.group.chunk_in, lease.group.chunk_out as u64);
-        let chunks = (want.saturating_add(self.skip as u64).div_ceil(chunk_out))
-            .min((self.pending.len() / chunk_in) as u64) as usize;
-        let used = lease.group.process(
-            lease.channel,
-            &self.pending[..chunks * chunk_in],
-            &mut self.skip,
-            out,
-        );
-        self.pending.drain(..used);
+        let want = usize::try_from(want).unwrap_or(usize::MAX);
+        match &mut self.path {
+            Path::Through => {
+                let n = self.pending.len().min(want);
+                out.extend_from_slice(&self.pending[..n]);
+                self.pending.drain(..n);
+            }
+            Path::Own(own) => {
+                let n = own.done.len().min(want);
+                out.extend_from_slice(&own.done[..n]);
+                own.done.drain(..n);
+            }
+            Path::Shared(lease) => {
+                let (chunk_in, chunk_out) = (lease.group.chunk_in, lease.group.chunk_out);
+                let chunks = (want.saturating_add(self.skip).div_ceil(chunk_out))
+                    .min(self.pending.len() / chunk_in);
+                let used = lease.group.process(
+                    lease.channel,
+                    &self.pending[..chunks * chunk_in],
+                    &mut self.skip,
+                    out,
+                );
+                self.pending.drain(..used);
+            }
+        }
         (out.len() - start) as u64
     }
 
@@ -315,15 +493,21 @@ impl Resampler {
         self.drain(out);
         self.finished = true;
         let target = self.output_target();
-        let Some(lease) = &self.lease else {
-            return;
-        };
         let mut total = emitted + (out.len() - start) as u64;
         while total < target {
-            self.pending.resize(lease.group.chunk_in, 0.0);
-            lease
-                .group
-                .process(lease.channel, &self.pending, &mut self.skip, out);
+            match &mut self.path {
+                Path::Through => break,
+                Path::Shared(lease) => {
+                    self.pending.resize(lease.group.chunk_in, 0.0);
+                    lease
+                        .group
+                        .process(lease.channel, &self.pending, &mut self.skip, out);
+                }
+                Path::Own(own) => {
+                    self.pending.resize(own.chunk_in, 0.0);
+                    own.process(&self.pending, &mut self.skip, out);
+                }
+            }
             self.pending.clear();
             total = emitted + (out.len() - start) as u64;
         }
@@ -362,7 +546,7 @@ mod tests {
 
     #[test]
     fn output_length_is_exact_and_independent_of_chunking() {
-        for rate in [8_000u32, 16_000, 22_050, 48_000, 96_000] {
+        for rate in [8_000u32, 16_000, 22_050, 48_000, 96_000, 16_001, 44_099] {
             let n = rate as usize / 3 + 17;
             let input: Vec<f32> = (0..n).map(|i| (i as f32 * 0.01).sin() * 0.5).collect();
             let a = run(rate, &input, 7);
@@ -378,38 +562,98 @@ mod tests {
 
     #[test]
     fn delay_is_compensated() {
-        // A 1 kHz tone at 16 kHz must come out in phase with the same tone at 44.1 kHz.
+        // A 1 kHz tone must come out in phase with the same tone at 44.1 kHz, on both paths.
         let f = 1000.0f64;
-        let input: Vec<f32> = (0..16_000)
-            .map(|i| (2.0 * std::f64::consts::PI * f * i as f64 / 16_000.0).sin() as f32)
-            .collect();
-        let out = run(16_000, &input, 320);
-        let residual = ResamplerBank::new()
-            .resampler(16_000)
-            .unwrap()
-            .residual_delay_samples();
-        let mut err = 0.0f64;
-        for (j, &y) in out.iter().enumerate().skip(2_000).take(40_000) {
-            let x = (2.0 * std::f64::consts::PI * f * (j as f64 - residual) / 44_100.0).sin();
-            err = err.max((x - f64::from(y)).abs());
+        for rate in [16_000u32, 16_001, 44_099, 95_999] {
+            let input: Vec<f32> = (0..rate)
+                .map(|i| {
+                    (2.0 * std::f64::consts::PI * f * f64::from(i) / f64::from(rate)).sin() as f32
+                })
+                .collect();
+            let out = run(rate, &input, 320);
+            let residual = ResamplerBank::new()
+                .resampler(rate)
+                .unwrap()
+                .residual_delay_samples();
+            let mut err = 0.0f64;
+            for (j, &y) in out.iter().enumerate().skip(2_000).take(40_000) {
+                let x = (2.0 * std::f64::consts::PI * f * (j as f64 - residual) / 44_100.0).sin();
+                err = err.max((x - f64::from(y)).abs());
+            }
+            assert!(err < 0.02, "rate {rate}: resampled tone is off by {err}");
         }
-        assert!(err < 0.02, "resampled tone is off by {err}");
+    }
+
+    #[test]
+    fn rates_take_the_path_their_period_allows() {
+        for rate in [
+            8_000, 11_025, 12_000, 16_000, 22_050, 24_000, 32_000, 48_000, 88_200, 96_000,
+        ] {
+            assert!(fft_path(rate), "{rate} Hz");
+        }
+        for rate in [16_001, 44_099, 95_999, 8_001, 47_999] {
+            assert!(!fft_path(rate), "{rate} Hz");
+        }
+    }
+
+    #[test]
+    fn every_rate_is_prompt() {
+        // However odd the rate, a 44.1 kHz sample leaves the resampler (compensated) once
+        // at most 12 ms more input has arrived: the delay plus one chunk.
+        for rate in [
+            8_000u32, 8_001, 16_000, 16_001, 22_051, 44_099, 48_000, 60_013, 95_999, 96_000,
+        ] {
+            let mut r = ResamplerBank::new().resampler(rate).unwrap();
+            let mut out = Vec::new();
+            let step = (rate / 1000) as usize;
+            let mut fed = 0usize;
+            while fed < rate as usize / 2 {
+                r.push(&signal(step, 1), &mut out);
+                fed += step;
+                let expected = fed as f64 * 44_100.0 / f64::from(rate);
+                let behind_ms = (expected - out.len() as f64) / 44.1;
+                assert!(
+                    behind_ms <= 16.0,
+                    "rate {rate}: output {behind_ms:.1} ms behind the input, after {fed} samples"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn odd_rates_share_one_table_and_free_it() {
+        let bank = ResamplerBank::new();
+        let streams: Vec<Resampler> = (0..10).map(|_| bank.resampler(16_001).unwrap()).collect();
+        let other = bank.resampler(44_099).unwrap();
+        assert_eq!(bank.instances(), 2);
+        drop(streams);
+        assert_eq!(bank.instances(), 1);
+        drop(other);
+        assert_eq!(bank.instances(), 0);
+        // A new rate prunes the entries of rates no longer in use.
+        let _again = bank.resampler(22_051).unwrap();
+        assert_eq!(bank.sincs.lock().unwrap().len(), 1);
     }
 
     #[test]
     fn content_above_the_output_band_is_removed() {
         // 30 kHz at 96 kHz is above 22.05 kHz: it must not alias into the output.
-        let input: Vec<f32> = (0..96_000)
-            .map(|i| (2.0 * std::f64::consts::PI * 30_000.0 * i as f64 / 96_000.0).sin() as f32)
-            .collect();
-        let out = run(96_000, &input, 960);
-        let rms = (out[4000..40000]
-            .iter()
-            .map(|x| f64::from(*x).powi(2))
-            .sum::<f64>()
-            / 36000.0)
-            .sqrt();
-        assert!(rms < 0.01, "aliased energy {rms}");
+        for rate in [96_000u32, 95_999] {
+            let input: Vec<f32> = (0..rate)
+                .map(|i| {
+                    (2.0 * std::f64::consts::PI * 30_000.0 * f64::from(i) / f64::from(rate)).sin()
+                        as f32
+                })
+                .collect();
+            let out = run(rate, &input, 960);
+            let rms = (out[4000..40000]
+                .iter()
+                .map(|x| f64::from(*x).powi(2))
+                .sum::<f64>()
+                / 36000.0)
+                .sqrt();
+            assert!(rms < 0.01, "rate {rate}: aliased energy {rms}");
+        }
     }
 
     fn signal(n: usize, seed: u32) -> Vec<f32> {
@@ -477,7 +721,7 @@ mod tests {
 
     #[test]
     fn deferred_input_drains_in_pieces_to_the_same_output() {
-        for rate in [16_000u32, 44_100, 48_000] {
+        for rate in [16_000u32, 44_100, 48_000, 16_001] {
             let input = signal(rate as usize / 2, 5);
             let bank = ResamplerBank::new();
             let mut r = bank.resampler(rate).unwrap();

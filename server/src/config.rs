@@ -67,7 +67,56 @@ pub struct ServeConfig {
     #[command(flatten)]
     pub limits: LimitsConfig,
     #[command(flatten)]
+    pub connections: ConnectionConfig,
+    #[command(flatten)]
     pub log: LogConfig,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ConnectionConfig {
+    /// Serve TLS on the gRPC, HTTP and A2F listeners with this certificate chain (PEM,
+    /// leaf first). Reloaded, with the key, on SIGHUP.
+    #[arg(long, env = "FACESTREAM_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, env = "FACESTREAM_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: clients must present a certificate signed by one of these CAs (PEM).
+    #[arg(long, env = "FACESTREAM_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// TCP connections open at once over all listeners; more are closed as soon as they
+    /// are accepted.
+    #[arg(long, env = "FACESTREAM_MAX_CONNECTIONS", default_value_t = 4096)]
+    pub max_connections: usize,
+    /// Seconds a new connection has to finish its TLS handshake (without TLS: to send a
+    /// first byte), and an HTTP/1 request to send its headers.
+    #[arg(
+        long,
+        env = "FACESTREAM_HANDSHAKE_TIMEOUT_SECS",
+        default_value_t = 10.0
+    )]
+    pub handshake_timeout_secs: f64,
+    /// Seconds between HTTP/2 pings on a connection.
+    #[arg(
+        long,
+        env = "FACESTREAM_KEEPALIVE_INTERVAL_SECS",
+        default_value_t = 20.0
+    )]
+    pub keepalive_interval_secs: f64,
+    /// Seconds a ping may go unanswered before its connection is closed.
+    #[arg(
+        long,
+        env = "FACESTREAM_KEEPALIVE_TIMEOUT_SECS",
+        default_value_t = 10.0
+    )]
+    pub keepalive_timeout_secs: f64,
+    /// HTTP/2 streams (gRPC calls, so sessions) open at once on one connection.
+    #[arg(
+        long,
+        env = "FACESTREAM_MAX_STREAMS_PER_CONNECTION",
+        default_value_t = 128
+    )]
+    pub max_streams_per_connection: u32,
 }
 
 #[derive(Debug, Clone, Args)]

@@ -33,10 +33,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 use tokio_util::task::TaskTracker;
 
-use crate::config::{EngineConfig, LimitsConfig, ModelConfig, ServeConfig};
+use crate::api::listen::{ConnectionLimits, Gate, Tls, TlsFiles};
+use crate::config::{ConnectionConfig, EngineConfig, LimitsConfig, ModelConfig, ServeConfig};
 use crate::engine::{BatchPolicy, Engine, EngineOptions};
 use crate::model::{BackendChoice, Model, PlanOptions};
 use crate::service::{Limits, Service};
@@ -151,6 +151,42 @@ pub fn limits(l: &LimitsConfig) -> anyhow::Result<Limits> {
     })
 }
 
+pub fn connection_limits(c: &ConnectionConfig) -> anyhow::Result<ConnectionLimits> {
+    anyhow::ensure!(
+        c.max_connections > 0,
+        "--max-connections must be at least 1"
+    );
+    anyhow::ensure!(
+        c.max_streams_per_connection > 0,
+        "--max-streams-per-connection must be at least 1"
+    );
+    Ok(ConnectionLimits {
+        max_connections: c.max_connections,
+        handshake_timeout: seconds("handshake-timeout-secs", c.handshake_timeout_secs)?,
+        keepalive_interval: seconds("keepalive-interval-secs", c.keepalive_interval_secs)?,
+        keepalive_timeout: seconds("keepalive-timeout-secs", c.keepalive_timeout_secs)?,
+        max_streams: c.max_streams_per_connection,
+    })
+}
+
+/// The TLS configuration `--tls-cert`/`--tls-key` ask for, if they do.
+pub fn tls(c: &ConnectionConfig) -> anyhow::Result<Option<Arc<Tls>>> {
+    let (Some(cert), Some(key)) = (&c.tls_cert, &c.tls_key) else {
+        return Ok(None);
+    };
+    let tls = Tls::load(TlsFiles {
+        cert: cert.clone(),
+        key: key.clone(),
+        client_ca: c.tls_client_ca.clone(),
+    })?;
+    tracing::info!(
+        cert = %cert.display(),
+        client_certificates = tls.mutual(),
+        "TLS on the gRPC, HTTP and A2F listeners"
+    );
+    Ok(Some(Arc::new(tls)))
+}
+
 /// A built server: models loaded, engine running, not yet listening.
 pub struct Server {
     service: Arc<Service>,
@@ -162,6 +198,10 @@ pub struct Server {
     /// `/metrics` on a listener of its own, when one is bound.
     metrics_listener: Option<TcpListener>,
     metrics: metrics_exporter_prometheus::PrometheusHandle,
+    /// The connection cap and limits every listener's connections pass.
+    gate: Gate,
+    /// TLS for the gRPC, HTTP and A2F listeners, reloadable.
+    tls: Option<Arc<Tls>>,
     shutdown_timeout: Duration,
 }
 
@@ -207,6 +247,8 @@ impl Server {
             },
             metrics_listener: None,
             metrics,
+            gate: Gate::new(connection_limits(&config.connections)?),
+            tls: tls(&config.connections)?,
             shutdown_timeout: seconds(
                 "shutdown-timeout-secs",
                 config.limits.shutdown_timeout_secs,
@@ -216,6 +258,11 @@ impl Server {
 
     pub fn service(&self) -> &Arc<Service> {
         &self.service
+    }
+
+    /// The TLS configuration, for reloading on SIGHUP.
+    pub fn tls(&self) -> Option<&Arc<Tls>> {
+        self.tls.as_ref()
     }
 
     /// Serve `/metrics` on `listener` (bound for `--metrics-addr`).
@@ -291,24 +338,39 @@ impl Server {
         };
         tokio::spawn(drain_trigger);
 
-        let grpc_server = tonic::transport::Server::builder()
+        let limits = self.gate.limits().clone();
+        let grpc_builder = || {
+            tonic::transport::Server::builder()
+                .http2_keepalive_interval(Some(limits.keepalive_interval))
+                .http2_keepalive_timeout(Some(limits.keepalive_timeout))
+                .max_concurrent_streams(Some(limits.max_streams))
+        };
+        let grpc_server = grpc_builder()
             .add_service(health_service.clone())
             .add_service(reflection)
             .add_service(reflection_alpha)
             .add_service(animation)
             .add_service(a2f())
-            .serve_with_incoming_shutdown(nodelay(grpc), {
-                let drain = drain.clone();
-                async move { drain.cancelled().await }
-            });
-        let a2f_server = self.a2f.take().map(|listener| {
-            tonic::transport::Server::builder()
-                .add_service(health_service.clone())
-                .add_service(a2f())
-                .serve_with_incoming_shutdown(nodelay(listener), {
+            .serve_with_incoming_shutdown(
+                self.gate
+                    .accept(grpc, "grpc", self.tls.clone(), drain.clone()),
+                {
                     let drain = drain.clone();
                     async move { drain.cancelled().await }
-                })
+                },
+            );
+        let a2f_server = self.a2f.take().map(|listener| {
+            grpc_builder()
+                .add_service(health_service.clone())
+                .add_service(a2f())
+                .serve_with_incoming_shutdown(
+                    self.gate
+                        .accept(listener, "a2f", self.tls.clone(), drain.clone()),
+                    {
+                        let drain = drain.clone();
+                        async move { drain.cancelled().await }
+                    },
+                )
         });
         let app = api::http::router(
             Arc::clone(&service),
@@ -317,26 +379,24 @@ impl Server {
             &self.http,
         );
         let metrics_server = self.metrics_listener.take().map(|l| {
-            axum::serve(l, api::http::metrics_router(self.metrics.clone())).with_graceful_shutdown(
-                {
-                    let drain = drain.clone();
-                    async move { drain.cancelled().await }
-                },
+            api::listen::serve_http(
+                self.gate.accept(l, "metrics", None, drain.clone()),
+                api::http::metrics_router(self.metrics.clone()),
+                &limits,
+                drain.clone(),
             )
         });
-        // Frames are small and latency-bound: no Nagle delay on the sockets.
-        use axum::serve::ListenerExt;
-        let http = http.tap_io(|tcp| {
-            let _ = tcp.set_nodelay(true);
-        });
-        let http_server = axum::serve(http, app).with_graceful_shutdown({
-            let drain = drain.clone();
-            async move { drain.cancelled().await }
-        });
+        let http_server = api::listen::serve_http(
+            self.gate
+                .accept(http, "http", self.tls.clone(), drain.clone()),
+            app,
+            &limits,
+            drain.clone(),
+        );
         let grace = self.shutdown_timeout;
         let (g, h, a, _) = tokio::join!(
             bounded(async move { grpc_server.await }, drain.clone(), grace),
-            bounded(async move { http_server.await }, drain.clone(), grace),
+            bounded(http_server, drain.clone(), grace),
             async {
                 match a2f_server {
                     Some(s) => bounded(s, drain.clone(), grace).await,
@@ -345,11 +405,7 @@ impl Server {
             },
             async {
                 if let Some(m) = metrics_server {
-                    if let Some(Err(e)) =
-                        bounded(async move { m.await }, drain.clone(), grace).await
-                    {
-                        tracing::warn!(error = %e, "metrics listener failed");
-                    }
+                    bounded(m, drain.clone(), grace).await;
                 }
             },
         );
@@ -368,9 +424,8 @@ impl Server {
             Some(r) => r.context("gRPC server")?,
             None => tracing::warn!("gRPC connections still open after the shutdown timeout"),
         }
-        match h {
-            Some(r) => r.context("HTTP server")?,
-            None => tracing::warn!("HTTP connections still open after the shutdown timeout"),
+        if h.is_none() {
+            tracing::warn!("HTTP connections still open after the shutdown timeout");
         }
         match a {
             Some(r) => r.context("Audio2Face-3D server")?,
@@ -379,19 +434,6 @@ impl Server {
         tracing::info!("stopped");
         Ok(())
     }
-}
-
-/// Accepted gRPC connections with Nagle's delay off (tonic sets it only on listeners it
-/// binds itself).
-fn nodelay(
-    listener: TcpListener,
-) -> impl futures::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    use futures::StreamExt;
-    TcpListenerStream::new(listener).map(|conn| {
-        conn.inspect(|tcp| {
-            let _ = tcp.set_nodelay(true);
-        })
-    })
 }
 
 /// Runs `fut` to completion, or until `grace` after the drain began, whichever is first.

@@ -61,11 +61,22 @@ async fn main() -> anyhow::Result<()> {
     };
     #[cfg(unix)]
     {
-        // SIGHUP reloads the API keys; live sessions keep going either way.
+        // SIGHUP reloads the API keys and the TLS certificate; live sessions and
+        // connections keep going either way.
         let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?;
         let service = std::sync::Arc::clone(server.service());
+        let tls = server.tls().cloned();
         tokio::spawn(async move {
             while hup.recv().await.is_some() {
+                if let Some(tls) = &tls {
+                    match tls.reload() {
+                        Ok(()) => tracing::info!("TLS certificate reloaded"),
+                        Err(e) => tracing::error!(
+                            error = format!("{e:#}"),
+                            "TLS certificate not reloaded; the old one stays in force"
+                        ),
+                    }
+                }
                 match service.reload_keys() {
                     Ok(n) if service.needs_keys() => tracing::info!(keys = n, "API keys reloaded"),
                     Ok(_) => tracing::info!("SIGHUP: no --api-keys-file to reload"),

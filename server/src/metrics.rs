@@ -21,6 +21,9 @@ pub const PANICS_TOTAL: &str = "facestream_panics_total";
 pub const FRAMES_TOTAL: &str = "facestream_frames_total";
 pub const AUDIO_SECONDS_TOTAL: &str = "facestream_audio_seconds_total";
 pub const ERRORS_TOTAL: &str = "facestream_errors_total";
+pub const CONNECTIONS: &str = "facestream_connections";
+pub const CONNECTIONS_REFUSED_TOTAL: &str = "facestream_connections_refused_total";
+pub const ACCEPT_ERRORS_TOTAL: &str = "facestream_accept_errors_total";
 
 const LATENCY_BUCKETS: &[f64] = &[
     0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0,
@@ -84,6 +87,18 @@ fn describe() {
     );
     describe_counter!(FRAMES_TOTAL, "Frames sent");
     describe_counter!(ERRORS_TOTAL, "Errors, by kind");
+    describe_gauge!(
+        CONNECTIONS,
+        "TCP connections open now, by listener (grpc, http, a2f, metrics), handshaking ones included"
+    );
+    describe_counter!(
+        CONNECTIONS_REFUSED_TOTAL,
+        "Connections closed before any request, by listener and reason (limit, handshake_timeout, handshake)"
+    );
+    describe_counter!(
+        ACCEPT_ERRORS_TOTAL,
+        "Failed accepts (out of file descriptors or memory), by listener; each backs off up to 1 s"
+    );
 }
 
 /// `metrics` counters are integers; audio seconds are not, so this one counter is kept

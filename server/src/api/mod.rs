@@ -7,11 +7,14 @@
 //! - [`a2f`]: NVIDIA Audio2Face-3D's `ProcessAudioStream`, on the gRPC listener and on
 //!   `--a2f-addr`;
 //! - [`demo`]: the demo page at `/` (`server/demo/`, compiled in);
-//! - [`convert`]: protobuf <-> session types, and the error mappings.
+//! - [`convert`]: protobuf <-> session types, and the error mappings;
+//! - [`listen`]: every listener's accept loop, connection limits and TLS, below tonic
+//!   and hyper.
 
 pub mod a2f;
 pub mod convert;
 pub mod demo;
 pub mod grpc;
 pub mod http;
+pub mod listen;
 pub mod ws;

@@ -112,20 +112,35 @@ pub struct ChildServer {
     pub child: Child,
     pub grpc: String,
     pub http: String,
+    /// Every line it has logged so far.
+    pub log: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
 }
 
 impl ChildServer {
     pub fn spawn(extra: &[&str]) -> anyhow::Result<Self> {
-        let bin = binary("facestream-server");
-        let mut child = Command::new(&bin)
+        Self::spawn_with(Command::new(binary("facestream-server")), extra)
+    }
+
+    /// The server under `ulimit -n fds`.
+    pub fn spawn_with_fd_limit(fds: u32, extra: &[&str]) -> anyhow::Result<Self> {
+        let mut sh = Command::new("sh");
+        sh.args(["-c", &format!("ulimit -n {fds} && exec \"$0\" \"$@\"")])
+            .arg(binary("facestream-server"));
+        Self::spawn_with(sh, extra)
+    }
+
+    fn spawn_with(mut command: Command, extra: &[&str]) -> anyhow::Result<Self> {
+        let mut child = command
             .args(["--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
             .args(extra)
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
-            .with_context(|| format!("cannot start {}", bin.display()))?;
+            .with_context(|| format!("cannot start {command:?}"))?;
         let stderr = child.stderr.take().expect("piped");
         let (tx, rx) = std::sync::mpsc::channel();
+        let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let lines = std::sync::Arc::clone(&log);
         std::thread::spawn(move || {
             use std::io::BufRead;
             let mut grpc = None;
@@ -134,6 +149,7 @@ impl ChildServer {
                 .lines()
                 .map_while(Result::ok)
             {
+                lines.lock().unwrap().push(line.clone());
                 if let Some(a) = line.split("grpc listening on ").nth(1) {
                     grpc = Some(a.trim().to_owned());
                 }
@@ -149,7 +165,50 @@ impl ChildServer {
         let (grpc, http) = rx
             .recv_timeout(Duration::from_secs(60))
             .context("the server did not log its listening addresses within 60 s")?;
-        Ok(Self { child, grpc, http })
+        Ok(Self {
+            child,
+            grpc,
+            http,
+            log,
+        })
+    }
+
+    /// Log lines so far that contain `text`.
+    pub fn logged(&self, text: &str) -> usize {
+        self.log
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|l| l.contains(text))
+            .count()
+    }
+
+    /// Sends a signal (`HUP`, `TERM`...) with kill(1).
+    pub fn signal(&self, name: &str) {
+        let ok = Command::new("kill")
+            .args([&format!("-{name}"), &self.child.id().to_string()])
+            .status()
+            .expect("kill(1) runs");
+        assert!(ok.success(), "kill -{name} failed");
+    }
+
+    /// User plus system CPU seconds the process has used (from /proc/PID/stat).
+    pub fn cpu_seconds(&self) -> f64 {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id()))
+            .expect("/proc/PID/stat");
+        // Fields after the parenthesised command name; utime and stime are the 14th and
+        // 15th fields of the line.
+        let rest = &stat[stat.rfind(')').expect("(comm)") + 2..];
+        let f: Vec<&str> = rest.split(' ').collect();
+        let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+        ticks / 100.0
+    }
+
+    /// File descriptors the process holds now.
+    pub fn open_fds(&self) -> usize {
+        std::fs::read_dir(format!("/proc/{}/fd", self.child.id()))
+            .map(|d| d.count())
+            .unwrap_or(0)
     }
 }
 
@@ -444,6 +503,64 @@ impl TlsProxy {
 impl Drop for TlsProxy {
     fn drop(&mut self) {
         self.accept.abort();
+    }
+}
+
+/// A private CA and what it signed, as PEM files in a folder: a server certificate for
+/// 127.0.0.1 and localhost, and a client certificate (for mutual TLS).
+#[derive(Debug, Clone)]
+pub struct TestPki {
+    pub ca: PathBuf,
+    pub server_cert: PathBuf,
+    pub server_key: PathBuf,
+    pub client_cert: PathBuf,
+    pub client_key: PathBuf,
+}
+
+impl TestPki {
+    /// Makes a new CA and its certificates (rcgen) under `dir`, with `prefix` on each
+    /// file name.
+    pub fn generate(dir: &Path, prefix: &str) -> anyhow::Result<Self> {
+        use rcgen::{
+            BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, KeyPair,
+        };
+        let mut ca_params = CertificateParams::new(Vec::<String>::new())?;
+        ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        ca_params
+            .distinguished_name
+            .push(DnType::CommonName, format!("facestream test CA {prefix}"));
+        let ca_key = KeyPair::generate()?;
+        let ca = ca_params.self_signed(&ca_key)?;
+        let mut server = CertificateParams::new(vec!["127.0.0.1".to_string(), "localhost".into()])?;
+        server.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth];
+        let server_key = KeyPair::generate()?;
+        let server = server.signed_by(&server_key, &ca, &ca_key)?;
+        let mut client = CertificateParams::new(vec!["client.facestream.test".to_string()])?;
+        client.extended_key_usages = vec![ExtendedKeyUsagePurpose::ClientAuth];
+        let client_key = KeyPair::generate()?;
+        let client = client.signed_by(&client_key, &ca, &ca_key)?;
+        let file = |name: &str, pem: String| -> anyhow::Result<PathBuf> {
+            let path = dir.join(format!("{prefix}{name}"));
+            std::fs::write(&path, pem)?;
+            Ok(path)
+        };
+        Ok(Self {
+            ca: file("ca.pem", ca.pem())?,
+            server_cert: file("server.pem", server.pem())?,
+            server_key: file("server-key.pem", server_key.serialize_pem())?,
+            client_cert: file("client.pem", client.pem())?,
+            client_key: file("client-key.pem", client_key.serialize_pem())?,
+        })
+    }
+
+    /// The server's `--tls-cert` and `--tls-key` flags.
+    pub fn server_flags(&self) -> Vec<String> {
+        vec![
+            "--tls-cert".into(),
+            self.server_cert.display().to_string(),
+            "--tls-key".into(),
+            self.server_key.display().to_string(),
+        ]
     }
 }
 

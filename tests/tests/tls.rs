@@ -1,7 +1,9 @@
-//! The bundled client over TLS (`grpcs://`, `wss://`), against the real server behind a
-//! TLS terminator with a self-signed certificate, the way it is deployed behind a load
-//! balancer: the certificate given with `--ca-cert` is trusted, an unknown one refused;
-//! and the API key each transport carries.
+//! The bundled client over TLS (`grpcs://`, `wss://`): against the server's own TLS
+//! (`--tls-cert`, a certificate of a private CA, reloaded on SIGHUP), and against the
+//! server behind a TLS terminator, the way it is deployed behind a load balancer. The CA
+//! given with `--ca-cert` is trusted, an unknown one refused; and the API key each
+//! transport carries. Mutual TLS is tested with grpcio and websockets
+//! (tests/python/test_interop.py).
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -10,8 +12,12 @@ use facestream_tests::*;
 
 /// One second of speech-like audio at 16 kHz: 30 frames at 30 fps.
 fn wav(dir: &std::path::Path) -> PathBuf {
-    let pcm = facestream_client::audio::speech_like(16_000, 1.0, 3);
-    let path = dir.join("one-second.wav");
+    wav_of(dir, 1.0)
+}
+
+fn wav_of(dir: &std::path::Path, seconds: f64) -> PathBuf {
+    let pcm = facestream_client::audio::speech_like(16_000, seconds, 3);
+    let path = dir.join(format!("speech-{seconds}s.wav"));
     let spec = hound::WavSpec {
         channels: 1,
         sample_rate: 16_000,
@@ -48,6 +54,138 @@ fn args(target: &str, ca: Option<&PathBuf>, file: &std::path::Path) -> Vec<Strin
         file.display().to_string(),
     ]);
     a
+}
+
+/// Asserts the client's run got every one of `frames` frames.
+fn assert_all_frames(target: &str, out: &Output, frames: u64) {
+    assert!(
+        out.status.success(),
+        "{target}: {}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["frames_expected"], frames, "{target}: {s}");
+    assert_eq!(s["frames_received"], frames, "{target}: {s}");
+    assert!(s["error"].is_null(), "{target}: {s}");
+}
+
+/// The client's error, lowercased, from a run that must have failed.
+fn failure(target: &str, out: &Output) -> String {
+    assert_eq!(out.status.code(), Some(1), "{target} must fail");
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["frames_received"], 0, "{target}: {s}");
+    s["error"].as_str().unwrap_or_default().to_lowercase()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_serves_tls_itself_on_both_transports() {
+    let dir = tempdir("server-tls");
+    let file = wav(&dir);
+    let pki = TestPki::generate(&dir, "").unwrap();
+    let flags = pki.server_flags();
+    let server = TestServer::start(&flags.iter().map(String::as_str).collect::<Vec<_>>())
+        .await
+        .unwrap();
+    let other = TestPki::generate(&dir, "other-").unwrap();
+    for target in [
+        format!("grpcs://{}", server.grpc),
+        format!("wss://{}/v1/animate", server.http),
+    ] {
+        assert_all_frames(
+            &target,
+            &client(args(&target, Some(&pki.ca), &file)).await,
+            30,
+        );
+        let error = failure(
+            &target,
+            &client(args(&target, Some(&other.ca), &file)).await,
+        );
+        assert!(
+            error.contains("invalid peer certificate"),
+            "{target}: {error}"
+        );
+    }
+    // A plaintext client on a TLS port fails (its preface is no TLS hello), and promptly.
+    for target in [
+        format!("grpc://{}", server.grpc),
+        format!("ws://{}/v1/animate", server.http),
+    ] {
+        let t = std::time::Instant::now();
+        let error = failure(&target, &client(args(&target, None, &file)).await);
+        assert!(
+            t.elapsed() < std::time::Duration::from_secs(10),
+            "{target}: {error}"
+        );
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sighup_reloads_the_certificate_and_live_sessions_keep_going() {
+    let dir = tempdir("server-tls-reload");
+    let short = wav(&dir);
+    let long = wav_of(&dir, 3.0);
+    let first = TestPki::generate(&dir, "first-").unwrap();
+    let second = TestPki::generate(&dir, "second-").unwrap();
+    let (cert, key) = (dir.join("server.pem"), dir.join("server-key.pem"));
+    std::fs::copy(&first.server_cert, &cert).unwrap();
+    std::fs::copy(&first.server_key, &key).unwrap();
+    let server = ChildServer::spawn(&[
+        "--models",
+        default_model_dir().to_str().unwrap(),
+        "--tls-cert",
+        cert.to_str().unwrap(),
+        "--tls-key",
+        key.to_str().unwrap(),
+    ])
+    .unwrap();
+    let target = format!("grpcs://{}", server.grpc);
+    assert_all_frames(
+        &target,
+        &client(args(&target, Some(&first.ca), &short)).await,
+        30,
+    );
+    // A session in real time (3 s) across the reload.
+    let mut live = args(&target, Some(&first.ca), &long);
+    live.retain(|a| a != "--fast");
+    let live = tokio::spawn(client(live));
+    tokio::time::sleep(std::time::Duration::from_millis(800)).await;
+    std::fs::copy(&second.server_cert, &cert).unwrap();
+    std::fs::copy(&second.server_key, &key).unwrap();
+    server.signal("HUP");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while server.logged("TLS certificate reloaded") == 0 {
+        assert!(std::time::Instant::now() < deadline, "no reload logged");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert_all_frames(
+        &target,
+        &client(args(&target, Some(&second.ca), &short)).await,
+        30,
+    );
+    let error = failure(
+        &target,
+        &client(args(&target, Some(&first.ca), &short)).await,
+    );
+    assert!(error.contains("invalid peer certificate"), "{error}");
+    assert_all_frames("the session across the reload", &live.await.unwrap(), 90);
+    // A broken file is refused and the certificate in force stays.
+    std::fs::write(&cert, "not a certificate").unwrap();
+    server.signal("HUP");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while server.logged("TLS certificate not reloaded") == 0 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no failed reload logged"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    assert_all_frames(
+        &target,
+        &client(args(&target, Some(&second.ca), &short)).await,
+        30,
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -318,6 +318,10 @@ async fn accept_loop(
     tx: mpsc::Sender<Conn>,
 ) {
     let mut backoff = Duration::ZERO;
+    // The last warning, so that a listener flapping at the descriptor limit (one accept
+    // succeeds, the next fails) logs once a minute, not once a connection.
+    let mut warned: Option<std::time::Instant> = None;
+    let mut recovered_logged = true;
     loop {
         let accepted = tokio::select! {
             r = listener.accept() => r,
@@ -330,8 +334,10 @@ async fn accept_loop(
                 // Out of file descriptors (or memory): the pending connection stays in the
                 // backlog, so retrying at once would fail at once, forever.
                 metrics::counter!(ACCEPT_ERRORS_TOTAL, "listener" => name).increment(1);
-                if backoff.is_zero() {
+                if warned.is_none_or(|t| t.elapsed() >= Duration::from_secs(60)) {
                     tracing::warn!(listener = name, error = %e, "cannot accept connections; backing off until it can");
+                    warned = Some(std::time::Instant::now());
+                    recovered_logged = false;
                 }
                 backoff = (backoff * 2).clamp(Duration::from_millis(10), Duration::from_secs(1));
                 tokio::select! {
@@ -340,9 +346,10 @@ async fn accept_loop(
                 }
             }
         };
-        if !backoff.is_zero() {
+        backoff = Duration::ZERO;
+        if !recovered_logged {
             tracing::info!(listener = name, "accepting connections again");
-            backoff = Duration::ZERO;
+            recovered_logged = true;
         }
         let Ok(permit) = Arc::clone(&gate.places).try_acquire_owned() else {
             metrics::counter!(CONNECTIONS_REFUSED_TOTAL, "listener" => name, "reason" => "limit")

@@ -15,10 +15,9 @@ ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(os.environ.get("FACESTREAM_SERVER_BIN", ROOT / "target" / "debug" / "facestream-server"))
 
 
-@pytest.fixture(scope="session")
-def server():
-    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--a2f-addr", "127.0.0.1:0",
-                             "--max-sessions", "8"],
+def spawn_server(extra, listeners=("grpc", "http")):
+    """The server binary on port 0 with `extra` flags; (process, {listener: address})."""
+    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *extra],
                             stderr=subprocess.PIPE, text=True)
     found = {}
     def read():
@@ -28,17 +27,27 @@ def server():
                 found[m.group(1)] = m.group(2)
     threading.Thread(target=read, daemon=True).start()
     deadline = time.time() + 60
-    while len(found) < 3:
+    while len(found) < len(listeners):
         if time.time() > deadline or proc.poll() is not None:
             proc.kill()
             pytest.fail(f"server did not start: {found}")
         time.sleep(0.05)
-    yield found
+    return proc, found
+
+
+def stop_server(proc):
     proc.terminate()
     try:
         proc.wait(timeout=20)
     except subprocess.TimeoutExpired:
         proc.kill()
+
+
+@pytest.fixture(scope="session")
+def server():
+    proc, found = spawn_server(["--a2f-addr", "127.0.0.1:0", "--max-sessions", "8"], ("grpc", "http", "a2f"))
+    yield found
+    stop_server(proc)
 
 
 @pytest.fixture(scope="session")

@@ -77,3 +77,14 @@ impl From<crate::engine::EngineError> for Error {
         }
     }
 }
+
+/// A client string cut to a length fit for an error message or a log line (escape it
+/// with `{:?}` where it is shown).
+pub fn truncate(s: &str) -> String {
+    const MAX: usize = 64;
+    if s.chars().count() <= MAX {
+        s.to_owned()
+    } else {
+        format!("{}…", s.chars().take(MAX).collect::<String>())
+    }
+}

@@ -271,7 +271,7 @@ impl OutputControls {
             channels.iter().position(|n| n == name).ok_or_else(|| {
                 format!(
                     "{field}.{what}: {:?} is not an output channel of this session (its rig has {}; see SessionStarted.channels)",
-                    truncate(name),
+                    crate::error::truncate(name),
                     channels.len()
                 )
             })
@@ -312,17 +312,6 @@ impl OutputControls {
                 *w = w.clamp(0.0, 1.0);
             }
         }
-    }
-}
-
-/// A client string cut to a length fit for an error message or a log line (escape it
-/// with `{:?}` where it is shown).
-pub fn truncate(s: &str) -> String {
-    const MAX: usize = 64;
-    if s.chars().count() <= MAX {
-        s.to_owned()
-    } else {
-        format!("{}…", s.chars().take(MAX).collect::<String>())
     }
 }
 

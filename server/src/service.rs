@@ -201,7 +201,7 @@ impl Service {
                 let names: Vec<&str> = self.models().iter().map(|m| m.name.as_str()).collect();
                 Error::invalid(format!(
                     "unknown model {:?}; this server serves: {}",
-                    crate::rig::truncate(name),
+                    crate::error::truncate(name),
                     names.join(", ")
                 ))
             })

@@ -306,6 +306,39 @@ async fn every_bad_input_is_refused_clearly_and_others_keep_their_cadence() {
         assert!(texts.last().unwrap().contains(want), "{text}: {texts:?}");
         assert_eq!(close, Some(4400));
     }
+    // WebSocket-only: frames that break the protocol itself, sent raw.
+    {
+        use tokio_tungstenite::tungstenite::protocol::frame::coding::{Data, OpCode};
+        use tokio_tungstenite::tungstenite::protocol::frame::Frame;
+        for (frame, want_code, want) in [
+            (
+                Frame::message(
+                    &b"{\"type\":\"end\xff\"}"[..],
+                    OpCode::Data(Data::Text),
+                    true,
+                ),
+                1007,
+                "not UTF-8",
+            ),
+            (
+                Frame::message(&b"what"[..], OpCode::Data(Data::Reserved(3)), true),
+                1002,
+                "protocol violation",
+            ),
+        ] {
+            let (texts, close) = ws_raw(&server.ws_target(), vec![Message::Frame(frame)])
+                .await
+                .unwrap();
+            let last = texts
+                .last()
+                .unwrap_or_else(|| panic!("{want}: no error message"));
+            assert!(
+                last.contains("INVALID_ARGUMENT") && last.contains(want),
+                "{want}: {texts:?}"
+            );
+            assert_eq!(close, Some(want_code), "{want}");
+        }
+    }
     // gRPC-only: a request with no kind set.
     let (_, status) = grpc_raw(server.grpc, vec![pb::AnimateRequest { kind: None }])
         .await
@@ -457,28 +490,31 @@ async fn a_client_that_vanishes_frees_its_session_at_once() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn huge_floats_at_a_resampled_rate_are_clamped_not_a_panic() {
     let server = TestServer::start(&[]).await.unwrap();
-    let pcm: Vec<f32> = (0..22_050)
-        .map(|i| if i % 100 < 50 { 1e37 } else { -3e38 })
-        .collect();
-    let reqs = vec![
-        cfg(|c| {
-            c.sample_rate = 22_050;
-            c.encoding = pb::AudioEncoding::PcmF32le as i32;
-        }),
-        audio_request(f32_bytes(&pcm)),
-        end_request(),
-    ];
-    let (resp, status) = grpc_raw(server.grpc, reqs).await.unwrap();
-    assert!(status.is_none(), "{status:?}");
-    let frames = resp
-        .iter()
-        .filter(|r| matches!(r.kind, Some(pb::animate_response::Kind::Frame(_))))
-        .count();
-    assert_eq!(frames, 30, "one second, every frame");
-    assert!(matches!(
-        resp.last().unwrap().kind,
-        Some(pb::animate_response::Kind::Ended(_))
-    ));
+    // Both resampler paths: the FFT one (22050 Hz) and the sinc one (22051 Hz).
+    for rate in [22_050u32, 22_051] {
+        let pcm: Vec<f32> = (0..rate)
+            .map(|i| if i % 100 < 50 { 1e37 } else { -3e38 })
+            .collect();
+        let reqs = vec![
+            cfg(|c| {
+                c.sample_rate = rate;
+                c.encoding = pb::AudioEncoding::PcmF32le as i32;
+            }),
+            audio_request(f32_bytes(&pcm)),
+            end_request(),
+        ];
+        let (resp, status) = grpc_raw(server.grpc, reqs).await.unwrap();
+        assert!(status.is_none(), "{rate} Hz: {status:?}");
+        let frames = resp
+            .iter()
+            .filter(|r| matches!(r.kind, Some(pb::animate_response::Kind::Frame(_))))
+            .count();
+        assert_eq!(frames, 30, "{rate} Hz: one second, every frame");
+        assert!(matches!(
+            resp.last().unwrap().kind,
+            Some(pb::animate_response::Kind::Ended(_))
+        ));
+    }
     server.stop().await.unwrap();
 }
 

@@ -116,7 +116,7 @@ async fn animate(
                 StatusCode::FORBIDDEN,
                 Json(serde_json::json!({
                     "code": "PERMISSION_DENIED",
-                    "message": format!("WebSocket upgrades from origin {:?} are not allowed (--allowed-origins)", crate::rig::truncate(origin)),
+                    "message": format!("WebSocket upgrades from origin {:?} are not allowed (--allowed-origins)", crate::error::truncate(origin)),
                 })),
             )
                 .into_response();

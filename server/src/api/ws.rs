@@ -2,7 +2,7 @@
 //! and binary audio (PROTOCOL.md has the wire format byte by byte). Frames go back as
 //! JSON text, or as binary serialized `AnimateResponse`s when the config asks.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU16, Ordering};
 use std::sync::Arc;
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
@@ -185,6 +185,32 @@ pub fn frame_json(msg: &ServerMessage) -> serde_json::Value {
     }
 }
 
+/// What a failed read means for the session: a protocol violation (close 1002), text
+/// that is not UTF-8 (1007) or an oversized message (the session's INVALID_ARGUMENT,
+/// 4400) ends it with an error; anything else means the connection is gone (`None`).
+fn read_error(e: axum::Error, max_message: usize) -> Option<(u16, Error)> {
+    use tungstenite::error::Error as WsError;
+    let e = e.into_inner();
+    match e.downcast_ref::<WsError>()? {
+        WsError::Capacity(c) => Some((
+            0,
+            Error::invalid(format!("message larger than {max_message} bytes: {c}")),
+        )),
+        WsError::Utf8(detail) => Some((
+            1007,
+            Error::invalid(format!(
+                "a text message is not UTF-8 ({}); audio goes in binary messages",
+                crate::error::truncate(detail)
+            )),
+        )),
+        WsError::Protocol(p) => Some((
+            1002,
+            Error::invalid(format!("WebSocket protocol violation: {p}")),
+        )),
+        _ => None,
+    }
+}
+
 /// Runs one WebSocket session to its end.
 pub async fn serve_socket(
     socket: WebSocket,
@@ -195,20 +221,18 @@ pub async fn serve_socket(
     let (mut sink, stream) = socket.split();
     let protobuf = Arc::new(AtomicBool::new(false));
     let flag = Arc::clone(&protobuf);
+    // The close code a protocol error asks for (1002, 1007), if one ended the input.
+    let violation = Arc::new(AtomicU16::new(0));
+    let seen = Arc::clone(&violation);
     let inbound = stream
         // A close frame ends the session's input, as the end of a gRPC stream does.
         .take_while(|m| std::future::ready(!matches!(m, Ok(Message::Close(_)))))
         .map(move |m| match m {
             Ok(msg) => decode(msg, &flag),
-            Err(e) => {
-                let text = e.to_string();
-                // Anything but an oversized message means the connection is gone.
-                text.contains("too long").then(|| {
-                    Err(Error::invalid(format!(
-                        "message larger than {max_message} bytes: {text}"
-                    )))
-                })
-            }
+            Err(e) => read_error(e, max_message).map(|(code, e)| {
+                seen.store(code, Ordering::SeqCst);
+                Err(e)
+            }),
         })
         .filter_map(std::future::ready);
     let (tx, mut rx) = mpsc::channel(64);
@@ -233,7 +257,10 @@ pub async fn serve_socket(
                     let _ = sink.send(Message::Text(body.to_string().into())).await;
                     let reason: String = e.message.chars().take(120).collect();
                     let close = CloseFrame {
-                        code: convert::ws_close_code(e.kind),
+                        code: match violation.load(Ordering::SeqCst) {
+                            0 => convert::ws_close_code(e.kind),
+                            code => code,
+                        },
                         reason: reason.into(),
                     };
                     let _ = sink.send(Message::Close(Some(close))).await;

@@ -81,10 +81,17 @@ impl From<crate::engine::EngineError> for Error {
 /// A client string cut to a length fit for an error message or a log line (escape it
 /// with `{:?}` where it is shown).
 pub fn truncate(s: &str) -> String {
-    const MAX: usize = 64;
-    if s.chars().count() <= MAX {
-        s.to_owned()
-    } else {
-        format!("{}…", s.chars().take(MAX).collect::<String>())
+    truncate_to(s, 64)
+}
+
+/// [`truncate`] to at most `max` bytes (on a character boundary), and an ellipsis.
+pub fn truncate_to(s: &str, max: usize) -> String {
+    if s.len() <= max {
+        return s.to_owned();
     }
+    let end = (0..=max)
+        .rev()
+        .find(|&i| s.is_char_boundary(i))
+        .unwrap_or(0);
+    format!("{}…", &s[..end])
 }

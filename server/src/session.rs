@@ -212,8 +212,14 @@ fn validate(service: &Service, c: SessionConfig) -> Result<Settings, Error> {
     }
     let fps = if c.fps == 0.0 { 30.0 } else { c.fps };
     if !FPS_RANGE.contains(&fps) {
+        // An f64 can print as 300 digits; far out of range, the exponent says enough.
+        let shown = if fps.abs() < 1e6 {
+            fps.to_string()
+        } else {
+            format!("{fps:e}")
+        };
         return Err(Error::invalid(format!(
-            "config.fps {fps} is out of range: {} to {}",
+            "config.fps {shown} is out of range: {} to {}",
             FPS_RANGE.start(),
             FPS_RANGE.end()
         )));

@@ -98,7 +98,8 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
         Some(v) if v == "UNSPECIFIED" => None,
         Some(v) => {
             return Err(Error::invalid(format!(
-                "config.encoding {v:?} is not pcm_s16le or pcm_f32le"
+                "config.encoding {:?} is not pcm_s16le or pcm_f32le",
+                crate::error::truncate(&v)
             )))
         }
     };
@@ -108,7 +109,8 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
         Some(v) if v == "ARKIT_52" => Rig::Arkit52,
         Some(v) => {
             return Err(Error::invalid(format!(
-                "config.rig {v:?} is not facewarehouse_46 or arkit_52"
+                "config.rig {:?} is not facewarehouse_46 or arkit_52",
+                crate::error::truncate(&v)
             )))
         }
     };
@@ -122,7 +124,8 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
         Some(v) if v == "PROTOBUF" => true,
         Some(v) => {
             return Err(Error::invalid(format!(
-                "config.frame_encoding {v:?} is not json or protobuf"
+                "config.frame_encoding {:?} is not json or protobuf",
+                crate::error::truncate(&v)
             )))
         }
     };
@@ -154,8 +157,11 @@ fn decode(msg: Message, protobuf: &AtomicBool) -> Option<Result<ClientMessage, E
                 output: u.output.map(Into::into),
                 smoothing: u.smoothing,
             })),
+            // serde's message quotes the client's field names and values: cut to a size
+            // that still names the field expected.
             Err(e) => Err(Error::invalid(format!(
-                "bad control message ({e}); text messages are JSON with \"type\": \"config\", \"update\" or \"end\""
+                "bad control message ({}); text messages are JSON with \"type\": \"config\", \"update\" or \"end\"",
+                crate::error::truncate_to(&e.to_string(), 240)
             ))),
         }),
         // Close ends the inbound stream before decoding (see `serve_socket`).
@@ -279,4 +285,94 @@ pub async fn serve_socket(
             .await;
     };
     tokio::join!(driver, writer);
+}
+
+#[cfg(test)]
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    const FIELDS: &[&str] = &[
+        "type",
+        "sample_rate",
+        "encoding",
+        "channels",
+        "fps",
+        "model",
+        "rig",
+        "smoothing",
+        "frame_encoding",
+        "client_label",
+        "output",
+        "multipliers",
+        "offsets",
+        "clamp",
+    ];
+
+    /// JSON values of every kind, nested, with keys that are mostly the protocol's own.
+    fn json() -> impl Strategy<Value = serde_json::Value> {
+        let leaf = prop_oneof![
+            Just(serde_json::Value::Null),
+            any::<bool>().prop_map(Into::into),
+            any::<i64>().prop_map(Into::into),
+            any::<f64>().prop_map(
+                |f| serde_json::Number::from_f64(f).map_or(serde_json::Value::Null, Into::into)
+            ),
+            "[a-z_]{0,12}".prop_map(Into::into),
+            "config|update|end|frame".prop_map(Into::into),
+            ".{0,300}".prop_map(Into::into),
+        ];
+        let key = prop_oneof![
+            4 => proptest::sample::select(FIELDS).prop_map(str::to_owned),
+            1 => ".{0,300}",
+        ];
+        leaf.prop_recursive(3, 24, 6, move |inner| {
+            prop_oneof![
+                proptest::collection::vec(inner.clone(), 0..4).prop_map(Into::into),
+                proptest::collection::btree_map(key.clone(), inner, 0..6)
+                    .prop_map(|m| serde_json::Value::Object(m.into_iter().collect())),
+            ]
+        })
+    }
+
+    fn check(msg: Message) -> Result<(), TestCaseError> {
+        let flag = AtomicBool::new(false);
+        if let Some(Err(e)) = decode(msg, &flag) {
+            prop_assert_eq!(e.kind, crate::error::ErrorKind::InvalidArgument);
+            prop_assert!(!e.message.is_empty());
+            prop_assert!(
+                e.message.len() <= 400,
+                "an unbounded echo: {} bytes",
+                e.message.len()
+            );
+        }
+        Ok(())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(3_000))]
+
+        /// Whatever text arrives, the parser gives a message or a short INVALID_ARGUMENT.
+        #[test]
+        fn any_text_is_a_message_or_a_short_clear_error(text in ".{0,400}") {
+            check(Message::Text(text.into()))?;
+        }
+
+        #[test]
+        fn any_json_is_a_message_or_a_short_clear_error(
+            mut value in json(),
+            kind in "config|update|end|frame",
+        ) {
+            if let serde_json::Value::Object(m) = &mut value {
+                m.insert("type".into(), kind.into());
+            }
+            check(Message::Text(value.to_string().into()))?;
+        }
+
+        #[test]
+        fn any_binary_message_is_audio(bytes in proptest::collection::vec(any::<u8>(), 0..64)) {
+            let flag = AtomicBool::new(false);
+            prop_assert!(matches!(decode(Message::Binary(bytes.into()), &flag), Some(Ok(ClientMessage::Audio(_)))));
+        }
+    }
 }

@@ -168,3 +168,51 @@ mod tests {
             .contains("6-byte"));
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(2_000))]
+
+        /// Any bytes, any format: a clear error that appends nothing, or one mono sample in
+        /// [-1, 1] per whole frame.
+        #[test]
+        fn any_bytes_decode_to_bounded_samples_or_a_clear_error(
+            bytes in proptest::collection::vec(any::<u8>(), 0..512),
+            f32le in any::<bool>(),
+            channels in 1u16..=8,
+            before in 0usize..4,
+        ) {
+            let encoding = if f32le { Encoding::F32le } else { Encoding::S16le };
+            let decoder = PcmDecoder::new(encoding, channels);
+            let mut out = vec![0.25; before];
+            match decoder.decode(&bytes, &mut out) {
+                Ok(frames) => {
+                    prop_assert_eq!(frames * decoder.frame_bytes(), bytes.len());
+                    prop_assert_eq!(out.len(), before + frames);
+                    prop_assert!(out[before..].iter().all(|s| (-1.0..=1.0).contains(s)));
+                }
+                Err(e) => {
+                    prop_assert_eq!(out.len(), before, "a bad chunk appended samples");
+                    prop_assert!(!e.to_string().is_empty());
+                }
+            }
+        }
+
+        /// Every finite f32, however large, comes out in [-1, 1].
+        #[test]
+        fn finite_floats_of_any_size_are_clamped(v in proptest::num::f32::ANY) {
+            let decoder = PcmDecoder::new(Encoding::F32le, 2);
+            let bytes: Vec<u8> = [v, -v].iter().flat_map(|x| x.to_le_bytes()).collect();
+            let mut out = Vec::new();
+            let r = decoder.decode(&bytes, &mut out);
+            prop_assert_eq!(r.is_ok(), v.is_finite());
+            if v.is_finite() {
+                prop_assert!((-1.0..=1.0).contains(&out[0]));
+            }
+        }
+    }
+}

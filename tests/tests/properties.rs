@@ -1,0 +1,274 @@
+//! Property tests of the session driver, the code both transports share: random configs
+//! (in range and out, odd rates, unknown models, rigs, controls, long strings) followed by
+//! random audio chunks, updates and an optional end. Never a panic: either a clear
+//! INVALID_ARGUMENT before any frame, or `started`, frames with contiguous indices and
+//! weights in range, and `ended` owning exactly the frames the audio was owed.
+
+use std::sync::Arc;
+
+use clap::Parser as _;
+use facestream_server::dsp::pcm::Encoding;
+use facestream_server::error::ErrorKind;
+use facestream_server::rig::{ControlRequest, Rig};
+use facestream_server::session::{
+    self, ClientMessage, OutputUpdate, ServerMessage, SessionConfig, Transport,
+};
+use facestream_tests::default_model_dir;
+use proptest::prelude::*;
+
+fn server() -> facestream_server::Server {
+    let models = default_model_dir().display().to_string();
+    let cli = facestream_server::config::Cli::try_parse_from([
+        "facestream-server",
+        "--models",
+        &models,
+        "--workers",
+        "1",
+        "--max-sessions",
+        "4",
+    ])
+    .unwrap();
+    facestream_server::Server::build(&cli.serve).unwrap()
+}
+
+fn text() -> impl Strategy<Value = String> {
+    prop_oneof![
+        3 => Just(String::new()),
+        1 => Just("default".to_string()),
+        1 => ".{0,40}",
+        1 => "[a-z]{200,300}",
+    ]
+}
+
+fn controls() -> impl Strategy<Value = ControlRequest> {
+    let name = prop_oneof![
+        Just("jawOpen".to_string()),
+        Just("mouthClose".to_string()),
+        "[a-zA-Z_]{0,12}"
+    ];
+    let value = prop_oneof![8 => -3.0f32..3.0, 1 => Just(f32::NAN), 1 => Just(f32::INFINITY), 1 => Just(1e30f32)];
+    (
+        proptest::collection::vec((name.clone(), value.clone()), 0..3),
+        proptest::collection::vec((name, value), 0..3),
+        proptest::option::of(any::<bool>()),
+    )
+        .prop_map(|(multipliers, offsets, clamp)| ControlRequest {
+            multipliers,
+            offsets,
+            clamp,
+        })
+}
+
+/// Mostly configs a client would send (so that sessions run), and wild ones.
+fn config() -> impl Strategy<Value = SessionConfig> {
+    prop_oneof![3 => plausible_config(), 1 => wild_config()]
+}
+
+fn plausible_config() -> impl Strategy<Value = SessionConfig> {
+    (
+        prop_oneof![
+            Just(16_000u32),
+            Just(44_100),
+            Just(48_000),
+            Just(16_001),
+            8_000u32..96_000
+        ],
+        prop_oneof![Just(Encoding::S16le), Just(Encoding::F32le)],
+        0u32..3,
+        prop_oneof![Just(0.0f64), 15.0f64..90.0],
+        prop_oneof![Just(Rig::FaceWarehouse46), Just(Rig::Arkit52)],
+        prop_oneof![Just(0.0f32), 0.0f32..0.9],
+        prop_oneof![3 => Just(ControlRequest::default()), 1 => controls()],
+    )
+        .prop_map(
+            |(sample_rate, encoding, channels, fps, rig, smoothing, output)| SessionConfig {
+                sample_rate,
+                encoding: Some(encoding),
+                channels,
+                fps,
+                model: String::new(),
+                rig,
+                smoothing,
+                output,
+                client_label: "proptest".into(),
+            },
+        )
+}
+
+fn wild_config() -> impl Strategy<Value = SessionConfig> {
+    (
+        prop_oneof![
+            Just(0u32),
+            Just(16_000),
+            Just(44_100),
+            Just(16_001),
+            7_000u32..100_000,
+            any::<u32>()
+        ],
+        proptest::option::of(prop_oneof![Just(Encoding::S16le), Just(Encoding::F32le)]),
+        prop_oneof![0u32..4, any::<u32>()],
+        prop_oneof![
+            Just(0.0f64),
+            0.5f64..200.0,
+            Just(f64::NAN),
+            Just(-30.0),
+            Just(1e300)
+        ],
+        text(),
+        prop_oneof![Just(Rig::FaceWarehouse46), Just(Rig::Arkit52)],
+        prop_oneof![0.0f32..0.99, Just(f32::NAN), Just(-1.0), Just(2.0)],
+        controls(),
+        text(),
+    )
+        .prop_map(
+            |(
+                sample_rate,
+                encoding,
+                channels,
+                fps,
+                model,
+                rig,
+                smoothing,
+                output,
+                client_label,
+            )| SessionConfig {
+                sample_rate,
+                encoding,
+                channels,
+                fps,
+                model,
+                rig,
+                smoothing,
+                output,
+                client_label,
+            },
+        )
+}
+
+/// What follows the config: audio as samples (encoded in the session's format, so it
+/// decodes), raw bytes (which mostly do not), updates, and a second config.
+#[derive(Debug, Clone)]
+enum Later {
+    Samples(Vec<f32>),
+    Message(ClientMessage),
+}
+
+fn later() -> impl Strategy<Value = Later> {
+    prop_oneof![
+        6 => proptest::collection::vec(-1.5f32..1.5, 0..2_000).prop_map(Later::Samples),
+        2 => proptest::collection::vec(any::<u8>(), 0..3_000)
+            .prop_map(|b| Later::Message(ClientMessage::Audio(b.into()))),
+        1 => (proptest::option::of(controls()), proptest::option::of(-1.0f32..1.5))
+            .prop_map(|(output, smoothing)| Later::Message(ClientMessage::Update(OutputUpdate { output, smoothing }))),
+        1 => config().prop_map(|c| Later::Message(ClientMessage::Config(c))),
+    ]
+}
+
+/// `samples` (interleaved) as the config's PCM, whole frames only.
+fn encode(c: &SessionConfig, samples: &[f32]) -> Vec<u8> {
+    let channels = c.channels.max(1) as usize;
+    let whole = &samples[..samples.len() / channels * channels];
+    match c.encoding {
+        Some(Encoding::F32le) => whole.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        _ => whole
+            .iter()
+            .flat_map(|x| ((x.clamp(-1.0, 1.0) * 32767.0) as i16).to_le_bytes())
+            .collect(),
+    }
+}
+
+/// Bytes of whole frames a chunk holds, if the config would decode it.
+fn frame_bytes(c: &SessionConfig) -> usize {
+    let per = match c.encoding {
+        Some(Encoding::F32le) => 4,
+        _ => 2,
+    };
+    per * c.channels.max(1) as usize
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    #[test]
+    fn the_driver_never_panics_and_answers_clearly(
+        first in config(),
+        rest in proptest::collection::vec(later(), 0..6),
+        end in any::<bool>(),
+    ) {
+        static SERVER: std::sync::OnceLock<(tokio::runtime::Runtime, facestream_server::Server)> = std::sync::OnceLock::new();
+        let (rt, server) = SERVER.get_or_init(|| {
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+            let server = rt.block_on(async { server() });
+            (rt, server)
+        });
+        let service = Arc::clone(server.service());
+        let rest: Vec<ClientMessage> = rest
+            .into_iter()
+            .map(|l| match l {
+                Later::Samples(x) => ClientMessage::Audio(encode(&first, &x).into()),
+                Later::Message(m) => m,
+            })
+            .collect();
+        let mut inbound = vec![ClientMessage::Config(first.clone())];
+        inbound.extend(rest.iter().cloned());
+        if end {
+            inbound.push(ClientMessage::End);
+        }
+        let replies = rt.block_on(async move {
+            let (tx, mut rx) = tokio::sync::mpsc::channel(1 << 16);
+            let stream = futures::stream::iter(inbound.into_iter().map(Ok));
+            session::drive(service, Transport::Grpc, None, Box::pin(stream), tx).await;
+            let mut out = Vec::new();
+            while let Some(r) = rx.recv().await {
+                out.push(r);
+            }
+            out
+        });
+        let mut frames = 0u64;
+        let mut started = false;
+        for r in &replies {
+            match r {
+                Ok(ServerMessage::Started(s)) => {
+                    prop_assert!(!started, "started twice");
+                    started = true;
+                    prop_assert!(s.fps.is_finite() && s.fps > 0.0);
+                }
+                Ok(ServerMessage::Frame(f)) => {
+                    prop_assert!(started);
+                    prop_assert_eq!(f.index, frames, "frame indices have a gap");
+                    frames += 1;
+                    prop_assert!(f.weights.iter().all(|w| w.is_finite()));
+                    prop_assert!(f.rotation.iter().all(|x| x.is_finite()));
+                }
+                Ok(ServerMessage::Ended(e)) => {
+                    prop_assert!(end, "ended without end of audio");
+                    prop_assert_eq!(e.frames, frames);
+                }
+                Err(e) => {
+                    prop_assert!(
+                        matches!(e.kind, ErrorKind::InvalidArgument),
+                        "{:?}: {}", e.kind, e.message
+                    );
+                    prop_assert!(!e.message.is_empty() && e.message.len() <= 400, "{}", e.message);
+                }
+            }
+        }
+        let last_is_error = matches!(replies.last(), Some(Err(_)));
+        if !started {
+            prop_assert!(last_is_error, "neither started nor refused: {replies:?}");
+            prop_assert_eq!(replies.len(), 1);
+        } else if end && !last_is_error {
+            // Every chunk was whole frames, else the session ended with an error.
+            let audio: usize = rest
+                .iter()
+                .map(|m| match m {
+                    ClientMessage::Audio(b) => b.len() / frame_bytes(&first),
+                    _ => 0,
+                })
+                .sum();
+            let fps = if first.fps == 0.0 { 30.0 } else { first.fps };
+            let owed = facestream_server::dsp::clock::frame_count(audio as u64, first.sample_rate, fps);
+            prop_assert_eq!(frames, owed);
+        }
+    }
+}

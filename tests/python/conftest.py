@@ -15,14 +15,15 @@ ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(os.environ.get("FACESTREAM_SERVER_BIN", ROOT / "target" / "debug" / "facestream-server"))
 
 
-def spawn_server(extra, listeners=("grpc", "http")):
-    """The server binary on port 0 with `extra` flags; (process, {listener: address})."""
+def spawn_server(extra, listeners=("grpc", "http"), env=None):
+    """The server binary on port 0 with `extra` flags (and `env` added to the environment);
+    (process, {listener: address})."""
     proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *extra],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
     found = {}
     def read():
         for line in proc.stderr:
-            m = re.search(r"(grpc|http|a2f) listening on (\S+)", line)
+            m = re.search(r"(grpc|http|a2f|metrics) listening on (\S+)", line)
             if m:
                 found[m.group(1)] = m.group(2)
     threading.Thread(target=read, daemon=True).start()

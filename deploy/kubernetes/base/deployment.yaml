@@ -24,6 +24,7 @@ spec:
         runAsUser: 10001
         seccompProfile:
           type: RuntimeDefault
+      volumes: []
       containers:
         - name: facestream
           image: facestream:0.1.0
@@ -40,6 +41,9 @@ spec:
               value: "20"
             - name: FACESTREAM_LOG_FORMAT
               value: json
+          # Empty here; the api-keys and tls components (overlays/secure) mount their
+          # Secrets.
+          volumeMounts: []
           readinessProbe:
             httpGet:
               path: /readyz

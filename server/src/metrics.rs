@@ -1,6 +1,6 @@
-//! Every metric's name, description and buckets, in one place (SPEC section 5). Names are
-//! `facestream_<name>_<unit>`; labels come from small fixed sets (transport, model, kind,
-//! stage, outcome), never a session id.
+//! Every metric's name, description and buckets, in one place (README.md's "Metrics" lists
+//! them for users). Names are `facestream_<name>_<unit>`; labels come from small fixed
+//! sets (transport, model, kind, stage, outcome, listener), never a session id.
 
 use std::collections::BTreeMap;
 use std::sync::{Mutex, OnceLock};
@@ -57,7 +57,7 @@ fn describe() {
     describe_histogram!(
         FRAME_LATENCY_SECONDS,
         Unit::Seconds,
-        "From the arrival of the audio that completed a frame's window to the frame leaving on the wire"
+        "From the session driver taking the audio message that completed a frame's window (after the transport decoded it) to the transport encoding the frame for the socket"
     );
     describe_histogram!(
         INFERENCE_SECONDS,

@@ -1,4 +1,4 @@
-"""Export a trained FaceNet to the model folder of SPEC section 3, and check it.
+"""Export a trained FaceNet to the model folder MODELS.md describes, and check it.
 
 The folder holds column.onnx (Conv1-5), frame.onnx (Pool5 onward, with the recurrent state
 as an explicit [N,S] input and output), window.onnx (the whole network, the reference) and

@@ -1,4 +1,4 @@
-"""Spectrogram features exactly as SPEC section 2; the server's DSP must match these.
+"""Spectrogram features exactly as MODELS.md ("Features") describes; the server's DSP must match these.
 
 Everything here is plain numpy so the same code makes training inputs, evaluation inputs
 and the test vectors the Rust server is checked against.
@@ -81,7 +81,7 @@ def columns(signal: np.ndarray, first: int, last: int, cfg: FeatureConfig = DEFA
     return scale_power(power, cfg).astype(np.float32)
 
 
-# The most look-ahead a model may declare (SPEC: at most 100 ms), in 44.1 kHz samples.
+# The most look-ahead a model may declare (MODELS.md: at most 100 ms), in 44.1 kHz samples.
 MAX_LOOK_AHEAD_SAMPLES = 4410
 
 

@@ -1,4 +1,4 @@
-"""The CNN+RNN network of Pham, Wang and Pavlovic (2018), Table I (SPEC section 1).
+"""The CNN+RNN network of Pham, Wang and Pavlovic (2018), Table I (MODELS.md).
 
 The network is split where serving splits it: `ColumnNet` (Conv1-Conv5 with their pools)
 acts on each spectrogram column alone, so a column's features are computed once and

@@ -1,4 +1,4 @@
-//! Frame timing (SPEC section 2): frame `t` has timestamp `t / fps`, and its window ends
+//! Frame timing (MODELS.md, "Features"): frame `t` has timestamp `t / fps`, and its window ends
 //! at the hop-grid sample at or before `round(t * 44100 / fps)`, plus the model's
 //! look-ahead (whole hops; 0 for the default model). Its newest column is the one that
 //! ends there, so a frame can be made as soon as that sample has arrived.

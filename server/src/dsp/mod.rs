@@ -6,7 +6,7 @@
 //! - [`stft`]: the column STFT (256-sample Hann, hop 128) with the fixed-reference scaling;
 //! - [`clock`]: which frame needs which columns, and how many frames a stream is owed.
 //!
-//! The constants here are the ones SPEC section 2 fixes and every model manifest repeats;
+//! The constants here are the ones MODELS.md describes and every model manifest repeats;
 //! the model loader refuses a manifest that disagrees.
 
 pub mod clock;

@@ -1,4 +1,4 @@
-//! The column STFT of SPEC section 2: column `c` is the 256-sample periodic-Hann window
+//! The column STFT (MODELS.md, "Features"): column `c` is the 256-sample periodic-Hann window
 //! over samples `[128 c - 256, 128 c)` (silence before the stream began), bins 0..127 of
 //! its power, in dB against a fixed reference, mapped to [0, 1] by the manifest's affine
 //! map and clamped. The FFT plan and window are built once per process and shared; a

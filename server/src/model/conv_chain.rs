@@ -273,7 +273,7 @@ impl Conv {
     }
 }
 
-/// e^x, relative error under 3e-7 for x in [-87, 88] (clamped there). Branch-free so
+/// e^x, relative error under 5e-7 for x in [-87, 88] (clamped there). Branch-free so
 /// that inside an AVX-512 function a loop of it compiles to 16 lanes at a time; libm's
 /// `expf` is a call per element.
 #[inline(always)]

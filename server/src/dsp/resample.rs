@@ -10,7 +10,7 @@
 //!   whole period of the ratio, so at a rate like 16001 Hz it would be a whole second of
 //!   audio, of delay and of buffers; those rates take the other path.
 //! - **Every other rate**: rubato's asynchronous sinc resampler, with a fixed input chunk
-//!   of about 5 ms whatever the ratio, so its delay stays a few milliseconds.
+//!   of 72 samples whatever the ratio, so what it holds back stays a few milliseconds.
 //!
 //! Streams share what can be shared. A rubato FFT resampler keeps its filter, its two FFT
 //! plans and its work buffers once per instance, and per channel only the overlap of its
@@ -97,17 +97,18 @@ impl ResamplerBank {
         } else {
             Path::Own(Box::new(OwnSinc::new(rate, self.sinc_table(rate))?))
         };
-        let delay = match &path {
-            Path::Through => 0,
-            Path::Shared(l) => l.group.chunk_out / 2,
-            Path::Own(s) => s.delay,
+        let (skip, reach) = match &path {
+            Path::Through => (0, 0.0),
+            Path::Shared(l) => (l.group.chunk_out / 2, (l.group.chunk_out / 2) as f64),
+            Path::Own(s) => (s.delay, s.reach),
         };
         Ok(Resampler {
             rate,
             path,
             pending: Vec::new(),
-            skip: delay,
-            delay,
+            skip,
+            delay: skip,
+            reach,
             input_samples: 0,
             finished: false,
         })
@@ -293,6 +294,9 @@ struct OwnSinc {
     sinc: SincFixedIn<f32>,
     /// Output samples of delay to drop, in whole samples.
     delay: usize,
+    /// How far past a sample the input must reach before that sample is made, in 44.1 kHz
+    /// samples: the filter's half length and rubato's margin.
+    reach: f64,
     chunk_in: usize,
     /// One chunk's output.
     chunk_out: Vec<f32>,
@@ -302,9 +306,12 @@ struct OwnSinc {
 
 impl OwnSinc {
     fn new(rate: u32, table: Arc<ScalarInterpolator<f32>>) -> Result<Self, ResampleError> {
-        // About 5 ms of input, and more than the filter's reach at every ratio (rubato
-        // makes no output from a chunk shorter than the filter and the step).
-        let chunk_in = (rate as usize / 200).max(SINC_LEN + 8);
+        // Input waits for a whole chunk, and a frame whose window ends in a partial one
+        // waits for the client's next message: so the chunk is as short as rubato allows
+        // (longer than the filter and the step at every ratio), under 10 ms at 8 kHz and
+        // under 1 ms at 96 kHz. rubato's variable chunk size cannot be used instead: it
+        // shifts its history by the new size, not the last one.
+        let chunk_in = SINC_LEN + 8;
         let sinc = SincFixedIn::new_with_interpolator(
             f64::from(SAMPLE_RATE) / f64::from(rate),
             1.0,
@@ -324,9 +331,13 @@ impl OwnSinc {
         // output sample early, which is left.
         let ratio = f64::from(SAMPLE_RATE) / f64::from(rate);
         let delay = (ratio - 1.0).max(0.0).round() as usize;
+        // rubato makes an output only once the input reaches half the filter, a sample and
+        // a step past it.
+        let reach = (SINC_LEN / 2 + 2) as f64 * ratio + ratio.recip().ceil() * ratio;
         Ok(Self {
             sinc,
             delay,
+            reach,
             chunk_in,
             chunk_out,
             done: Vec::new(),
@@ -372,6 +383,10 @@ pub struct Resampler {
     /// Delay samples not yet dropped from the front of the output.
     skip: usize,
     delay: usize,
+    /// What the delay is in time, in 44.1 kHz samples: how far past a sample the input must
+    /// reach before that sample leaves (the dropped delay, or on the sinc path the
+    /// filter's reach).
+    reach: f64,
     input_samples: u64,
     finished: bool,
 }
@@ -389,7 +404,7 @@ impl Resampler {
     /// The resampler's delay, in seconds: how much input past a sample must arrive before
     /// that sample leaves the resampler. Compensated, but it is real latency.
     pub fn delay_seconds(&self) -> f64 {
-        self.delay as f64 / f64::from(SAMPLE_RATE)
+        self.reach / f64::from(SAMPLE_RATE)
     }
 
     /// What compensation cannot remove, in 44.1 kHz samples: the FFT path delays by half
@@ -599,7 +614,8 @@ mod tests {
     #[test]
     fn every_rate_is_prompt() {
         // However odd the rate, a 44.1 kHz sample leaves the resampler (compensated) once
-        // at most 12 ms more input has arrived: the delay plus one chunk.
+        // at most 16 ms more input has arrived; exactly, the output lags by no more than
+        // the reach it reports and the input still gathering into a chunk.
         for rate in [
             8_000u32, 8_001, 16_000, 16_001, 22_051, 44_099, 48_000, 60_013, 95_999, 96_000,
         ] {
@@ -611,10 +627,17 @@ mod tests {
                 r.push(&signal(step, 1), &mut out);
                 fed += step;
                 let expected = fed as f64 * 44_100.0 / f64::from(rate);
-                let behind_ms = (expected - out.len() as f64) / 44.1;
+                let behind = expected - out.len() as f64;
                 assert!(
-                    behind_ms <= 16.0,
-                    "rate {rate}: output {behind_ms:.1} ms behind the input, after {fed} samples"
+                    behind / 44.1 <= 16.0,
+                    "rate {rate}: output {:.1} ms behind the input, after {fed} samples",
+                    behind / 44.1
+                );
+                let gathering = r.pending.len() as f64 * 44_100.0 / f64::from(rate);
+                assert!(
+                    behind <= r.reach + gathering + 1.0,
+                    "rate {rate}: {behind:.1} samples behind, more than the reach {:.1} and {gathering:.1} gathering",
+                    r.reach
                 );
             }
         }

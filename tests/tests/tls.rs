@@ -83,10 +83,23 @@ async fn the_server_serves_tls_itself_on_both_transports() {
     let dir = tempdir("server-tls");
     let file = wav(&dir);
     let pki = TestPki::generate(&dir, "").unwrap();
-    let flags = pki.server_flags();
+    let mut flags = pki.server_flags();
+    flags.extend(["--handshake-timeout-secs".into(), "1".into()]);
     let server = TestServer::start(&flags.iter().map(String::as_str).collect::<Vec<_>>())
         .await
         .unwrap();
+    // A socket that never starts its handshake is closed at the handshake timeout.
+    {
+        use tokio::io::AsyncReadExt;
+        let mut silent = tokio::net::TcpStream::connect(server.grpc).await.unwrap();
+        let mut byte = [0u8; 1];
+        let read =
+            tokio::time::timeout(std::time::Duration::from_secs(5), silent.read(&mut byte)).await;
+        assert!(
+            matches!(read, Ok(Ok(0)) | Ok(Err(_))),
+            "a silent socket on the TLS port was kept: {read:?}"
+        );
+    }
     let other = TestPki::generate(&dir, "other-").unwrap();
     for target in [
         format!("grpcs://{}", server.grpc),

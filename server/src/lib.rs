@@ -14,6 +14,16 @@
 //! [`Server::build`] loads the models and starts the engine; [`Server::run`] serves bound
 //! listeners until a shutdown future completes, so tests bind port 0 and stop it at will.
 
+/// The message of a check that only fails through a bug in facestream itself (an
+/// internal invariant, never bad input): `assert!(ok, bug!("what held"))`,
+/// `.expect(bug!("why it cannot fail"))`. Every one ends the same way, so a report of one
+/// is recognisable as ours, and the tests can tell a contained panic by it.
+macro_rules! bug {
+    ($what:literal) => {
+        concat!($what, "; this is a bug")
+    };
+}
+
 pub mod animate;
 pub mod api;
 pub mod auth;

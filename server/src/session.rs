@@ -429,7 +429,7 @@ impl Session {
         let mut step = self.step.take().unwrap_or_else(|| {
             assert_eq!(
                 self.next_frame, 0,
-                "a frame is begun only after the last one finished; this is a bug"
+                bug!("a frame is begun only after the last one finished")
             );
             Step::new(self.settings.model, &self.model, self.settings.fps)
         });
@@ -589,9 +589,10 @@ pub async fn drive<S>(
         .unwrap_or_else(|_| {
             ::metrics::counter!(m::PANICS_TOTAL, "where" => "session").increment(1);
             tracing::error!(transport = transport.label(), "a session task panicked");
-            Ok(Err(Error::internal(
-                "the session failed inside the server; this is a bug (counted in facestream_panics_total)",
-            )))
+            Ok(Err(Error::internal(concat!(
+                bug!("the session failed inside the server"),
+                " (counted in facestream_panics_total)"
+            ))))
         });
     let label = match &result {
         Ok(Ok(())) => "completed",

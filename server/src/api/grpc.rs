@@ -29,12 +29,24 @@ impl GrpcApi {
     }
 }
 
-/// A failed request stream: a message too large to decode is the client's error; any
-/// other failure (reset, cancel) means the client is gone, and ends the stream.
+/// A failed request stream, told apart by the status tonic made of it: a message over the
+/// size limit (OUT_OF_RANGE) or one that does not decode (INTERNAL, made from the decoder's
+/// error, so with no transport error under it) is the client's error; any other failure
+/// (a reset, a cancel: a transport error under the status) means the client is gone, and
+/// ends the stream.
 pub(super) fn inbound_error(status: &Status) -> Option<Error> {
-    let msg = status.message();
-    (msg.contains("message length too large") || msg.contains("decode"))
-        .then(|| Error::invalid(format!("bad request message: {msg}")))
+    use std::error::Error as _;
+    let clients_fault = match status.code() {
+        tonic::Code::OutOfRange => true,
+        tonic::Code::Internal => status.source().is_none(),
+        _ => false,
+    };
+    clients_fault.then(|| {
+        Error::invalid(format!(
+            "bad request message: {}",
+            crate::error::truncate_to(status.message(), 240)
+        ))
+    })
 }
 
 /// The API key of a call's `authorization: Bearer KEY` metadata. A value that is not
@@ -98,5 +110,26 @@ impl FaceAnimation for GrpcApi {
                 .collect(),
             default_model: self.service.default_model().name.clone(),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn request_stream_failures_are_told_apart_by_type() {
+        let too_large = Status::out_of_range("decoded message length too large");
+        assert!(inbound_error(&too_large).is_some());
+        // What tonic's protobuf decoder returns for bytes that do not decode.
+        let undecodable = Status::internal("failed to decode Protobuf message");
+        assert!(inbound_error(&undecodable).is_some());
+        // Transport failures carry their error under the status: the client is gone.
+        let io = Status::from_error(Box::new(std::io::Error::other("connection reset")));
+        assert!(inbound_error(&io).is_none());
+        assert!(inbound_error(&Status::cancelled("the client cancelled")).is_none());
+        let mut internal_with_cause = Status::internal("h2 protocol error");
+        internal_with_cause.set_source(std::sync::Arc::new(std::io::Error::other("reset")));
+        assert!(inbound_error(&internal_with_cause).is_none());
     }
 }

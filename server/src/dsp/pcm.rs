@@ -50,7 +50,7 @@ impl PcmDecoder {
     pub fn new(encoding: Encoding, channels: u16) -> Self {
         assert!(
             channels > 0,
-            "channel count is validated before decoding; this is a bug"
+            bug!("channel count is validated before decoding")
         );
         Self { encoding, channels }
     }

@@ -241,7 +241,7 @@ impl Group {
             outs[channel] = &mut chunk_out[..];
             let (_, produced) = fft
                 .process_into_buffer(&ins, &mut outs, Some(&mask))
-                .expect("buffers are sized by the resampler itself; this is a bug");
+                .expect(bug!("buffers are sized by the resampler itself"));
             used += self.chunk_in;
             append_past_skip(&chunk_out[..produced], skip, out);
         }
@@ -356,7 +356,7 @@ impl OwnSinc {
                     &mut [&mut self.chunk_out[..]],
                     None,
                 )
-                .expect("buffers are sized by the resampler itself; this is a bug");
+                .expect(bug!("buffers are sized by the resampler itself"));
             used += self.chunk_in;
             append_past_skip(&self.chunk_out[..produced], skip, out);
         }
@@ -432,7 +432,7 @@ impl Resampler {
     /// the output is wanted): until then it waits at its own rate, at 8-22 kHz 2-5 times
     /// smaller than the 44.1 kHz it becomes. The sinc path resamples every whole chunk now.
     pub fn defer(&mut self, input: &[f32]) {
-        assert!(!self.finished, "input after finish; this is a bug");
+        assert!(!self.finished, bug!("input after finish"));
         self.input_samples += input.len() as u64;
         super::extend_exact(&mut self.pending, input);
         if let Path::Own(own) = &mut self.path {

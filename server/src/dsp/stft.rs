@@ -131,7 +131,8 @@ impl ColumnStream {
     pub fn take_columns(&mut self, last: i64, keep_from: i64, out: &mut Vec<f32>) -> usize {
         assert!(
             HOP as i64 * last <= self.base + self.signal.len() as i64,
-            "column {last} needs samples not yet received; this is a bug"
+            bug!("column {} needs samples not yet received"),
+            last
         );
         let mut written = 0;
         WORK.with_borrow_mut(|work| {
@@ -153,7 +154,7 @@ impl ColumnStream {
                     *f = s * w;
                 }
                 fft.process_with_scratch(&mut work.frame, &mut work.spectrum, &mut work.scratch)
-                    .expect("buffers come from a plan of this size; this is a bug");
+                    .expect(bug!("buffers come from a plan of this size"));
                 out.extend(
                     work.spectrum[..BINS]
                         .iter()

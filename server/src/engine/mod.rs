@@ -85,7 +85,8 @@ impl ColumnRing {
         let stored = old.min(self.len);
         assert!(
             old.min(self.seen) == stored,
-            "a frame brought {n} columns, fewer than its frame rate allows; this is a bug"
+            bug!("a frame brought {} columns, fewer than its frame rate allows"),
+            n
         );
         let mut at = 0;
         for _ in stored..old {
@@ -221,7 +222,7 @@ impl Engine {
     pub fn start(models: Vec<Arc<Model>>, options: EngineOptions) -> Result<Self, ModelError> {
         assert!(
             options.workers > 0 && options.policy.max_batch > 0,
-            "engine options are validated by the config; this is a bug"
+            bug!("engine options are validated by the config")
         );
         let shared = Arc::new(Shared {
             queue: Mutex::new(Queue {
@@ -359,11 +360,21 @@ impl EngineHandle {
         // A reply dropped unsent: the engine stopped, or the worker running this batch
         // panicked (and restarts).
         rx.await.map_err(|_| {
-            if self.shared.queue.lock().unwrap_or_else(|p| p.into_inner()).closed {
+            if self
+                .shared
+                .queue
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .closed
+            {
                 EngineError::ShuttingDown
             } else {
                 EngineError::Inference(
-                    "the inference worker failed on this frame; this is a bug (counted in facestream_panics_total)".into(),
+                    concat!(
+                        bug!("the inference worker failed on this frame"),
+                        " (counted in facestream_panics_total)"
+                    )
+                    .into(),
                 )
             }
         })?

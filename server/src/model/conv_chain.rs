@@ -240,12 +240,8 @@ impl Conv {
     /// is `[outputs][inputs]` (an ONNX Gemm with `transB`), padded with zero rows to
     /// whole blocks of 32 outputs.
     pub(super) fn dense(weights: &[f32], bias: &[f32], inputs: usize, outputs: usize) -> Self {
-        assert_eq!(
-            weights.len(),
-            inputs * outputs,
-            "dense weights; this is a bug"
-        );
-        assert_eq!(bias.len(), outputs, "dense bias; this is a bug");
+        assert_eq!(weights.len(), inputs * outputs, bug!("dense weights"));
+        assert_eq!(bias.len(), outputs, bug!("dense bias"));
         let padded = outputs.div_ceil(BLOCK) * BLOCK;
         let mut packed = vec![0.0; padded * inputs];
         for o in 0..outputs {
@@ -313,10 +309,7 @@ pub(super) enum Activation {
 
 /// `f` on every element of `xs`, 16 at a time (absolute error under 1e-6).
 pub(super) fn activate(f: Activation, xs: &mut [f32]) {
-    assert!(
-        ConvChain::supported(),
-        "activation without AVX-512F; this is a bug"
-    );
+    assert!(ConvChain::supported(), bug!("activation without AVX-512F"));
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn run(f: Activation, xs: &mut [f32]) {
@@ -341,12 +334,9 @@ pub(super) fn gru_gates(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) 
     let hidden = prev.len();
     assert!(
         gx.len() == 3 * hidden && gh.len() == 3 * hidden && next.len() == hidden,
-        "GRU gates; this is a bug"
+        bug!("GRU gates")
     );
-    assert!(
-        ConvChain::supported(),
-        "GRU without AVX-512F; this is a bug"
-    );
+    assert!(ConvChain::supported(), bug!("GRU without AVX-512F"));
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     unsafe fn run(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
@@ -370,11 +360,8 @@ pub(super) fn gru_gates(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) 
 /// A [`Conv::dense`] layer on `count` rows of `inputs` floats, one after another, into
 /// `count` rows of [`Conv::row`] floats.
 pub(super) fn dense(c: &Conv, src: &[f32], dst: &mut Vec<f32>, count: usize) {
-    assert_eq!(src.len(), count * c.inputs, "dense input; this is a bug");
-    assert!(
-        ConvChain::supported(),
-        "dense layer without AVX-512F; this is a bug"
-    );
+    assert_eq!(src.len(), count * c.inputs, bug!("dense input"));
+    assert!(ConvChain::supported(), bug!("dense layer without AVX-512F"));
     dst.resize(count * c.outputs, 0.0);
     let shape = |channels| Shape {
         positions: 1,
@@ -557,12 +544,9 @@ impl ConvChain {
     /// one's output channels the same way.
     pub fn run(&self, input: &[f32], count: usize, out: &mut [f32], scratch: &mut ChainScratch) {
         let (each_in, each_out) = (self.input_len(), self.output_channels());
-        assert_eq!(input.len(), count * each_in, "chain input; this is a bug");
-        assert_eq!(out.len(), count * each_out, "chain output; this is a bug");
-        assert!(
-            Self::supported(),
-            "conv chain without AVX-512F; this is a bug"
-        );
+        assert_eq!(input.len(), count * each_in, bug!("chain input"));
+        assert_eq!(out.len(), count * each_out, bug!("chain output"));
+        assert!(Self::supported(), bug!("conv chain without AVX-512F"));
         for (part, dst) in input
             .chunks(CHUNK * each_in)
             .zip(out.chunks_mut(CHUNK * each_out))

@@ -353,7 +353,7 @@ impl FrameTail {
 
 /// Value `a` to read and value `b` to write (distinct: every op makes a new value).
 fn pair(buffers: &mut [Vec<f32>], a: usize, b: usize) -> (&[f32], &mut Vec<f32>) {
-    assert_ne!(a, b, "an op writes its own input; this is a bug");
+    assert_ne!(a, b, bug!("an op writes its own input"));
     if a < b {
         let (lo, hi) = buffers.split_at_mut(b);
         (&lo[a], &mut hi[0])

@@ -81,7 +81,7 @@ impl OrtRuntime {
             inputs: g.inputs.clone(),
             outputs: g.outputs.clone(),
         };
-        let bug = "the layout implies this graph; this is a bug";
+        let bug = bug!("the layout implies this graph");
         let (column, frame) = match layout {
             Layout::Split => (
                 Some(graph(manifest.graphs.column.as_ref().expect(bug))),
@@ -160,20 +160,16 @@ fn infer(e: ort::Error) -> ModelError {
 
 impl Backend for OrtBackend {
     fn columns(&mut self, input: &[f32], count: usize, out: &mut [f32]) -> Result<(), ModelError> {
-        assert_eq!(
-            input.len(),
-            count * BINS,
-            "column input size; this is a bug"
-        );
+        assert_eq!(input.len(), count * BINS, bug!("column input size"));
         assert_eq!(
             out.len(),
             count * FEATURE_CHANNELS,
-            "column output size; this is a bug"
+            bug!("column output size")
         );
         let (session, graph) = self
             .column
             .as_mut()
-            .expect("columns() on a window model; this is a bug");
+            .expect(bug!("columns() on a window model"));
         super::stage_columns(input, count, &mut self.staging);
         let spectrogram = TensorRef::from_array_view(([1usize, 1, BINS, count], &self.staging[..]))
             .map_err(infer)?;
@@ -203,7 +199,7 @@ impl Backend for OrtBackend {
             self.state_size,
             self.expression,
         );
-        assert_eq!(windows.len(), batch * w, "window input size; this is a bug");
+        assert_eq!(windows.len(), batch * w, bug!("window input size"));
         let (session, graph) = &mut self.frame;
         let shape = super::window_shape(self.width, batch);
         self.staging.clear();

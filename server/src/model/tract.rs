@@ -229,12 +229,12 @@ impl TractRuntime {
                     .graphs
                     .column
                     .as_ref()
-                    .expect("split layout implies a column graph; this is a bug");
+                    .expect(bug!("split layout implies a column graph"));
                 let fg = manifest
                     .graphs
                     .frame
                     .as_ref()
-                    .expect("split layout implies a frame graph; this is a bug");
+                    .expect(bug!("split layout implies a frame graph"));
                 let own = options.own_convolutions && ConvChain::supported();
                 let chain = match own {
                     true => column_chain(folder, cg)?,
@@ -278,7 +278,7 @@ impl TractRuntime {
                     .graphs
                     .window
                     .as_ref()
-                    .expect("window layout implies a window graph; this is a bug");
+                    .expect(bug!("window layout implies a window graph"));
                 (
                     None,
                     build_plans(
@@ -408,15 +408,11 @@ fn slice(v: &TValue) -> Result<&[f32], ModelError> {
 
 impl Backend for TractBackend {
     fn columns(&mut self, input: &[f32], count: usize, out: &mut [f32]) -> Result<(), ModelError> {
-        assert_eq!(
-            input.len(),
-            count * BINS,
-            "column input size; this is a bug"
-        );
+        assert_eq!(input.len(), count * BINS, bug!("column input size"));
         assert_eq!(
             out.len(),
             count * FEATURE_CHANNELS,
-            "column output size; this is a bug"
+            bug!("column output size")
         );
         let (states, sizes) = match &mut self.column {
             Some(ColumnWorker::Chain(chain)) => {
@@ -424,7 +420,7 @@ impl Backend for TractBackend {
                 return Ok(());
             }
             Some(ColumnWorker::Tract { states, sizes }) => (states, sizes),
-            None => panic!("columns asked of a window model; this is a bug"),
+            None => panic!(bug!("columns asked of a window model")),
         };
         let mut done = 0;
         while done < count {
@@ -458,7 +454,7 @@ impl Backend for TractBackend {
     ) -> Result<(), ModelError> {
         let rt = &self.runtime;
         let (w, s, e) = (rt.width * WINDOW_COLUMNS, rt.state_size, rt.expression);
-        assert_eq!(windows.len(), batch * w, "window input size; this is a bug");
+        assert_eq!(windows.len(), batch * w, bug!("window input size"));
         if let (Some(chain), Some(tail)) = (&self.frame_chain, &self.frame_tail) {
             // Any batch in one pass: the kernel has no buckets.
             let c = chain.output_channels();

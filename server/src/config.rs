@@ -23,6 +23,8 @@ pub struct Cli {
     pub serve: ServeConfig,
 }
 
+// Parsed once at start: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Serve gRPC and HTTP/WebSocket (what runs with no subcommand).

@@ -405,7 +405,7 @@ impl Server {
         );
         let grace = self.shutdown_timeout;
         let (g, h, a, _) = tokio::join!(
-            bounded(async move { grpc_server.await }, drain.clone(), grace),
+            bounded(grpc_server, drain.clone(), grace),
             bounded(http_server, drain.clone(), grace),
             async {
                 match a2f_server {

@@ -410,9 +410,8 @@ async fn a_bad_rig_map_in_a_model_folder_stops_the_server_naming_the_line() {
     let jaw = fw_channels().iter().position(|c| c == "JawOpen").unwrap();
     for (a, b) in f.iter().zip(&fw) {
         assert!((a.weights[17] - 0.5 * b.weights[jaw]).abs() < 1e-6);
-        assert_eq!(
+        assert!(
             a.weights.iter().filter(|&&w| w != 0.0).count() <= 1,
-            true,
             "only jawOpen is mapped"
         );
     }

@@ -78,7 +78,7 @@ struct JsonConfig {
 
 /// Enum names are accepted as the proto spells them (`AUDIO_ENCODING_PCM_S16LE`) or
 /// without their prefix, in any case (`pcm_s16le`).
-fn enum_name<'a>(value: &'a str, prefix: &str) -> String {
+fn enum_name(value: &str, prefix: &str) -> String {
     let upper = value.to_ascii_uppercase();
     upper
         .strip_prefix(prefix)

@@ -63,7 +63,7 @@ impl PcmDecoder {
     /// A chunk is checked whole before anything is appended, so a bad chunk changes nothing.
     pub fn decode(&self, bytes: &[u8], out: &mut Vec<f32>) -> Result<usize, PcmError> {
         let frame_bytes = self.frame_bytes();
-        if bytes.len() % frame_bytes != 0 {
+        if !bytes.len().is_multiple_of(frame_bytes) {
             return Err(PcmError::PartialFrame {
                 len: bytes.len(),
                 frame_bytes,

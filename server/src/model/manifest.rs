@@ -146,10 +146,12 @@ impl Manifest {
                 f.window
             ));
         }
-        if !(f.db_max > f.db_min) || !(f.power_floor > 0.0) {
+        // Written so that NaN fails too.
+        let above = |a: f32, b: f32| a.partial_cmp(&b) == Some(std::cmp::Ordering::Greater);
+        if !above(f.db_max, f.db_min) || !above(f.power_floor, 0.0) {
             return bad("features need db_max > db_min and power_floor > 0".into());
         }
-        if self.look_ahead_samples % dsp::HOP as u64 != 0
+        if !self.look_ahead_samples.is_multiple_of(dsp::HOP as u64)
             || self.look_ahead_samples > dsp::MAX_LOOK_AHEAD_SAMPLES
         {
             return bad(format!(

@@ -111,9 +111,12 @@ impl OrtRuntime {
         let session = Session::builder(&self.env)
             .map_err(|e| fail(e.to_string()))?
             .with_optimization_level(GraphOptimizationLevel::Level3)
-            .and_then(|b| b.with_intra_threads(1))
-            .and_then(|b| b.with_inter_threads(1))
-            .and_then(|b| b.with_intra_op_spinning(false))
+            .map_err(|e| fail(e.to_string()))?
+            .with_intra_threads(1)
+            .map_err(|e| fail(e.to_string()))?
+            .with_inter_threads(1)
+            .map_err(|e| fail(e.to_string()))?
+            .with_intra_op_spinning(false)
             .map_err(|e| fail(e.to_string()))?
             .commit_from_file(&graph.path)
             .map_err(|e| fail(e.to_string()))?;

@@ -333,7 +333,8 @@ impl EngineHandle {
     /// Queues one frame and waits for it to be computed.
     pub async fn step(&self, step: Step) -> Result<Step, EngineError> {
         debug_assert!(
-            step.new_columns.len().is_multiple_of(BINS) && step.new_columns.len() <= WINDOW_COLUMNS * BINS
+            step.new_columns.len().is_multiple_of(BINS)
+                && step.new_columns.len() <= WINDOW_COLUMNS * BINS
         );
         if self.live_workers() == 0 {
             return Err(EngineError::Inference(

@@ -157,6 +157,11 @@ pub struct EngineConfig {
     /// wheel ships in site-packages/onnxruntime/capi/.
     #[arg(long, env = "FACESTREAM_ORT_DYLIB")]
     pub ort_dylib: Option<PathBuf>,
+    /// facestream's own AVX-512F kernel for the model's convolutions and the layers after
+    /// them: `auto` uses it where the CPU has AVX-512F, `off` leaves the whole graphs to
+    /// tract (the start-up log's `convolutions=` says which runs).
+    #[arg(long, env = "FACESTREAM_KERNEL", value_enum, default_value_t = Kernel::Auto)]
+    pub kernel: Kernel,
     /// Frames that may wait for a worker before new ones are refused as overload.
     #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192)]
     pub queue_capacity: usize,
@@ -178,6 +183,13 @@ pub struct EngineConfig {
         default_value = "1,2,4,8,16,32,64"
     )]
     pub frame_buckets: Vec<usize>,
+}
+
+/// The `--kernel` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Kernel {
+    Auto,
+    Off,
 }
 
 /// The `--backend` values.

@@ -67,8 +67,8 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         column_buckets: engine.column_buckets.clone(),
         frame_buckets: engine.frame_buckets.clone(),
         force_window: config.force_window,
-        own_convolutions: true,
-        own_frame_tail: true,
+        own_convolutions: engine.kernel == config::Kernel::Auto,
+        own_frame_tail: engine.kernel == config::Kernel::Auto,
     };
     anyhow::ensure!(
         !options.column_buckets.is_empty() && !options.column_buckets.contains(&0),

@@ -474,11 +474,12 @@ async fn smoothing_is_an_exponential_average_of_the_raw_frames() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_onnxruntime_backend_gives_the_same_frames_as_tract() {
+async fn onnxruntime_and_tract_without_the_kernel_give_the_kernels_frames() {
     let dir = tempdir("ort");
     let dylib = ort_dylib().unwrap();
     let dylib = dylib.to_str().unwrap();
-    let tract = TestServer::start(&[]).await.unwrap();
+    let tract = TestServer::start(&["--kernel", "auto"]).await.unwrap();
+    let tract_off = TestServer::start(&["--kernel", "off"]).await.unwrap();
     let ort = TestServer::start(&["--backend", "ort", "--ort-dylib", dylib])
         .await
         .unwrap();
@@ -490,7 +491,11 @@ async fn the_onnxruntime_backend_gives_the_same_frames_as_tract() {
     let pcm = audio::read(&wav, None).unwrap();
     let (ra, fa) = collect(&tract.grpc_target(), &pcm, false, false, "").await;
     check_frames(&ra, &fa, &pcm);
-    for (what, server) in [("split", &ort), ("window", &ort_window)] {
+    for (what, server) in [
+        ("onnxruntime, split", &ort),
+        ("onnxruntime, window", &ort_window),
+        ("tract, --kernel off", &tract_off),
+    ] {
         let (rb, fb) = collect(&server.grpc_target(), &pcm, false, false, "").await;
         check_frames(&rb, &fb, &pcm);
         let mut worst = 0.0f64;
@@ -503,15 +508,15 @@ async fn the_onnxruntime_backend_gives_the_same_frames_as_tract() {
             }
         }
         eprintln!(
-            "tract vs onnxruntime ({what}): worst difference {worst:.2e} over {} frames",
+            "kernel vs {what}: worst difference {worst:.2e} over {} frames",
             fa.len()
         );
         assert!(
             worst < 1e-5,
-            "onnxruntime ({what}) differs from tract by {worst}"
+            "{what} differs from the kernel's frames by {worst}"
         );
     }
-    for s in [tract, ort, ort_window] {
+    for s in [tract, tract_off, ort, ort_window] {
         s.stop().await.unwrap();
     }
 }

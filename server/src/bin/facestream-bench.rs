@@ -167,66 +167,7 @@ fn graph_times(model: &Model, columns: usize, batch: usize, seconds: f64) -> (f6
 
 /// fp32 FMA throughput of one core, GFLOP/s (2 flops per FMA).
 fn fma_peak() -> (f64, &'static str) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU reports avx512f, which the function requires.
-            #[allow(unsafe_code)]
-            let g = unsafe { peak::avx512() };
-            return (g, "avx512f");
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU reports avx2 and fma, which the function requires.
-            #[allow(unsafe_code)]
-            let g = unsafe { peak::avx2() };
-            return (g, "avx2+fma");
-        }
-    }
-    (0.0, "unknown")
-}
-
-/// FMA loops with 12 independent accumulators (enough to hide FMA latency). Intrinsics
-/// need `unsafe`, allowed here and in the server's convolution kernel (`conv_chain`) only.
-#[cfg(target_arch = "x86_64")]
-#[allow(unsafe_code)]
-mod peak {
-    use std::arch::x86_64::*;
-    use std::time::Instant;
-
-    const ROUNDS: u64 = 20_000_000;
-
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn avx512() -> f64 {
-        let b = _mm512_set1_ps(0.999_999);
-        let c = _mm512_set1_ps(1e-7);
-        let mut acc = [_mm512_set1_ps(1.0); 12];
-        let t = Instant::now();
-        for _ in 0..ROUNDS {
-            for a in acc.iter_mut() {
-                *a = _mm512_fmadd_ps(*a, b, c);
-            }
-        }
-        let dt = t.elapsed().as_secs_f64();
-        std::hint::black_box(acc);
-        (ROUNDS * 12) as f64 * 16.0 * 2.0 / dt / 1e9
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn avx2() -> f64 {
-        let b = _mm256_set1_ps(0.999_999);
-        let c = _mm256_set1_ps(1e-7);
-        let mut acc = [_mm256_set1_ps(1.0); 12];
-        let t = Instant::now();
-        for _ in 0..ROUNDS {
-            for a in acc.iter_mut() {
-                *a = _mm256_fmadd_ps(*a, b, c);
-            }
-        }
-        let dt = t.elapsed().as_secs_f64();
-        std::hint::black_box(acc);
-        (ROUNDS * 12) as f64 * 8.0 * 2.0 / dt / 1e9
-    }
+    facestream_server::model::kernel::fma_peak_gflops()
 }
 
 fn sessions(n: usize) -> &'static str {

@@ -26,34 +26,14 @@
 //! (BN folded into the convolutions by the export; Conv, optional ReLU, optional 2-wide
 //! max-pool, repeated, down to one position); anything else stays with tract.
 
-// The kernel is AVX-512 intrinsics on raw pointers; the only unsafe code in the crate
-// outside the bench's peak loop, and every block says why its reads stay in bounds.
-#![allow(unsafe_code)]
-
 use tract_onnx::pb;
 
-/// Output channels per weight block: two 16-float registers.
-const BLOCK: usize = 32;
-/// Outputs (sequence, position pairs) per kernel call: 32x12 outputs fill 24 of the 32
-/// vector registers. Remainders take 8 or 4.
-const WIDE: usize = 12;
+pub(super) use super::kernel::Conv;
+use super::kernel::{self, Shape, BLOCK, NARROW_TAPS};
+
 /// Columns taken through the whole chain at a time: Conv1's output for 32 columns is
 /// 512 KiB, which stays in this CPU's L2; 384 at once ran 12% slower per column.
 const CHUNK: usize = 32;
-
-#[derive(Debug)]
-pub(super) struct Conv {
-    inputs: usize,
-    outputs: usize,
-    kernel: usize,
-    stride: usize,
-    pad: usize,
-    relu: bool,
-    /// `[outputs/32][kernel*inputs][32]`: block `b`, row `j*inputs + i`, lane `m` is the
-    /// weight from input channel `i` at tap `j` to output channel `32b + m`.
-    packed: Vec<f32>,
-    bias: Vec<f32>,
-}
 
 #[derive(Debug)]
 enum Stage {
@@ -64,29 +44,6 @@ enum Stage {
     /// as a matrix product its depth is only the kernel, so the general kernel would
     /// spend its time storing, and the pool would read it all again.
     NarrowConvPool(Conv),
-}
-
-/// Taps a [`Stage::NarrowConvPool`] keeps in registers.
-const NARROW_TAPS: usize = 8;
-
-/// Positions, channels and stored padding of one activation buffer.
-#[derive(Debug, Clone, Copy)]
-struct Shape {
-    positions: usize,
-    channels: usize,
-    /// Zero positions stored before and after each column's, for the next convolution.
-    lead: usize,
-    trail: usize,
-}
-
-impl Shape {
-    fn stored(&self) -> usize {
-        self.lead + self.positions + self.trail
-    }
-    /// Floats per column.
-    fn column(&self) -> usize {
-        self.stored() * self.channels
-    }
 }
 
 /// Conv1..Conv5 as facestream runs them; see the module docs.
@@ -113,6 +70,18 @@ pub(super) fn ints(node: &pb::NodeProto, name: &str) -> Option<Vec<i64>> {
 
 pub(super) fn int(node: &pb::NodeProto, name: &str) -> Option<i64> {
     node.attribute.iter().find(|a| a.name == name).map(|a| a.i)
+}
+
+/// The largest dimension, kernel, stride or padding the kernel takes from a graph.
+/// Larger (or negative) values are no model of this network; refusing them keeps every
+/// extent the kernel computes far from overflow.
+const MAX_EXTENT: usize = 1 << 16;
+
+/// A graph's dimension or attribute as a size: positive and at most [`MAX_EXTENT`].
+pub(super) fn extent(v: i64) -> Option<usize> {
+    usize::try_from(v)
+        .ok()
+        .filter(|v| (1..=MAX_EXTENT).contains(v))
 }
 
 pub(super) fn floats(t: &pb::TensorProto) -> Option<Vec<f32>> {
@@ -174,7 +143,7 @@ fn conv_of(
         (Axis::Height, &[o, i, k, 1]) | (Axis::Width, &[o, i, 1, k]) => (o, i, k),
         _ => return None,
     };
-    let (outputs, kernel) = (outputs as usize, kernel as usize);
+    let (outputs, cin, kernel) = (extent(outputs)?, extent(cin)?, extent(kernel)?);
     let weights = floats(w)?;
     let bias = match node.input.get(2).filter(|b| !b.is_empty()) {
         Some(b) => floats(init(b)?)?,
@@ -182,8 +151,8 @@ fn conv_of(
     };
     let stride = match (axis, ints(node, "strides").as_deref()) {
         (_, None) => 1,
-        (Axis::Height, Some(&[h, 1])) => h,
-        (Axis::Width, Some(&[1, w])) => w,
+        (Axis::Height, Some(&[h, 1])) => extent(h)?,
+        (Axis::Width, Some(&[1, w])) => extent(w)?,
         _ => return None,
     };
     let pad = match ints(node, "pads").as_deref() {
@@ -198,12 +167,12 @@ fn conv_of(
             if p != axis.pads(along) {
                 return None;
             }
-            along
+            // Padding of a kernel's reach or more would read only zeros at the edges.
+            usize::try_from(along).ok().filter(|&p| p < kernel)?
         }
     };
-    if cin as usize != inputs
-        || stride < 1
-        || outputs % BLOCK != 0
+    if cin != inputs
+        || !outputs.is_multiple_of(BLOCK)
         || weights.len() != outputs * inputs * kernel
         || bias.len() != outputs
         || int(node, "group").unwrap_or(1) != 1
@@ -227,8 +196,8 @@ fn conv_of(
         inputs,
         outputs,
         kernel,
-        stride: stride as usize,
-        pad: pad as usize,
+        stride,
+        pad,
         relu: false,
         packed,
         bias,
@@ -269,99 +238,10 @@ impl Conv {
     }
 }
 
-/// e^x, relative error under 5e-7 for x in [-87, 88] (clamped there). Branch-free so
-/// that inside an AVX-512 function a loop of it compiles to 16 lanes at a time; libm's
-/// `expf` is a call per element.
-#[inline(always)]
-fn exp_approx(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    // ln 2 in two parts, so that `n * LN2_HI` is exact.
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + 0.5).floor();
-    let r = x - n * LN2_HI - n * LN2_LO;
-    // Taylor to degree 6 on |r| <= ln2/2: the next term is under 1.2e-7.
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    p * f32::from_bits(((n as i32 + 127) << 23) as u32)
-}
-
-#[inline(always)]
-fn sigmoid_approx(x: f32) -> f32 {
-    1.0 / (1.0 + exp_approx(-x))
-}
-
-#[inline(always)]
-fn tanh_approx(x: f32) -> f32 {
-    1.0 - 2.0 / (exp_approx(2.0 * x) + 1.0)
-}
-
-/// An element-wise activation of the frame graph's tail.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Activation {
-    Tanh,
-    Sigmoid,
-    Relu,
-}
-
-/// `f` on every element of `xs`, 16 at a time (absolute error under 1e-6).
-pub(super) fn activate(f: Activation, xs: &mut [f32]) {
-    assert!(ConvChain::supported(), bug!("activation without AVX-512F"));
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn run(f: Activation, xs: &mut [f32]) {
-        match f {
-            Activation::Tanh => xs.iter_mut().for_each(|x| *x = tanh_approx(*x)),
-            Activation::Sigmoid => xs.iter_mut().for_each(|x| *x = sigmoid_approx(*x)),
-            Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
-        }
-    }
-    // SAFETY: AVX-512F checked above.
-    #[cfg(target_arch = "x86_64")]
-    unsafe {
-        run(f, xs)
-    };
-}
-
-/// One step of an ONNX GRU (`linear_before_reset`, gates `[z, r, h]`) for one frame:
-/// `gx = W x + Wb` and `gh = R h + Rb` (3 x hidden each), `prev` the state, `next` the
-/// new one: `z = σ(gx_z + gh_z)`, `r = σ(gx_r + gh_r)`, `n = tanh(gx_h + r ⊙ gh_h)`,
-/// `h' = (1 - z) ⊙ n + z ⊙ h`.
-pub(super) fn gru_gates(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
-    let hidden = prev.len();
-    assert!(
-        gx.len() == 3 * hidden && gh.len() == 3 * hidden && next.len() == hidden,
-        bug!("GRU gates")
-    );
-    assert!(ConvChain::supported(), bug!("GRU without AVX-512F"));
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn run(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
-        let h = prev.len();
-        let (xz, xr, xn) = (&gx[..h], &gx[h..2 * h], &gx[2 * h..3 * h]);
-        let (hz, hr, hn) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
-        for j in 0..h {
-            let z = sigmoid_approx(xz[j] + hz[j]);
-            let r = sigmoid_approx(xr[j] + hr[j]);
-            let n = tanh_approx(xn[j] + r * hn[j]);
-            next[j] = (1.0 - z) * n + z * prev[j];
-        }
-    }
-    // SAFETY: AVX-512F checked above; the lengths were checked.
-    #[cfg(target_arch = "x86_64")]
-    unsafe {
-        run(gx, gh, prev, next)
-    };
-}
-
 /// A [`Conv::dense`] layer on `count` rows of `inputs` floats, one after another, into
 /// `count` rows of [`Conv::row`] floats.
 pub(super) fn dense(c: &Conv, src: &[f32], dst: &mut Vec<f32>, count: usize) {
     assert_eq!(src.len(), count * c.inputs, bug!("dense input"));
-    assert!(ConvChain::supported(), bug!("dense layer without AVX-512F"));
     dst.resize(count * c.outputs, 0.0);
     let shape = |channels| Shape {
         positions: 1,
@@ -369,11 +249,7 @@ pub(super) fn dense(c: &Conv, src: &[f32], dst: &mut Vec<f32>, count: usize) {
         lead: 0,
         trail: 0,
     };
-    // SAFETY: AVX-512F checked above; `src` and `dst` hold `count` rows of the shapes.
-    #[cfg(target_arch = "x86_64")]
-    unsafe {
-        conv_avx512(c, src, shape(c.inputs), dst, shape(c.outputs), count)
-    };
+    kernel::conv(c, src, shape(c.inputs), dst, shape(c.outputs), count);
 }
 
 fn is_pair_pool(node: &pb::NodeProto, axis: Axis) -> bool {
@@ -472,14 +348,7 @@ fn leading_chain(
 impl ConvChain {
     /// True where the kernel can run: the chain is only offered on such CPUs.
     pub fn supported() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::arch::is_x86_feature_detected!("avx512f")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
+        kernel::available()
     }
 
     /// The chain that all of `graph` is, on columns of `bins` frequency bins, when it is
@@ -546,7 +415,6 @@ impl ConvChain {
         let (each_in, each_out) = (self.input_len(), self.output_channels());
         assert_eq!(input.len(), count * each_in, bug!("chain input"));
         assert_eq!(out.len(), count * each_out, bug!("chain output"));
-        assert!(Self::supported(), bug!("conv chain without AVX-512F"));
         for (part, dst) in input
             .chunks(CHUNK * each_in)
             .zip(out.chunks_mut(CHUNK * each_out))
@@ -576,17 +444,9 @@ impl ConvChain {
             }
             match stage {
                 Stage::Pool => pool(source, from, dst, to, count),
-                // SAFETY: `run` checked `supported()`; the buffers have the sizes `from`
-                // and `to` describe for `count` sequences.
-                #[cfg(target_arch = "x86_64")]
-                Stage::Conv(c) => unsafe { conv_avx512(c, source, from, dst, to, count) },
-                #[cfg(target_arch = "x86_64")]
-                Stage::NarrowConvPool(c) => unsafe {
-                    narrow_conv_pool_avx512(c, source, from, dst, to, count)
-                },
-                #[cfg(not(target_arch = "x86_64"))]
-                Stage::Conv(_) | Stage::NarrowConvPool(_) => {
-                    unreachable!("a chain is only built where `supported()`")
+                Stage::Conv(c) => kernel::conv(c, source, from, dst, to, count),
+                Stage::NarrowConvPool(c) => {
+                    kernel::narrow_conv_pool(c, source, from, dst, to, count)
                 }
             }
             std::mem::swap(&mut src, &mut dst);
@@ -626,181 +486,6 @@ fn pool(src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
                 *d = a.max(*b);
             }
         }
-    }
-}
-
-/// One convolution over all columns: output `n = column * positions + p` reads the
-/// `kernel * inputs` floats from stored position `p * stride` of its column.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn conv_avx512(
-    c: &Conv,
-    src: &[f32],
-    from: Shape,
-    dst: &mut [f32],
-    to: Shape,
-    count: usize,
-) {
-    let depth = c.kernel * c.inputs;
-    let total = count * to.positions;
-    let source = |n: usize| -> usize {
-        let (k, p) = (n / to.positions, n % to.positions);
-        k * from.column() + p * c.stride * c.inputs
-    };
-    let target = |n: usize| -> usize {
-        let (k, p) = (n / to.positions, n % to.positions);
-        k * to.column() + (to.lead + p) * c.outputs
-    };
-    // Every read stays inside `src`: the stored padding covers the kernel's reach.
-    debug_assert!(total == 0 || source(total - 1) + depth <= src.len());
-    // Weight blocks outside, outputs inside: each block (up to 128 KiB) is read from
-    // memory once per call and then from cache, which is what bounds a frame graph at
-    // batch 1, where every weight serves one output or a few.
-    for block in 0..c.outputs / BLOCK {
-        let a = c.packed.as_ptr().add(block * depth * BLOCK);
-        let bias = c.bias.as_ptr().add(block * BLOCK);
-        let out = dst.as_mut_ptr().add(block * BLOCK);
-        let mut n = 0;
-        while n < total {
-            // Tiles of 12; the rest (a frame graph at batch 1 has 8, 4 and 1 outputs in
-            // its layers) in tiles of 8 or 4, so little is computed only to be discarded.
-            let left = total - n;
-            let width = match left {
-                l if l > 8 => WIDE,
-                l if l > 4 => 8,
-                _ => 4,
-            };
-            let valid = left.min(width);
-            let mut b = [src.as_ptr(); WIDE];
-            let mut d = [0usize; WIDE];
-            for i in 0..width {
-                // A short tile repeats its last output; only `valid` are stored.
-                let m = n + i.min(valid - 1);
-                b[i] = src.as_ptr().add(source(m));
-                d[i] = target(m);
-            }
-            let d = &d[..valid];
-            match width {
-                WIDE => tile::<WIDE>(depth, a, &b, bias, c.relu, out, d),
-                8 => tile::<8>(depth, a, first(&b), bias, c.relu, out, d),
-                _ => tile::<4>(depth, a, first(&b), bias, c.relu, out, d),
-            }
-            n += valid;
-        }
-    }
-}
-
-/// [`Stage::NarrowConvPool`]: output channels in registers, the input broadcast.
-/// Pooled position `q` is the max of convolution positions `2q` and `2q+1`, each reading
-/// `kernel` stored inputs from `p * stride`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn narrow_conv_pool_avx512(
-    c: &Conv,
-    src: &[f32],
-    from: Shape,
-    dst: &mut [f32],
-    to: Shape,
-    count: usize,
-) {
-    use std::arch::x86_64::*;
-    let floor = if c.relu { 0.0 } else { f32::NEG_INFINITY };
-    let floor = _mm512_set1_ps(floor);
-    // Every read is inside `src`: positions up to 2q+1 < the convolution's, whose reach
-    // the stored padding covers.
-    debug_assert!(
-        count == 0
-            || (count - 1) * from.column() + ((2 * to.positions - 1) * c.stride + c.kernel)
-                <= src.len()
-    );
-    for block in 0..c.outputs / BLOCK {
-        let mut w = [[_mm512_setzero_ps(); 2]; NARROW_TAPS];
-        for (j, wj) in w.iter_mut().enumerate().take(c.kernel) {
-            let at = c.packed.as_ptr().add((block * c.kernel + j) * BLOCK);
-            *wj = [_mm512_loadu_ps(at), _mm512_loadu_ps(at.add(16))];
-        }
-        let bias = c.bias.as_ptr().add(block * BLOCK);
-        let bias = [_mm512_loadu_ps(bias), _mm512_loadu_ps(bias.add(16))];
-        for seq in 0..count {
-            let x = src.as_ptr().add(seq * from.column());
-            let out = dst
-                .as_mut_ptr()
-                .add(seq * to.column() + to.lead * c.outputs + block * BLOCK);
-            for q in 0..to.positions {
-                let mut best = [floor; 2];
-                for p in [2 * q, 2 * q + 1] {
-                    let mut acc = bias;
-                    for (j, wj) in w.iter().enumerate().take(c.kernel) {
-                        let v = _mm512_set1_ps(*x.add(p * c.stride + j));
-                        acc[0] = _mm512_fmadd_ps(wj[0], v, acc[0]);
-                        acc[1] = _mm512_fmadd_ps(wj[1], v, acc[1]);
-                    }
-                    best = [
-                        _mm512_max_ps(best[0], acc[0]),
-                        _mm512_max_ps(best[1], acc[1]),
-                    ];
-                }
-                let at = out.add(q * c.outputs);
-                _mm512_storeu_ps(at, best[0]);
-                _mm512_storeu_ps(at.add(16), best[1]);
-            }
-        }
-    }
-}
-
-/// The first `N` of a tile's pointers.
-fn first<const N: usize>(b: &[*const f32; WIDE]) -> &[*const f32; N] {
-    b[..N].try_into().expect("N <= WIDE")
-}
-
-/// A 32xT block of outputs: `a` is the packed weight block, `b` the T right-hand
-/// columns; output `i` goes to `out + d[i]` (32 channels) for the `d` given.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn tile<const T: usize>(
-    depth: usize,
-    a: *const f32,
-    b: &[*const f32; T],
-    bias: *const f32,
-    relu: bool,
-    out: *mut f32,
-    d: &[usize],
-) {
-    use std::arch::x86_64::*;
-    let mut lo = [_mm512_setzero_ps(); T];
-    let mut hi = [_mm512_setzero_ps(); T];
-    // Pointers advance rather than being recomputed, so the loop carries no
-    // multiplications (and no overflow checks in test builds).
-    let mut a = a;
-    let mut b = *b;
-    for _ in 0..depth {
-        let a0 = _mm512_loadu_ps(a);
-        let a1 = _mm512_loadu_ps(a.add(16));
-        // Weight blocks of the frame graph (96-128 KiB) do not stay in L1 from tile to
-        // tile; fetching 8 rows ahead made its convolutions 10% faster (A/B in one process).
-        _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK) as *const i8);
-        _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK + 16) as *const i8);
-        a = a.add(BLOCK);
-        for i in 0..T {
-            let x = _mm512_set1_ps(*b[i]);
-            b[i] = b[i].add(1);
-            lo[i] = _mm512_fmadd_ps(a0, x, lo[i]);
-            hi[i] = _mm512_fmadd_ps(a1, x, hi[i]);
-        }
-    }
-    let (b0, b1) = (_mm512_loadu_ps(bias), _mm512_loadu_ps(bias.add(16)));
-    let floor = if relu {
-        _mm512_setzero_ps()
-    } else {
-        _mm512_set1_ps(f32::NEG_INFINITY)
-    };
-    for (i, &at) in d.iter().enumerate() {
-        _mm512_storeu_ps(out.add(at), _mm512_max_ps(_mm512_add_ps(lo[i], b0), floor));
-        _mm512_storeu_ps(
-            out.add(at + 16),
-            _mm512_max_ps(_mm512_add_ps(hi[i], b1), floor),
-        );
     }
 }
 
@@ -922,8 +607,7 @@ mod tests {
 
     #[test]
     fn matches_the_plain_definition_at_any_column_count() {
-        if !ConvChain::supported() {
-            eprintln!("skipped: no AVX-512F here, the chain is never used");
+        if !super::super::kernel::testable() {
             return;
         }
         let mut rnd = rng(11);
@@ -1006,8 +690,7 @@ mod tests {
     #[test]
     fn the_shipped_column_graph_gives_what_tract_gives() {
         use tract_onnx::prelude::*;
-        if !ConvChain::supported() {
-            eprintln!("skipped: no AVX-512F here, the chain is never used");
+        if !super::super::kernel::testable() {
             return;
         }
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default/column.onnx");
@@ -1054,8 +737,7 @@ mod tests {
             assert_close, chain_output, random_case, tract_outputs, SHIPPED_FRAME,
         };
         use tract_onnx::prelude::Framework;
-        if !ConvChain::supported() {
-            eprintln!("skipped: no AVX-512F here, the chain is never used");
+        if !super::super::kernel::testable() {
             return;
         }
         let batch = 3;
@@ -1094,33 +776,42 @@ mod tests {
     }
 
     #[test]
-    fn the_activations_stay_within_a_millionth_of_libm() {
-        if !ConvChain::supported() {
-            return;
-        }
-        let xs: Vec<f32> = (-40_000..=40_000)
-            .map(|i| i as f32 * 5e-4)
-            .chain([-1e30, -100.0, -88.5, 88.5, 100.0, 1e30, 0.0, -0.0])
-            .collect();
-        for (f, exact) in [
-            (Activation::Tanh, (|x: f32| x.tanh()) as fn(f32) -> f32),
-            (Activation::Sigmoid, |x: f32| 1.0 / (1.0 + (-x).exp())),
-            (Activation::Relu, |x: f32| x.max(0.0)),
-        ] {
-            let mut got = xs.clone();
-            activate(f, &mut got);
-            let worst = got
-                .iter()
-                .zip(&xs)
-                .map(|(g, &x)| (g - exact(x)).abs())
-                .fold(0.0f32, f32::max);
-            assert!(worst < 1e-6, "{f:?}: off by {worst}");
-        }
-        for x in [
-            -87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 50.0, 88.0,
-        ] {
-            let rel = (exp_approx(x) / x.exp() - 1.0).abs();
-            assert!(rel < 5e-7, "exp({x}): relative error {rel}");
+    fn odd_or_hostile_attributes_are_no_chain_never_a_huge_size() {
+        let mut rnd = rng(5);
+        type Edit = fn(&mut pb::NodeProto, &mut pb::GraphProto);
+        let edits: [(&str, Edit); 6] = [
+            ("nothing (the control)", |_, _| {}),
+            ("negative pads", |n, _| {
+                n.attribute[2].ints = vec![-1, 0, -1, 0]
+            }),
+            ("pads past the kernel", |n, _| {
+                n.attribute[2].ints = vec![3, 0, 3, 0]
+            }),
+            ("zero stride", |n, _| n.attribute[1].ints = vec![0, 1]),
+            ("negative stride", |n, _| n.attribute[1].ints = vec![-2, 1]),
+            ("a negative weight dimension", |_, g| {
+                g.initializer[0].dims[2] = -3
+            }),
+        ];
+        for (what, edit) in edits {
+            let mut g = pb::GraphProto::default();
+            g.input.push(pb::ValueInfoProto {
+                name: "x".into(),
+                ..Default::default()
+            });
+            let mut n = conv_node(&mut g, &mut rnd, "c1", "x", (1, 32, 3, 1, 1));
+            edit(&mut n, &mut g);
+            g.node.push(n);
+            g.output.push(pb::ValueInfoProto {
+                name: "c1".into(),
+                ..Default::default()
+            });
+            let control = what.starts_with("nothing");
+            assert_eq!(
+                ConvChain::from_graph(&g, 1, 32).is_some(),
+                control,
+                "{what}: taken as a chain, or the control not"
+            );
         }
     }
 }

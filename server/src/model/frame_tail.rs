@@ -22,7 +22,8 @@ use std::collections::HashMap;
 
 use tract_onnx::pb;
 
-use super::conv_chain::{self, floats, int, Activation, Conv, ConvChain};
+use super::conv_chain::{self, floats, int, ConvChain};
+use super::kernel::{self, Activation, Conv};
 
 #[derive(Debug)]
 enum Op {
@@ -144,7 +145,7 @@ impl FrameTail {
                     let w = init.get(node.input.get(1)?.as_str())?;
                     let bias = match node.input.get(2) {
                         Some(b) => floats(init.get(b.as_str())?)?,
-                        None => vec![0.0; *w.dims.first()? as usize],
+                        None => vec![0.0; conv_chain::extent(*w.dims.first()?)?],
                     };
                     let attr = |name: &str| node.attribute.iter().find(|a| a.name == name);
                     let one = |name: &str| attr(name).is_none_or(|a| a.f == 1.0);
@@ -152,7 +153,9 @@ impl FrameTail {
                     else {
                         return None;
                     };
-                    let (outputs, inputs) = (outputs as usize, inputs as usize);
+                    let (outputs, inputs) =
+                        (conv_chain::extent(outputs)?, conv_chain::extent(inputs)?);
+                    let weights = floats(w)?;
                     if int(node, "transB") != Some(1)
                         || int(node, "transA").unwrap_or(0) != 0
                         || !one("alpha")
@@ -160,10 +163,11 @@ impl FrameTail {
                         || inputs != width
                         || stride != width
                         || bias.len() != outputs
+                        || weights.len() != outputs * inputs
                     {
                         return None;
                     }
-                    let layer = Conv::dense(&floats(w)?, &bias, inputs, outputs);
+                    let layer = Conv::dense(&weights, &bias, inputs, outputs);
                     let output = new_value(&mut values, outputs, layer.row());
                     ops.push(Op::Dense {
                         input: x,
@@ -190,7 +194,7 @@ impl FrameTail {
                 }
                 "GRU" => {
                     let (x, h) = (input(0)?, input(5)?);
-                    let hidden = int(node, "hidden_size")? as usize;
+                    let hidden = conv_chain::extent(int(node, "hidden_size")?)?;
                     let plain = node.attribute.iter().all(|a| match a.name.as_str() {
                         "hidden_size" => true,
                         "linear_before_reset" => a.i == 1,
@@ -307,7 +311,7 @@ impl FrameTail {
                     let (src, dst) = pair(buffers, *input, *output);
                     dst.clear();
                     dst.extend_from_slice(src);
-                    conv_chain::activate(*f, dst);
+                    kernel::activate(*f, dst);
                 }
                 Op::Gru {
                     x,
@@ -324,7 +328,7 @@ impl FrameTail {
                     next.resize(count * hidden, 0.0);
                     let n3 = 3 * hidden;
                     for b in 0..count {
-                        conv_chain::gru_gates(
+                        kernel::gru_gates(
                             &gx[b * n3..(b + 1) * n3],
                             &gh[b * n3..(b + 1) * n3],
                             &prev[b * hidden..(b + 1) * hidden],
@@ -389,8 +393,7 @@ mod tests {
     /// at batches that fill no tile, one tile and more than one.
     #[test]
     fn the_shipped_frame_graph_runs_whole_on_the_kernel_as_tract_runs_it() {
-        if !ConvChain::supported() {
-            eprintln!("skipped: no AVX-512F here, the tail is never used");
+        if !super::super::kernel::testable() {
             return;
         }
         let whole = shipped();
@@ -422,7 +425,7 @@ mod tests {
     /// What the tail does not run leaves the whole tail to tract.
     #[test]
     fn a_tail_with_anything_else_is_refused() {
-        if !ConvChain::supported() {
+        if !super::super::kernel::testable() {
             return;
         }
         let mut rest = shipped();

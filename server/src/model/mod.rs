@@ -15,6 +15,7 @@ pub mod conv_chain;
 #[cfg(test)]
 mod frame_graph_check;
 pub mod frame_tail;
+pub mod kernel;
 pub mod manifest;
 #[cfg(feature = "ort")]
 pub mod onnxruntime;

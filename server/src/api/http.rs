@@ -133,8 +133,8 @@ async fn animate(
     let tracker = s.tracker.clone();
     // Small socket buffers: the default 128 KiB read buffer per socket costs more than
     // all of a session's own state, and a 20 ms chunk is under 4 KiB (a larger message is
-    // read in several reads; --max-chunk-bytes bounds it). 16 -> 4 KiB took 14 KiB off
-    // an idle session (bench/memory.py).
+    // read in several reads; --max-chunk-bytes bounds it). bench/memory.py measures what
+    // a session costs.
     upgrade
         .read_buffer_size(4 << 10)
         .write_buffer_size(4 << 10)

@@ -32,7 +32,7 @@ pub(super) use super::kernel::Conv;
 use super::kernel::{self, Shape, BLOCK, NARROW_TAPS};
 
 /// Columns taken through the whole chain at a time: Conv1's output for 32 columns is
-/// 512 KiB, which stays in this CPU's L2; 384 at once ran 12% slower per column.
+/// 512 KiB, which stays in L2; larger chunks spill it and run slower per column.
 const CHUNK: usize = 32;
 
 #[derive(Debug)]

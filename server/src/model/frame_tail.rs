@@ -4,9 +4,9 @@
 //!
 //! Why: after [`ConvChain::split_off`](super::conv_chain::ConvChain::split_off), tract
 //! still ran this part, and at the small batches a loaded server forms (2 to 4 frames)
-//! it cost about a tenth of the server's CPU: 60 µs a call at batch 1 for half a million
-//! multiply-adds. Its 2 MB of weights are read once per call either way; the kernel
-//! reads them once, at its block-outer loop, and adds no planning or packing per call.
+//! tract's per-call overhead outweighed half a million multiply-adds. Its 2 MB of
+//! weights are read once per call either way; the kernel reads them once, at its
+//! block-outer loop, and adds no planning or packing per call.
 //!
 //! The tail is interpreted from the graph, node by node, over rows of `[batch, width]`:
 //! - `Gemm` (alpha = beta = 1, `transB`): a [`Conv::dense`] layer;

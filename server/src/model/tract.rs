@@ -1,5 +1,5 @@
-//! The tract backend: fixed-shape plans per batch-size bucket (tract runs fixed shapes
-//! 20-45% faster than symbolic ones on graphs this small), built once at load and shared
+//! The tract backend: fixed-shape plans per batch-size bucket (tract optimises fixed
+//! shapes much better than symbolic ones on graphs this small), built once at load and shared
 //! by every worker; each worker owns its own tract states.
 //!
 //! A batch that does not fill its bucket is padded with zeros; the padding's outputs are

@@ -139,6 +139,8 @@ pub enum Event {
     Ended {
         frames: u64,
         audio_seconds: f64,
+        /// `completed`, `draining`, `idle`, `max_duration` (the WebSocket names).
+        reason: String,
     },
     /// A gRPC status or a WebSocket error message / close code.
     Error {
@@ -227,6 +229,14 @@ fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
         Kind::Ended(e) => Event::Ended {
             frames: e.frames,
             audio_seconds: e.audio_seconds,
+            reason: match e.reason() {
+                pb::EndReason::Completed => "completed",
+                pb::EndReason::Draining => "draining",
+                pb::EndReason::Idle => "idle",
+                pb::EndReason::MaxDuration => "max_duration",
+                pb::EndReason::Unspecified => "unspecified",
+            }
+            .into(),
         },
     })
 }
@@ -259,6 +269,7 @@ fn from_json(text: &str) -> anyhow::Result<Event> {
         "ended" => Event::Ended {
             frames: v["frames"].as_u64().unwrap_or_default(),
             audio_seconds: f64_of("audio_seconds"),
+            reason: v["reason"].as_str().unwrap_or("unspecified").into(),
         },
         "error" => Event::Error {
             code: v["code"].as_str().unwrap_or_default().into(),

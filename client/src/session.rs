@@ -227,9 +227,17 @@ pub async fn run_source(
             Event::Ended {
                 frames,
                 audio_seconds,
+                reason,
             } => {
                 result.ended = Some((frames, audio_seconds));
-                break;
+                if reason == "completed" {
+                    break;
+                }
+                // Every frame the server owed came, but the session was cut short: the
+                // error that follows says why (this stands if none comes).
+                result.error = Some(format!(
+                    "the server ended the session early ({reason}) after {audio_seconds:.2} s of audio"
+                ));
             }
             Event::Error { code, message } => {
                 result.refused = refused_code(&code) && received.is_empty();
@@ -237,7 +245,9 @@ pub async fn run_source(
                 break;
             }
             Event::Closed => {
-                result.error = Some("connection closed before the session ended".into());
+                if result.ended.is_none() {
+                    result.error = Some("connection closed before the session ended".into());
+                }
                 break;
             }
         }

@@ -409,7 +409,8 @@ async function start(fromFile) {
       const sentAt = sendTimeOf(s, m.index);
       if (sentAt != null) e2eLat.push({ at: now, v: now - sentAt });
     } else if (m.type === "ended") {
-      status(`Done: ${m.frames} frames for ${m.audio_seconds.toFixed(1)} s of audio. Start again, or play a file.`);
+      const early = m.reason && m.reason !== "completed" ? ` (ended by the server: ${m.reason})` : "";
+      status(`Done${early}: ${m.frames} frames for ${m.audio_seconds.toFixed(1)} s of audio. Start again, or play a file.`);
       demo.state = "ended";
     } else if (m.type === "error") {
       s.error = `${m.code}: ${m.message}`;

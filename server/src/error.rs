@@ -17,6 +17,8 @@ pub enum ErrorKind {
     DeadlineExceeded,
     /// A bug or a failed model run.
     Internal,
+    /// The client went away (a reset connection, a cancelled call): nothing reaches it.
+    Cancelled,
 }
 
 impl ErrorKind {
@@ -29,6 +31,7 @@ impl ErrorKind {
             ErrorKind::Unavailable => "unavailable",
             ErrorKind::DeadlineExceeded => "deadline_exceeded",
             ErrorKind::Internal => "internal",
+            ErrorKind::Cancelled => "cancelled",
         }
     }
 }
@@ -55,6 +58,9 @@ impl Error {
     }
     pub fn unavailable(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::Unavailable, message)
+    }
+    pub fn cancelled(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::Cancelled, message)
     }
     pub fn deadline(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::DeadlineExceeded, message)

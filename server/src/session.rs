@@ -138,6 +138,40 @@ impl FrameOut {
 pub struct SessionEnded {
     pub frames: u64,
     pub audio_seconds: f64,
+    pub reason: EndReason,
+}
+
+/// Why a session ended with its frames all sent (`SessionEnded.reason`). All but
+/// `Completed` are followed by an error for the transport to report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EndReason {
+    /// The client ended its audio: `end`, or a half-close / close frame.
+    Completed,
+    /// The server is shutting down.
+    Draining,
+    /// No audio for the idle timeout.
+    Idle,
+    /// The session reached `--max-session-secs`.
+    MaxDuration,
+}
+
+impl EndReason {
+    /// The WebSocket protocol's name for it.
+    pub fn name(self) -> &'static str {
+        match self {
+            EndReason::Completed => "completed",
+            EndReason::Draining => "draining",
+            EndReason::Idle => "idle",
+            EndReason::MaxDuration => "max_duration",
+        }
+    }
+}
+
+/// How [`stream_frames`] ended a session whose frames are all sent: the reason, and the
+/// error that follows `ended` for every reason but completion.
+struct Ending {
+    reason: EndReason,
+    error: Option<Error>,
 }
 
 #[derive(Debug, Clone)]
@@ -557,6 +591,7 @@ fn outcome(e: &Error) -> &'static str {
         ErrorKind::DeadlineExceeded => "timeout",
         ErrorKind::Unauthenticated => "unauthenticated",
         ErrorKind::Internal => "failed",
+        ErrorKind::Cancelled => "cancelled",
     }
 }
 
@@ -735,17 +770,21 @@ where
 
     let result = stream_frames(service, transport, &mut session, &mut inbound, outbound).await;
     metrics_for(&session, transport);
-    let result = result?;
-    if result.is_ok() {
-        send!(
-            service,
-            outbound,
-            ServerMessage::Ended(SessionEnded {
-                frames: session.frames_made(),
-                audio_seconds: session.audio_seconds(),
-            })
-        );
-    }
+    let result = match result? {
+        Ok(ending) => {
+            send!(
+                service,
+                outbound,
+                ServerMessage::Ended(SessionEnded {
+                    frames: session.frames_made(),
+                    audio_seconds: session.audio_seconds(),
+                    reason: ending.reason,
+                })
+            );
+            ending.error.map_or(Ok(()), Err)
+        }
+        Err(e) => Err(e),
+    };
     span.in_scope(|| {
         tracing::info!(
             frames = session.frames_made(),
@@ -770,33 +809,49 @@ async fn stream_frames<S>(
     session: &mut Session,
     inbound: &mut S,
     outbound: &Outbound,
-) -> Result<Result<(), Error>, ClientGone>
+) -> Result<Result<Ending, Error>, ClientGone>
 where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
 {
     let frames_counter = ::metrics::counter!(m::FRAMES_TOTAL, "transport" => transport.label(), "model" => session.model.name.clone());
     let started = tokio::time::Instant::now();
     let mut last_audio = started;
+    // Set when the session is ended for a reason other than the client's end of audio.
+    let mut ending: Option<Ending> = None;
     loop {
         // Only audio keeps a session: updates and empty chunks do not.
         let idle_end = last_audio + service.limits.idle_timeout;
         let session_end = service.limits.max_session.map(|m| started + m);
         let deadline = session_end.map_or(idle_end, |e| e.min(idle_end));
+        // `None`: the input is over. The frames still owed are made and sent, then `ended`.
         let msg = tokio::select! {
             biased;
-            _ = service.draining().cancelled() => None,
+            _ = service.draining().cancelled() => {
+                ending = Some(Ending { reason: EndReason::Draining, error: Some(Error::unavailable(
+                    "the server is shutting down; this session's frames are all sent: connect again (another replica) to go on")) });
+                None
+            }
             msg = tokio::time::timeout_at(deadline, inbound.next()) => match msg {
-                Err(_) if session_end.is_some_and(|e| e <= idle_end) => return Ok(Err(Error::deadline(format!(
-                    "the session reached its maximum length of {} s; start a new one",
-                    service.limits.max_session.unwrap_or_default().as_secs_f64())))),
-                Err(_) => return Ok(Err(Error::deadline(format!(
-                    "no audio for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64())))),
-                Ok(None) => return Err(ClientGone),
+                Err(_) if session_end.is_some_and(|e| e <= idle_end) => {
+                    ending = Some(Ending { reason: EndReason::MaxDuration, error: Some(Error::deadline(format!(
+                        "the session reached its maximum length of {} s; start a new one",
+                        service.limits.max_session.unwrap_or_default().as_secs_f64()))) });
+                    None
+                }
+                Err(_) => {
+                    ending = Some(Ending { reason: EndReason::Idle, error: Some(Error::deadline(format!(
+                        "no audio for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64()))) });
+                    None
+                }
+                // The client finished sending (a half-close, a close frame) without `end`:
+                // it means the same.
+                Ok(None) => None,
                 Ok(Some(m)) => Some(m),
             },
         };
         let arrived = Instant::now();
         match msg {
+            Some(Err(e)) if e.kind == ErrorKind::Cancelled => return Err(ClientGone),
             Some(Err(e)) => return Ok(Err(e)),
             Some(Ok(ClientMessage::Config(_))) => {
                 return Ok(Err(Error::invalid(
@@ -823,7 +878,7 @@ where
                     return Ok(Err(e));
                 }
             }
-            // End of audio, or the server is draining: flush what is owed and end.
+            // End of audio, the input's end, a drain or a time limit: flush what is owed.
             Some(Ok(ClientMessage::End)) | None => session.end(),
         }
         while session.frame_ready() {
@@ -838,7 +893,10 @@ where
         }
         if session.ended {
             debug_assert_eq!(session.frames_made(), session.owed());
-            return Ok(Ok(()));
+            return Ok(Ok(ending.unwrap_or(Ending {
+                reason: EndReason::Completed,
+                error: None,
+            })));
         }
     }
 }

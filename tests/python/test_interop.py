@@ -48,6 +48,7 @@ def test_grpcio_animate_streams_every_frame(server, pb, speech16k):
         assert abs(q.w ** 2 + q.x ** 2 + q.y ** 2 + q.z ** 2 - 1) < 1e-9
         assert len(f.weights) == 46 and all(0 <= w <= 1 for w in f.weights)
     assert responses[-1].ended.frames == len(frames)
+    assert responses[-1].ended.reason == pb[0].END_REASON_COMPLETED
     assert models.default_model == "default"
     assert responses[0].started.look_ahead_ms == 0
 
@@ -162,7 +163,8 @@ def test_websockets_json_session_and_error(server, speech16k):
     assert msgs[0]["type"] == "started" and len(msgs[0]["channels"]) == 46
     frames = [m for m in msgs if m["type"] == "frame"]
     assert len(frames) == owed(n, 16000)
-    assert msgs[-1] == {"type": "ended", "frames": len(frames), "audio_seconds": pytest.approx(n / 16000)}
+    assert msgs[-1] == {"type": "ended", "frames": len(frames), "audio_seconds": pytest.approx(n / 16000),
+                        "reason": "completed"}
     assert code == 1000
 
     async def bad():

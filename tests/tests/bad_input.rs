@@ -565,13 +565,23 @@ async fn time_limits_end_sessions_with_deadline_exceeded_and_cannot_be_gamed() {
             tokio::time::sleep(Duration::from_millis(200)).await;
         }
     });
+    let mut reason = None;
     let status = loop {
         match resp.message().await {
-            Ok(Some(_)) => continue,
+            Ok(Some(m)) => {
+                if let Some(pb::animate_response::Kind::Ended(e)) = m.kind {
+                    reason = Some(e.reason());
+                }
+            }
             Ok(None) => panic!("ended without a status"),
             Err(s) => break s,
         }
     };
+    assert_eq!(
+        reason,
+        Some(pb::EndReason::Idle),
+        "ended, with why, before the status"
+    );
     assert_eq!(status.code(), tonic::Code::DeadlineExceeded);
     assert!(
         status.message().contains("no audio for 1 s"),

@@ -242,3 +242,128 @@ fn sigterm_drains_and_exits_cleanly() {
         std::thread::sleep(Duration::from_millis(50));
     }
 }
+
+/// One second of 16 kHz s16 audio: 30 frames.
+fn one_second() -> Vec<u8> {
+    audio::speech_like(16_000, 1.0, 4).bytes
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_half_close_without_end_is_the_end_of_audio() {
+    use facestream_proto::v1 as pb;
+    let server = TestServer::start(&[]).await.unwrap();
+    let (responses, status) = grpc_raw(
+        server.grpc,
+        vec![
+            config_request(16_000, pb::AudioEncoding::PcmS16le),
+            audio_request(one_second()),
+        ],
+    )
+    .await
+    .unwrap();
+    assert!(status.is_none(), "{status:?}");
+    let frames = responses
+        .iter()
+        .filter(|r| matches!(r.kind, Some(pb::animate_response::Kind::Frame(_))))
+        .count();
+    assert_eq!(frames, 30, "every frame owed");
+    let Some(pb::animate_response::Kind::Ended(e)) = &responses.last().unwrap().kind else {
+        panic!("no ended after a half-close");
+    };
+    assert_eq!(e.reason(), pb::EndReason::Completed);
+    assert_eq!(e.frames, 30);
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drained_session_says_so_on_both_transports() {
+    use facestream_proto::v1 as pb;
+    use futures::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let server = TestServer::start(&[]).await.unwrap();
+    // gRPC: a session that has sent half a second and is waiting for more.
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
+        .await
+        .unwrap();
+    tx.send(audio_request(s16_bytes(&vec![0.1; 8_000])))
+        .await
+        .unwrap();
+    let mut client =
+        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", server.grpc))
+            .await
+            .unwrap();
+    let mut grpc = client
+        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    // WebSocket: the same.
+    let (mut ws, _) = tokio_tungstenite::connect_async(server.ws_target())
+        .await
+        .unwrap();
+    ws.send(Message::text(
+        r#"{"type":"config","sample_rate":16000,"encoding":"pcm_s16le"}"#,
+    ))
+    .await
+    .unwrap();
+    ws.send(Message::binary(s16_bytes(&vec![0.1; 8_000])))
+        .await
+        .unwrap();
+    // Both have their first frames before the drain begins.
+    let first = grpc.message().await.unwrap().unwrap();
+    assert!(matches!(
+        first.kind,
+        Some(pb::animate_response::Kind::Started(_))
+    ));
+    loop {
+        match ws.next().await.unwrap().unwrap() {
+            Message::Text(t) if t.contains("\"frame\"") => break,
+            _ => {}
+        }
+    }
+    let stopping = tokio::spawn(server.stop());
+    let mut frames = 0;
+    let status = loop {
+        match tokio::time::timeout(Duration::from_secs(20), grpc.message())
+            .await
+            .expect("the drained gRPC session ended")
+        {
+            Ok(Some(m)) => match m.kind {
+                Some(pb::animate_response::Kind::Frame(_)) => frames += 1,
+                Some(pb::animate_response::Kind::Ended(e)) => {
+                    assert_eq!(e.reason(), pb::EndReason::Draining);
+                    assert_eq!(e.frames, 15, "half a second's frames, all of them");
+                }
+                _ => {}
+            },
+            Ok(None) => panic!("the stream ended OK: a drain must not look like completion"),
+            Err(s) => break s,
+        }
+    };
+    assert_eq!(frames, 15);
+    assert_eq!(status.code(), tonic::Code::Unavailable, "{status:?}");
+    assert!(status.message().contains("shutting down"), "{status:?}");
+    drop(tx);
+    let mut texts = Vec::new();
+    let close = loop {
+        match tokio::time::timeout(Duration::from_secs(20), ws.next())
+            .await
+            .expect("the drained WebSocket session ended")
+        {
+            Some(Ok(Message::Text(t))) => texts.push(t.to_string()),
+            Some(Ok(Message::Close(f))) => break f.map(|f| u16::from(f.code)),
+            Some(Ok(_)) => {}
+            Some(Err(e)) => panic!("{e}"),
+            None => break None,
+        }
+    };
+    let ended = texts
+        .iter()
+        .find(|t| t.contains("\"ended\""))
+        .expect("ended before the close");
+    assert!(ended.contains("\"reason\":\"draining\""), "{ended}");
+    assert!(texts.last().unwrap().contains("UNAVAILABLE"), "{texts:?}");
+    assert_eq!(close, Some(1001), "going away");
+    stopping.await.unwrap().unwrap();
+}

@@ -1,8 +1,9 @@
 //! Property tests of the session driver, the code both transports share: random configs
 //! (in range and out, odd rates, unknown models, rigs, controls, long strings) followed by
-//! random audio chunks, updates and an optional end. Never a panic: either a clear
-//! INVALID_ARGUMENT before any frame, or `started`, frames with contiguous indices and
-//! weights in range, and `ended` owning exactly the frames the audio was owed.
+//! random audio chunks, updates and an optional end (the input's end means the same).
+//! Never a panic: either a clear INVALID_ARGUMENT before any frame, or `started`, frames
+//! with contiguous indices and weights in range, and `ended` owning exactly the frames the
+//! audio was owed.
 
 use std::sync::Arc;
 
@@ -226,6 +227,7 @@ proptest! {
         });
         let mut frames = 0u64;
         let mut started = false;
+        let mut ended = false;
         for r in &replies {
             match r {
                 Ok(ServerMessage::Started(s)) => {
@@ -241,8 +243,10 @@ proptest! {
                     prop_assert!(f.rotation.iter().all(|x| x.is_finite()));
                 }
                 Ok(ServerMessage::Ended(e)) => {
-                    prop_assert!(end, "ended without end of audio");
+                    // The input's end is the end of audio, `end` or not.
+                    prop_assert_eq!(e.reason, session::EndReason::Completed);
                     prop_assert_eq!(e.frames, frames);
+                    ended = true;
                 }
                 Err(e) => {
                     prop_assert!(
@@ -257,7 +261,8 @@ proptest! {
         if !started {
             prop_assert!(last_is_error, "neither started nor refused: {replies:?}");
             prop_assert_eq!(replies.len(), 1);
-        } else if end && !last_is_error {
+        } else if !last_is_error {
+            prop_assert!(ended, "a session that did not fail ended without `ended`");
             // Every chunk was whole frames, else the session ended with an error.
             let audio: usize = rest
                 .iter()

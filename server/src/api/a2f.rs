@@ -260,7 +260,7 @@ fn encode(msg: &ServerMessage, call: &Mutex<Call>) -> Vec<messages::A2f3dAnimati
                 ..Default::default()
             }))]
         }
-        ServerMessage::Ended(_) => {
+        ServerMessage::Ended(ended) => {
             let mut out = vec![];
             if let Some(rest) = take_audio(call, None) {
                 out.push(part(StreamPart::AnimationData(animation::AnimationData {
@@ -273,14 +273,18 @@ fn encode(msg: &ServerMessage, call: &Mutex<Call>) -> Vec<messages::A2f3dAnimati
                 event_type: messages::EventType::EndOfA2fAudioProcessing as i32,
                 metadata: None,
             })));
-            out.push(status_message(
-                status::status::Code::Success,
-                if emotions {
-                    "done; the emotions sent with the audio were ignored"
-                } else {
-                    "done"
-                },
-            ));
+            // A session ended early (a drain, a time limit) is followed by its error,
+            // which says so; only a completed one is a success.
+            if ended.reason == session::EndReason::Completed {
+                out.push(status_message(
+                    status::status::Code::Success,
+                    if emotions {
+                        "done; the emotions sent with the audio were ignored"
+                    } else {
+                        "done"
+                    },
+                ));
+            }
             out
         }
     }
@@ -339,14 +343,10 @@ impl controller::a2f_controller_service_server::A2fControllerService for A2fApi 
         let key = super::grpc::bearer_key(request.metadata());
         let call = Arc::new(Mutex::new(Call::default()));
         let inbound_call = Arc::clone(&call);
-        let inbound = request
-            .into_inner()
-            .map(move |r| match r {
-                Ok(req) => Some(decode(req, &inbound_call)),
-                Err(status) => super::grpc::inbound_error(&status).map(Err),
-            })
-            .take_while(|m| std::future::ready(m.is_some()))
-            .filter_map(std::future::ready);
+        let inbound = request.into_inner().map(move |r| match r {
+            Ok(req) => decode(req, &inbound_call),
+            Err(status) => Err(super::grpc::inbound_error(&status)),
+        });
         let (tx, rx) = mpsc::channel(64);
         self.tracker.spawn(session::drive(
             Arc::clone(&self.service),

@@ -18,6 +18,7 @@ pub fn grpc_code(kind: ErrorKind) -> tonic::Code {
         ErrorKind::Unavailable => tonic::Code::Unavailable,
         ErrorKind::DeadlineExceeded => tonic::Code::DeadlineExceeded,
         ErrorKind::Internal => tonic::Code::Internal,
+        ErrorKind::Cancelled => tonic::Code::Cancelled,
     }
 }
 
@@ -30,6 +31,8 @@ pub fn http_status(kind: ErrorKind) -> axum::http::StatusCode {
         ErrorKind::Unavailable => S::SERVICE_UNAVAILABLE,
         ErrorKind::DeadlineExceeded => S::REQUEST_TIMEOUT,
         ErrorKind::Internal => S::INTERNAL_SERVER_ERROR,
+        // nginx's "client closed request": never sent, since nobody is left to read it.
+        ErrorKind::Cancelled => S::from_u16(499).expect("499 is a valid status code"),
     }
 }
 
@@ -38,7 +41,18 @@ pub fn http_status(kind: ErrorKind) -> axum::http::StatusCode {
 pub fn ws_close_code(kind: ErrorKind) -> u16 {
     match kind {
         ErrorKind::Internal => 1011,
+        ErrorKind::Cancelled => 1001,
         _ => 4000 + http_status(kind).as_u16(),
+    }
+}
+
+fn end_reason(r: crate::session::EndReason) -> pb::EndReason {
+    use crate::session::EndReason as R;
+    match r {
+        R::Completed => pb::EndReason::Completed,
+        R::Draining => pb::EndReason::Draining,
+        R::Idle => pb::EndReason::Idle,
+        R::MaxDuration => pb::EndReason::MaxDuration,
     }
 }
 
@@ -51,6 +65,7 @@ pub fn code_name(kind: ErrorKind) -> &'static str {
         ErrorKind::Unavailable => "UNAVAILABLE",
         ErrorKind::DeadlineExceeded => "DEADLINE_EXCEEDED",
         ErrorKind::Internal => "INTERNAL",
+        ErrorKind::Cancelled => "CANCELLED",
     }
 }
 
@@ -165,6 +180,7 @@ pub fn response(msg: &ServerMessage, transport: crate::session::Transport) -> pb
         ServerMessage::Ended(e) => Kind::Ended(pb::SessionEnded {
             frames: e.frames,
             audio_seconds: e.audio_seconds,
+            reason: end_reason(e.reason) as i32,
         }),
     };
     pb::AnimateResponse { kind: Some(kind) }

@@ -32,21 +32,21 @@ impl GrpcApi {
 /// A failed request stream, told apart by the status tonic made of it: a message over the
 /// size limit (OUT_OF_RANGE) or one that does not decode (INTERNAL, made from the decoder's
 /// error, so with no transport error under it) is the client's error; any other failure
-/// (a reset, a cancel: a transport error under the status) means the client is gone, and
-/// ends the stream.
-pub(super) fn inbound_error(status: &Status) -> Option<Error> {
+/// (a reset, a cancel: a transport error under the status) means the client is gone
+/// (CANCELLED). A request stream that simply ends is the client's half-close, not this.
+pub(super) fn inbound_error(status: &Status) -> Error {
     use std::error::Error as _;
     let clients_fault = match status.code() {
         tonic::Code::OutOfRange => true,
         tonic::Code::Internal => status.source().is_none(),
         _ => false,
     };
-    clients_fault.then(|| {
-        Error::invalid(format!(
-            "bad request message: {}",
-            crate::error::truncate_to(status.message(), 240)
-        ))
-    })
+    let message = crate::error::truncate_to(status.message(), 240);
+    if clients_fault {
+        Error::invalid(format!("bad request message: {message}"))
+    } else {
+        Error::cancelled(format!("the client's stream failed: {message}"))
+    }
 }
 
 /// The API key of a call's `authorization: Bearer KEY` metadata. A value that is not
@@ -67,14 +67,10 @@ impl FaceAnimation for GrpcApi {
         request: Request<Streaming<pb::AnimateRequest>>,
     ) -> Result<Response<ResponseStream>, Status> {
         let key = bearer_key(request.metadata());
-        let inbound = request
-            .into_inner()
-            .map(|r| match r {
-                Ok(req) => Some(convert::client_message(req)),
-                Err(status) => inbound_error(&status).map(Err),
-            })
-            .take_while(|m| std::future::ready(m.is_some()))
-            .filter_map(std::future::ready);
+        let inbound = request.into_inner().map(|r| match r {
+            Ok(req) => convert::client_message(req),
+            Err(status) => Err(inbound_error(&status)),
+        });
         let (tx, rx) = mpsc::channel(64);
         self.tracker.spawn(session::drive(
             Arc::clone(&self.service),
@@ -119,17 +115,21 @@ mod tests {
 
     #[test]
     fn request_stream_failures_are_told_apart_by_type() {
+        use crate::error::ErrorKind::{Cancelled, InvalidArgument};
         let too_large = Status::out_of_range("decoded message length too large");
-        assert!(inbound_error(&too_large).is_some());
+        assert_eq!(inbound_error(&too_large).kind, InvalidArgument);
         // What tonic's protobuf decoder returns for bytes that do not decode.
         let undecodable = Status::internal("failed to decode Protobuf message");
-        assert!(inbound_error(&undecodable).is_some());
+        assert_eq!(inbound_error(&undecodable).kind, InvalidArgument);
         // Transport failures carry their error under the status: the client is gone.
         let io = Status::from_error(Box::new(std::io::Error::other("connection reset")));
-        assert!(inbound_error(&io).is_none());
-        assert!(inbound_error(&Status::cancelled("the client cancelled")).is_none());
+        assert_eq!(inbound_error(&io).kind, Cancelled);
+        assert_eq!(
+            inbound_error(&Status::cancelled("the client cancelled")).kind,
+            Cancelled
+        );
         let mut internal_with_cause = Status::internal("h2 protocol error");
         internal_with_cause.set_source(std::sync::Arc::new(std::io::Error::other("reset")));
-        assert!(inbound_error(&internal_with_cause).is_none());
+        assert_eq!(inbound_error(&internal_with_cause).kind, Cancelled);
     }
 }

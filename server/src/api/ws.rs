@@ -186,34 +186,35 @@ pub fn frame_json(msg: &ServerMessage) -> serde_json::Value {
             })
         }
         ServerMessage::Ended(e) => {
-            json!({ "type": "ended", "frames": e.frames, "audio_seconds": e.audio_seconds })
+            json!({ "type": "ended", "frames": e.frames, "audio_seconds": e.audio_seconds, "reason": e.reason.name() })
         }
     }
 }
 
-/// What a failed read means for the session: a protocol violation (close 1002), text
-/// that is not UTF-8 (1007) or an oversized message (the session's INVALID_ARGUMENT,
-/// 4400) ends it with an error; anything else means the connection is gone (`None`).
-fn read_error(e: axum::Error, max_message: usize) -> Option<(u16, Error)> {
+/// What a failed read means for the session, and the close code it asks for (0: the
+/// error's own): a protocol violation (1002), text that is not UTF-8 (1007) or an
+/// oversized message (INVALID_ARGUMENT, 4400) ends it with an error; anything else means
+/// the connection is gone (CANCELLED).
+fn read_error(e: axum::Error, max_message: usize) -> (u16, Error) {
     use tungstenite::error::Error as WsError;
     let e = e.into_inner();
-    match e.downcast_ref::<WsError>()? {
-        WsError::Capacity(c) => Some((
+    match e.downcast_ref::<WsError>() {
+        Some(WsError::Capacity(c)) => (
             0,
             Error::invalid(format!("message larger than {max_message} bytes: {c}")),
-        )),
-        WsError::Utf8(detail) => Some((
+        ),
+        Some(WsError::Utf8(detail)) => (
             1007,
             Error::invalid(format!(
                 "a text message is not UTF-8 ({}); audio goes in binary messages",
                 crate::error::truncate(detail)
             )),
-        )),
-        WsError::Protocol(p) => Some((
+        ),
+        Some(WsError::Protocol(p)) => (
             1002,
             Error::invalid(format!("WebSocket protocol violation: {p}")),
-        )),
-        _ => None,
+        ),
+        _ => (0, Error::cancelled(format!("the connection failed: {e}"))),
     }
 }
 
@@ -231,20 +232,28 @@ pub async fn serve_socket(
     let violation = Arc::new(AtomicU16::new(0));
     let seen = Arc::clone(&violation);
     let inbound = stream
-        // A close frame ends the session's input, as the end of a gRPC stream does.
+        // A close frame ends the session's input, as the end of a gRPC stream does: the
+        // driver takes it as the end of audio (though the frames still owed can no longer
+        // reach a client that has closed).
         .take_while(|m| std::future::ready(!matches!(m, Ok(Message::Close(_)))))
         .map(move |m| match m {
             Ok(msg) => decode(msg, &flag),
-            Err(e) => read_error(e, max_message).map(|(code, e)| {
+            Err(e) => {
+                let (code, e) = read_error(e, max_message);
                 seen.store(code, Ordering::SeqCst);
-                Err(e)
-            }),
+                Some(Err(e))
+            }
         })
         .filter_map(std::future::ready);
     let (tx, mut rx) = mpsc::channel(64);
     let driver = session::drive(service, Transport::WebSocket, key, Box::pin(inbound), tx);
     let writer = async move {
+        // A session ended by the drain closes with 1001 ("going away"), after its error.
+        let mut drained = false;
         while let Some(msg) = rx.recv().await {
+            if let Ok(ServerMessage::Ended(e)) = &msg {
+                drained = e.reason == session::EndReason::Draining;
+            }
             let sent = match msg {
                 Ok(m) if protobuf.load(Ordering::SeqCst) => {
                     sink.send(Message::Binary(
@@ -264,6 +273,7 @@ pub async fn serve_socket(
                     let reason: String = e.message.chars().take(120).collect();
                     let close = CloseFrame {
                         code: match violation.load(Ordering::SeqCst) {
+                            0 if drained => 1001,
                             0 => convert::ws_close_code(e.kind),
                             code => code,
                         },

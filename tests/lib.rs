@@ -183,6 +183,18 @@ impl ChildServer {
             .count()
     }
 
+    /// Waits (at most 10 s) until a line containing `text` has been logged.
+    pub async fn wait_for_log(&self, text: &str) {
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while self.logged(text) == 0 {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the server did not log {text:?} within 10 s"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
     /// Sends a signal (`HUP`, `TERM`...) with kill(1).
     pub fn signal(&self, name: &str) {
         let ok = Command::new("kill")

@@ -170,7 +170,9 @@ impl EndReason {
 /// How [`stream_frames`] ended a session whose frames are all sent: the reason, and the
 /// error that follows `ended` for every reason but completion.
 struct Ending {
+    /// What `ended` says.
     reason: EndReason,
+    /// What follows `ended`: none after a completed session.
     error: Option<Error>,
 }
 

@@ -167,11 +167,7 @@ async fn sighup_reloads_the_certificate_and_live_sessions_keep_going() {
     std::fs::copy(&second.server_cert, &cert).unwrap();
     std::fs::copy(&second.server_key, &key).unwrap();
     server.signal("HUP");
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
-    while server.logged("TLS certificate reloaded") == 0 {
-        assert!(std::time::Instant::now() < deadline, "no reload logged");
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
+    server.wait_for_log("TLS certificate reloaded").await;
     assert_all_frames(
         &target,
         &client(args(&target, Some(&second.ca), &short)).await,
@@ -186,14 +182,7 @@ async fn sighup_reloads_the_certificate_and_live_sessions_keep_going() {
     // A broken file is refused and the certificate in force stays.
     std::fs::write(&cert, "not a certificate").unwrap();
     server.signal("HUP");
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
-    while server.logged("TLS certificate not reloaded") == 0 {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no failed reload logged"
-        );
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
+    server.wait_for_log("TLS certificate not reloaded").await;
     assert_all_frames(
         &target,
         &client(args(&target, Some(&second.ca), &short)).await,

@@ -41,9 +41,10 @@ pub struct ConnectionLimits {
     /// Time a new connection has for its TLS handshake (or first byte) and, on HTTP/1,
     /// for each request's headers.
     pub handshake_timeout: Duration,
-    /// HTTP/2 ping interval; a ping unanswered for `keepalive_timeout` closes the
-    /// connection.
+    /// HTTP/2 ping interval: a peer that is gone, or never spoke HTTP/2 past its preface,
+    /// is found by the ping it does not answer.
     pub keepalive_interval: Duration,
+    /// How long a ping may go unanswered before its connection is closed.
     pub keepalive_timeout: Duration,
     /// HTTP/2 streams (gRPC calls) open at once on one connection.
     pub max_streams: u32,
@@ -62,7 +63,10 @@ pub struct TlsFiles {
 
 /// The server's TLS configuration, replaced whole on reload.
 pub struct Tls {
+    /// Reread on every [`Tls::reload`].
     files: TlsFiles,
+    /// What a handshake starting now uses; replaced whole, so a handshake in flight keeps
+    /// the configuration it began with.
     current: RwLock<Arc<rustls::ServerConfig>>,
 }
 
@@ -161,7 +165,9 @@ fn server_config(files: &TlsFiles) -> anyhow::Result<rustls::ServerConfig> {
 /// The place a connection holds under the cap, and its count in the gauge, for as long
 /// as it is open.
 struct Place {
+    /// One of `--max-connections`, given back when the connection closes.
     _permit: OwnedSemaphorePermit,
+    /// The gauge's label.
     listener: &'static str,
 }
 
@@ -171,6 +177,7 @@ impl Drop for Place {
     }
 }
 
+/// The bytes of a connection: as they come, or through TLS.
 enum Stream {
     Plain(TcpStream),
     Tls(Box<tokio_rustls::server::TlsStream<TcpStream>>),
@@ -179,8 +186,10 @@ enum Stream {
 /// A connection that has met the limits, plain or TLS.
 pub struct Conn {
     stream: Stream,
+    /// Both addresses, for tonic's `remote_addr()` (a custom IO must say them itself).
     local: Option<SocketAddr>,
     peer: SocketAddr,
+    /// Held for as long as the connection is open.
     _place: Place,
 }
 
@@ -256,6 +265,7 @@ impl tonic::transport::server::Connected for Conn {
 /// The connections of one listener that met the limits, in the order they did. Ends when
 /// the drain begins.
 pub struct Incoming {
+    /// Fed by the listener's accept loop, which ends (closing it) at the drain.
     rx: mpsc::Receiver<Conn>,
 }
 
@@ -271,6 +281,7 @@ impl futures::Stream for Incoming {
 #[derive(Debug, Clone)]
 pub struct Gate {
     limits: ConnectionLimits,
+    /// `--max-connections` places, shared by every listener.
     places: Arc<Semaphore>,
 }
 

@@ -14,7 +14,7 @@
 //!
 //! Streams share what can be shared. A rubato FFT resampler keeps its filter, its two FFT
 //! plans and its work buffers once per instance, and per channel only the overlap of its
-//! last chunk: 23 KiB per instance at 16 kHz, 1.7 KiB per channel. So a [`ResamplerBank`]
+//! last chunk, a small part of the whole. So a [`ResamplerBank`]
 //! keeps instances of [`GROUP_CHANNELS`] channels per input rate, and each stream leases
 //! one channel of one. Processing a chunk locks that instance for its few microseconds.
 //! Output is bit for bit what a resampler of its own would give. The sinc resampler keeps
@@ -291,12 +291,14 @@ impl SincInterpolator<f32> for SharedSincs {
 /// A stream's own sinc resampler, run as input arrives: its output count per chunk varies
 /// with the fractional position, so what is ready is known only once it is made.
 struct OwnSinc {
+    /// One channel; its interpolator is the rate's shared table.
     sinc: SincFixedIn<f32>,
     /// Output samples of delay to drop, in whole samples.
     delay: usize,
     /// How far past a sample the input must reach before that sample is made, in 44.1 kHz
     /// samples: the filter's half length and rubato's margin.
     reach: f64,
+    /// Input samples per call, fixed for the resampler's life.
     chunk_in: usize,
     /// One chunk's output.
     chunk_out: Vec<f32>,

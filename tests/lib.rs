@@ -437,6 +437,15 @@ pub fn audio_request(pcm: Vec<u8>) -> facestream_proto::v1::AnimateRequest {
     }
 }
 
+/// How many of `responses` are frames.
+pub fn frame_count(responses: &[facestream_proto::v1::AnimateResponse]) -> usize {
+    use facestream_proto::v1::animate_response::Kind;
+    responses
+        .iter()
+        .filter(|r| matches!(r.kind, Some(Kind::Frame(_))))
+        .count()
+}
+
 pub fn end_request() -> facestream_proto::v1::AnimateRequest {
     use facestream_proto::v1 as pb;
     pb::AnimateRequest {

@@ -505,10 +505,7 @@ async fn huge_floats_at_a_resampled_rate_are_clamped_not_a_panic() {
         ];
         let (resp, status) = grpc_raw(server.grpc, reqs).await.unwrap();
         assert!(status.is_none(), "{rate} Hz: {status:?}");
-        let frames = resp
-            .iter()
-            .filter(|r| matches!(r.kind, Some(pb::animate_response::Kind::Frame(_))))
-            .count();
+        let frames = frame_count(&resp);
         assert_eq!(frames, 30, "{rate} Hz: one second, every frame");
         assert!(matches!(
             resp.last().unwrap().kind,

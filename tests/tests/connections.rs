@@ -38,10 +38,7 @@ async fn a_session_works(grpc: SocketAddr) {
     .await
     .unwrap();
     assert!(status.is_none(), "{status:?}");
-    let frames = responses
-        .iter()
-        .filter(|r| matches!(r.kind, Some(pb::animate_response::Kind::Frame(_))))
-        .count();
+    let frames = frame_count(&responses);
     assert_eq!(frames, 15);
 }
 

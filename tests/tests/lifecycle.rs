@@ -262,10 +262,7 @@ async fn a_half_close_without_end_is_the_end_of_audio() {
     .await
     .unwrap();
     assert!(status.is_none(), "{status:?}");
-    let frames = responses
-        .iter()
-        .filter(|r| matches!(r.kind, Some(pb::animate_response::Kind::Frame(_))))
-        .count();
+    let frames = frame_count(&responses);
     assert_eq!(frames, 30, "every frame owed");
     let Some(pb::animate_response::Kind::Ended(e)) = &responses.last().unwrap().kind else {
         panic!("no ended after a half-close");

@@ -50,6 +50,10 @@ impl TestServer {
         if !extra.contains(&"--models") {
             args.extend(["--models", &models]);
         }
+        // Tests stop servers often; the grace a load balancer needs would only wait.
+        if !extra.contains(&"--drain-grace-secs") {
+            args.extend(["--drain-grace-secs", "0"]);
+        }
         args.extend_from_slice(extra);
         let cli = Cli::try_parse_from(&args)?;
         let mut server = facestream_server::Server::build(&cli.serve)?;
@@ -118,7 +122,16 @@ pub struct ChildServer {
 
 impl ChildServer {
     pub fn spawn(extra: &[&str]) -> anyhow::Result<Self> {
-        Self::spawn_with(Command::new(binary("facestream-server")), extra)
+        Self::spawn_with(
+            Command::new(binary("facestream-server")),
+            "127.0.0.1:0",
+            extra,
+        )
+    }
+
+    /// The server with its gRPC listener on `grpc` (a restarted replica's old address).
+    pub fn spawn_at(grpc: &str, extra: &[&str]) -> anyhow::Result<Self> {
+        Self::spawn_with(Command::new(binary("facestream-server")), grpc, extra)
     }
 
     /// The server under `ulimit -n fds`.
@@ -126,12 +139,12 @@ impl ChildServer {
         let mut sh = Command::new("sh");
         sh.args(["-c", &format!("ulimit -n {fds} && exec \"$0\" \"$@\"")])
             .arg(binary("facestream-server"));
-        Self::spawn_with(sh, extra)
+        Self::spawn_with(sh, "127.0.0.1:0", extra)
     }
 
-    fn spawn_with(mut command: Command, extra: &[&str]) -> anyhow::Result<Self> {
+    fn spawn_with(mut command: Command, grpc: &str, extra: &[&str]) -> anyhow::Result<Self> {
         let mut child = command
-            .args(["--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
+            .args(["--grpc-addr", grpc, "--http-addr", "127.0.0.1:0"])
             .args(extra)
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -465,6 +478,7 @@ pub fn client_config(rate: u32) -> facestream_client::conn::ClientConfig {
         arkit52: false,
         protobuf_frames: false,
         api_key: None,
+        resume: None,
     }
 }
 

@@ -1,6 +1,7 @@
 //! One connection to a server, either transport, as channels: [`Outgoing`] audio in,
 //! [`Event`]s out, each stamped with the instant it was received.
 
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -109,6 +110,9 @@ impl std::fmt::Display for Target {
 pub enum Outgoing {
     Audio(Vec<u8>),
     End,
+    /// Drops the connection at once, without ending the stream or closing the socket:
+    /// what a network failure looks like to the server (`--drop-after-secs`).
+    Drop,
 }
 
 /// One received frame.
@@ -134,8 +138,20 @@ pub enum Event {
         /// The model's look-ahead: each frame waits for this much audio past its time.
         look_ahead_ms: f64,
         resampler_delay_ms: f64,
+        /// Continues the session if this connection fails (empty: it cannot).
+        resume_token: String,
+        /// The first frame this stream sends.
+        next_frame: u64,
+        /// Sample frames the session already has: audio goes from there.
+        audio_samples: u64,
     },
     Frame(Frame),
+    /// A drained session's state, to resume it on another replica.
+    Snapshot {
+        data: Vec<u8>,
+        next_frame: u64,
+        audio_samples: u64,
+    },
     Ended {
         frames: u64,
         audio_seconds: f64,
@@ -167,6 +183,17 @@ pub struct ClientConfig {
     pub protobuf_frames: bool,
     /// Sent as `authorization: Bearer …` when set.
     pub api_key: Option<String>,
+    /// Continue an earlier session (set by the session runner on a reconnect).
+    pub resume: Option<ResumeWith>,
+}
+
+/// How a config continues an earlier session.
+#[derive(Debug, Clone)]
+pub struct ResumeWith {
+    pub token: Option<String>,
+    pub snapshot: Option<Vec<u8>>,
+    /// The first frame still needed.
+    pub from_frame: u64,
 }
 
 pub struct Conn {
@@ -198,6 +225,17 @@ fn pb_config(c: &ClientConfig) -> pb::SessionConfig {
         } as i32,
         client_label: "facestream-client".into(),
         output: None,
+        resume_token: c
+            .resume
+            .as_ref()
+            .and_then(|r| r.token.clone())
+            .unwrap_or_default(),
+        resume_snapshot: c
+            .resume
+            .as_ref()
+            .and_then(|r| r.snapshot.clone())
+            .unwrap_or_default(),
+        resume_from_frame: c.resume.as_ref().map_or(0, |r| r.from_frame),
     }
 }
 
@@ -211,6 +249,14 @@ fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
             fps: s.fps,
             look_ahead_ms: s.look_ahead_ms,
             resampler_delay_ms: s.resampler_delay_ms,
+            resume_token: s.resume_token,
+            next_frame: s.next_frame,
+            audio_samples: s.audio_samples,
+        },
+        Kind::Snapshot(s) => Event::Snapshot {
+            data: s.data,
+            next_frame: s.next_frame,
+            audio_samples: s.audio_samples,
         },
         Kind::Frame(f) => {
             let q = f.rotation.unwrap_or_default();
@@ -253,7 +299,20 @@ fn from_json(text: &str) -> anyhow::Result<Event> {
             fps: f64_of("fps"),
             look_ahead_ms: f64_of("look_ahead_ms"),
             resampler_delay_ms: f64_of("resampler_delay_ms"),
+            resume_token: v["resume_token"].as_str().unwrap_or_default().into(),
+            next_frame: v["next_frame"].as_u64().unwrap_or_default(),
+            audio_samples: v["audio_samples"].as_u64().unwrap_or_default(),
         },
+        "snapshot" => {
+            use base64::Engine as _;
+            Event::Snapshot {
+                data: base64::engine::general_purpose::STANDARD
+                    .decode(v["data"].as_str().unwrap_or_default())
+                    .context("snapshot data is not base64")?,
+                next_frame: v["next_frame"].as_u64().unwrap_or_default(),
+                audio_samples: v["audio_samples"].as_u64().unwrap_or_default(),
+            }
+        }
         "frame" => {
             let r = &v["rotation"];
             Event::Frame(Frame {
@@ -289,8 +348,26 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
             if let Some(tls) = tls {
                 endpoint = endpoint.tls_config(tls.tonic_config())?;
             }
+            // Our own connector, the one tonic's would be, but it keeps a handle on the
+            // socket: `Outgoing::Drop` cuts it, as a failing network would.
+            let socket = Arc::new(Mutex::new(None::<std::net::TcpStream>));
+            let kept = Arc::clone(&socket);
+            let connector = tower::service_fn(move |uri: tonic::codegen::http::Uri| {
+                let kept = Arc::clone(&kept);
+                async move {
+                    let host = uri.host().unwrap_or_default().trim_matches(['[', ']']);
+                    let port = uri.port_u16().unwrap_or(GRPC_PORT);
+                    let tcp = tokio::net::TcpStream::connect((host, port)).await?;
+                    tcp.set_nodelay(true)?;
+                    let std = tcp.into_std()?;
+                    *kept.lock().unwrap_or_else(|p| p.into_inner()) = Some(std.try_clone()?);
+                    Ok::<_, std::io::Error>(hyper_util::rt::TokioIo::new(
+                        tokio::net::TcpStream::from_std(std)?,
+                    ))
+                }
+            });
             let channel = endpoint
-                .connect()
+                .connect_with_connector(connector)
                 .await
                 .with_context(|| format!("cannot connect to {target}"))?;
             let mut client = pb::face_animation_client::FaceAnimationClient::new(channel)
@@ -299,6 +376,8 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
             let first = pb::AnimateRequest {
                 kind: Some(pb::animate_request::Kind::Config(pb_config(config))),
             };
+            let dropped = tokio_util::sync::CancellationToken::new();
+            let drop_now = dropped.clone();
             let requests = async_stream(
                 first,
                 move |tx: mpsc::Sender<pb::AnimateRequest>| async move {
@@ -308,6 +387,15 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                                 pb::animate_request::Kind::Audio(pb::AudioChunk { pcm })
                             }
                             Outgoing::End => pb::animate_request::Kind::End(pb::EndOfAudio {}),
+                            Outgoing::Drop => {
+                                if let Some(tcp) =
+                                    socket.lock().unwrap_or_else(|p| p.into_inner()).take()
+                                {
+                                    let _ = tcp.shutdown(std::net::Shutdown::Both);
+                                }
+                                drop_now.cancel();
+                                return;
+                            }
                         };
                         if tx
                             .send(pb::AnimateRequest { kind: Some(kind) })
@@ -335,7 +423,21 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                     }
                 };
                 loop {
-                    let ev = match stream.message().await {
+                    let message = tokio::select! {
+                        m = stream.message() => m,
+                        _ = dropped.cancelled() => {
+                            // The response stream and the channel go with this task: the
+                            // server sees the stream reset.
+                            drop(stream);
+                            drop(client);
+                            let _ = ev_tx.send((Instant::now(), Event::Error {
+                                code: "DROPPED".into(),
+                                message: "the client dropped the connection".into(),
+                            })).await;
+                            return;
+                        }
+                    };
+                    let ev = match message {
                         Ok(Some(r)) => match from_pb(r) {
                             Some(e) => e,
                             None => continue,
@@ -371,27 +473,62 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                     .with_context(|| format!("cannot connect to {target}"))?;
             let (mut sink, mut stream) = socket.split();
             let c = config;
-            let cfg = serde_json::json!({
+            let mut cfg = serde_json::json!({
                 "type": "config", "sample_rate": c.sample_rate, "encoding": if c.float { "pcm_f32le" } else { "pcm_s16le" },
                 "channels": c.channels, "fps": c.fps, "model": c.model, "smoothing": c.smoothing,
                 "rig": if c.arkit52 { "arkit_52" } else { "facewarehouse_46" },
                 "frame_encoding": if c.protobuf_frames { "protobuf" } else { "json" }, "client_label": "facestream-client",
             });
+            if let Some(r) = &c.resume {
+                use base64::Engine as _;
+                cfg["resume_from_frame"] = r.from_frame.into();
+                if let Some(t) = &r.token {
+                    cfg["resume_token"] = t.clone().into();
+                }
+                if let Some(s) = &r.snapshot {
+                    cfg["resume_snapshot"] =
+                        base64::engine::general_purpose::STANDARD.encode(s).into();
+                }
+            }
             sink.send(Message::text(cfg.to_string())).await?;
-            tokio::spawn(async move {
+            let dropped = tokio_util::sync::CancellationToken::new();
+            let drop_now = dropped.clone();
+            let writer = tokio::spawn(async move {
                 while let Some(o) = out_rx.recv().await {
                     let msg = match o {
                         Outgoing::Audio(pcm) => Message::binary(pcm),
                         Outgoing::End => Message::text(r#"{"type":"end"}"#),
+                        Outgoing::Drop => {
+                            drop_now.cancel();
+                            return Some(sink);
+                        }
                     };
                     if sink.send(msg).await.is_err() {
-                        return;
+                        return None;
                     }
                 }
+                None
             });
             tokio::spawn(async move {
                 let mut errored = false;
-                while let Some(msg) = stream.next().await {
+                loop {
+                    let msg = tokio::select! {
+                        m = stream.next() => m,
+                        _ = dropped.cancelled() => {
+                            // Both halves go without a close frame: the TCP connection
+                            // just ends, as when a network fails.
+                            if let Ok(Some(sink)) = writer.await {
+                                // Dropped whole, a socket sends no close frame.
+                                drop(sink.reunite(stream));
+                            }
+                            let _ = ev_tx.send((Instant::now(), Event::Error {
+                                code: "DROPPED".into(),
+                                message: "the client dropped the connection".into(),
+                            })).await;
+                            return;
+                        }
+                    };
+                    let Some(msg) = msg else { break };
                     let now = Instant::now();
                     let ev = match msg {
                         Ok(Message::Text(t)) => match from_json(t.as_str()) {

@@ -63,7 +63,13 @@ pub async fn run(opts: &LoadOptions, audio: &Pcm) -> LoadReport {
         tokio::time::sleep_until((begin + gap * i as u32 + phase).into()).await;
         let live = Arc::clone(&live);
         let audio = Arc::clone(&audio);
-        let o = opts.session.clone();
+        // Sessions take the targets in turn; each goes on to the ones after its own.
+        let mut o = opts.session.clone();
+        let mut all: Vec<_> = std::iter::once(o.target.clone()).chain(o.others).collect();
+        let n = all.len();
+        all.rotate_left(i % n);
+        o.target = all.remove(0);
+        o.others = all;
         tasks.push(tokio::spawn(async move {
             live.started.fetch_add(1, Ordering::Relaxed);
             let r = session::run(&o, &audio, |_| {
@@ -84,8 +90,12 @@ pub async fn run(opts: &LoadOptions, audio: &Pcm) -> LoadReport {
     if let Some(p) = progress {
         p.abort();
     }
+    let targets: Vec<String> = std::iter::once(&opts.session.target)
+        .chain(&opts.session.others)
+        .map(ToString::to_string)
+        .collect();
     summarize(
-        &opts.session.target.to_string(),
+        &targets.join(","),
         opts.sessions,
         &results,
         begin.elapsed().as_secs_f64(),
@@ -126,6 +136,7 @@ pub fn summarize(
             rep.frames_missing += r.missing();
         }
         rep.frames_received += r.indices.len() as u64;
+        rep.reconnects += u64::from(r.reconnects);
         rep.frames_duplicated += r.duplicated();
         rep.frames_out_of_order += r.out_of_order();
         for v in &r.end_to_end {

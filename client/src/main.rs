@@ -26,13 +26,25 @@ struct Cli {
 struct Common {
     /// Server: grpc://HOST:PORT or ws://HOST:PORT/v1/animate; grpcs:// and wss:// for TLS
     /// (checked against the system's roots and --ca-cert; port 443 when none is given).
+    /// Give it again (or comma-separated) for replicas: `load` spreads sessions over
+    /// them, and a drained session resumes on the next.
     #[arg(
         long,
         global = true,
         env = "FACESTREAM_TARGET",
+        value_delimiter = ',',
         default_value = "grpc://127.0.0.1:50051"
     )]
-    target: Target,
+    target: Vec<Target>,
+    /// New connections a session may make to go on after its connection fails (resumed
+    /// by its token) or a drain ends it (resumed from its snapshot on the next --target).
+    /// Audio files only: standard input cannot be sent again.
+    #[arg(long, global = true, default_value_t = 3)]
+    max_reconnects: u32,
+    /// Drop each session's connection once, after this many seconds of audio, as a
+    /// network failure would: to try resuming.
+    #[arg(long, global = true, value_name = "SECONDS")]
+    drop_after_secs: Option<f64>,
     /// Video frames per second to ask for.
     #[arg(long, global = true, default_value_t = 30.0)]
     fps: f64,
@@ -177,6 +189,7 @@ fn client_config(c: &Common, pcm: &Pcm) -> ClientConfig {
         arkit52: c.rig == Some(RigArg::Arkit52),
         protobuf_frames: c.protobuf_frames,
         api_key: c.api_key.clone(),
+        resume: None,
     }
 }
 
@@ -188,14 +201,22 @@ fn load_audio(a: &LoadArgs) -> anyhow::Result<Pcm> {
     Ok(base.looped(a.duration))
 }
 
+/// One session's options from the command line: the first target, the rest to go on to.
+fn session_options(c: &Common, config: ClientConfig, realtime: bool) -> SessionOptions {
+    SessionOptions {
+        target: c.target[0].clone(),
+        others: c.target[1..].to_vec(),
+        config,
+        chunk_ms: c.chunk_ms,
+        realtime,
+        max_reconnects: c.max_reconnects,
+        drop_after: c.drop_after_secs,
+    }
+}
+
 fn load_options(c: &Common, a: &LoadArgs, pcm: &Pcm) -> LoadOptions {
     LoadOptions {
-        session: SessionOptions {
-            target: c.target.clone(),
-            config: client_config(c, pcm),
-            chunk_ms: c.chunk_ms,
-            realtime: true,
-        },
+        session: session_options(c, client_config(c, pcm), true),
         sessions: a.sessions,
         ramp_per_second: a.ramp,
         progress: !a.quiet,
@@ -255,12 +276,7 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
             Some(facestream_client::livelink::LiveLink::start(to, a.subject.clone(), c.fps).await?)
         }
     };
-    let opts = SessionOptions {
-        target: c.target.clone(),
-        config,
-        chunk_ms: c.chunk_ms,
-        realtime: !a.fast,
-    };
+    let opts = session_options(c, config, !a.fast);
     let mut out: Option<Box<dyn Write>> = match &a.output {
         None => None,
         Some(p) if p.as_os_str() == "-" => Some(Box::new(std::io::stdout())),
@@ -317,7 +333,7 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
         eprintln!("warning: {w}");
     }
 
-    let rep = load::summarize(&c.target.to_string(), 1, std::slice::from_ref(&r), 0.0);
+    let rep = load::summarize(&c.target[0].to_string(), 1, std::slice::from_ref(&r), 0.0);
     let mut e2e = report::histogram();
     r.end_to_end
         .iter()
@@ -349,11 +365,17 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
 }
 
 async fn run(mut cli: Cli) -> anyhow::Result<bool> {
-    cli.common.target = cli
-        .common
-        .target
-        .clone()
-        .with_ca_cert(cli.common.ca_cert.as_deref())?;
+    cli.common.target = std::mem::take(&mut cli.common.target)
+        .into_iter()
+        .map(|t| t.with_ca_cert(cli.common.ca_cert.as_deref()))
+        .collect::<anyhow::Result<_>>()?;
+    anyhow::ensure!(!cli.common.target.is_empty(), "--target is empty");
+    if let Some(d) = cli.common.drop_after_secs {
+        anyhow::ensure!(
+            d.is_finite() && d >= 0.0,
+            "--drop-after-secs must be 0 or more"
+        );
+    }
     let c = &cli.common;
     anyhow::ensure!(
         c.chunk_ms > 0.0 && c.chunk_ms <= 10_000.0,

@@ -58,10 +58,13 @@ pub struct LoadReport {
     pub completed: usize,
     pub frames_expected: u64,
     pub frames_received: u64,
+    /// Frames lost: owed for the audio and never received (over every reconnection).
     pub frames_missing: u64,
     pub frames_duplicated: u64,
     pub frames_out_of_order: u64,
     pub frames_per_second: f64,
+    /// New connections sessions made to go on (resumed by token or snapshot).
+    pub reconnects: u64,
     pub wall_seconds: f64,
     /// Client-side: from sending the chunk that completed a frame's window to receiving it.
     pub end_to_end: Percentiles,
@@ -92,6 +95,9 @@ impl LoadReport {
             "frames            {} expected, {} received, {} missing, {} duplicated, {} out of order\n",
             self.frames_expected, self.frames_received, self.frames_missing, self.frames_duplicated, self.frames_out_of_order
         );
+        if self.reconnects > 0 {
+            s += &format!("reconnects        {}\n", self.reconnects);
+        }
         s += &format!(
             "throughput        {:.1} frames/s over {:.1} s\n",
             self.frames_per_second, self.wall_seconds

@@ -7,16 +7,25 @@ use std::time::{Duration, Instant};
 use tokio::time::sleep_until;
 
 use crate::audio::Pcm;
-use crate::conn::{self, ClientConfig, Event, Frame, Outgoing, Target};
+use crate::conn::{self, ClientConfig, Event, Frame, Outgoing, ResumeWith, Target};
 
 #[derive(Debug, Clone)]
 pub struct SessionOptions {
     pub target: Target,
+    /// Where a drained session goes on, in turn after `target` (its snapshot is good on
+    /// any replica with the same --resume-key).
+    pub others: Vec<Target>,
     pub config: ClientConfig,
     /// Audio per chunk, milliseconds.
     pub chunk_ms: f64,
     /// Pace chunks at real time (else send as fast as possible).
     pub realtime: bool,
+    /// Reconnections a session may make after a failed or drained connection (audio
+    /// from a file only: a live stream cannot be sent again).
+    pub max_reconnects: u32,
+    /// Drop the connection once after this many seconds of audio, as a network failure
+    /// would (to try resuming).
+    pub drop_after: Option<f64>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -42,6 +51,8 @@ pub struct SessionResult {
     pub audio_seconds: f64,
     /// Things the user should know that did not fail the session.
     pub warnings: Vec<String>,
+    /// New connections the session made to go on (resumes).
+    pub reconnects: u32,
 }
 
 impl SessionResult {
@@ -120,42 +131,238 @@ pub async fn run(opts: &SessionOptions, pcm: &Pcm, on_frame: impl FnMut(&Frame))
     run_source(opts, Source::Memory(pcm.clone()), on_frame).await
 }
 
+/// How one connection of a session ended.
+enum Outcome {
+    /// The session is over (completed, or failed for good).
+    Over,
+    /// Go on over a new connection.
+    Reconnect { to: usize, resume: ResumeWith },
+}
+
+/// What a session gathers over all its connections.
+struct Gathered {
+    result: SessionResult,
+    /// Frame index, arrival, server latency, in arrival order.
+    received: Vec<(u64, Instant, f64)>,
+    sent: Sent,
+    /// The resampler's delay, seconds.
+    delay: f64,
+    /// The first frame still needed.
+    next_frame: u64,
+    /// When the first connection's audio started: real-time pacing keeps to it.
+    start: Option<Instant>,
+}
+
 /// Streams `source` at the config's rate, channels and encoding, and collects what comes
-/// back; the frames expected are those owed for the audio actually sent.
+/// back; the frames expected are those owed for the audio actually sent. Audio in memory
+/// survives a failed or drained connection: the session reconnects (up to
+/// `opts.max_reconnects` times) and resumes, by its token on the same server after a
+/// failure, by the drain's snapshot on the next target after a drain.
 pub async fn run_source(
     opts: &SessionOptions,
     source: Source,
     mut on_frame: impl FnMut(&Frame),
 ) -> SessionResult {
-    let mut result = SessionResult::default();
-    let conn = match conn::open(&opts.target, &opts.config).await {
-        Ok(c) => c,
-        Err(e) => {
-            result.error = Some(error_chain(&e));
-            return result;
-        }
-    };
-    let conn::Conn { tx, mut rx } = conn;
     let rate = opts.config.sample_rate;
     // Audio in memory is owed its frames whether or not it all got sent (a failed session
     // misses the rest); a stream is owed those of what it delivered.
-    let intended = match &source {
-        Source::Memory(pcm) => Some(pcm.frames()),
-        Source::Reader(_) => None,
+    let (pcm, mut reader) = match source {
+        Source::Memory(pcm) => (Some(pcm), None),
+        Source::Reader(r) => (None, Some(r)),
     };
+    let intended = pcm.as_ref().map(Pcm::frames);
+    let targets: Vec<&Target> = std::iter::once(&opts.target).chain(&opts.others).collect();
+    let mut g = Gathered {
+        result: SessionResult::default(),
+        received: Vec::new(),
+        sent: Sent::default(),
+        delay: 0.0,
+        next_frame: 0,
+        start: None,
+    };
+    let (mut at, mut resume) = (0usize, None::<ResumeWith>);
+    let mut drop_after = opts.drop_after;
+    loop {
+        let source = match (&pcm, reader.take()) {
+            (Some(p), _) => Source::Memory(p.clone()),
+            (None, Some(r)) => Source::Reader(r),
+            (None, None) => break,
+        };
+        let mut config = opts.config.clone();
+        config.resume = resume.take();
+        let outcome = connection(
+            opts,
+            targets[at],
+            &config,
+            source,
+            drop_after.take(),
+            &mut g,
+            &mut on_frame,
+        )
+        .await;
+        match outcome {
+            Outcome::Over => break,
+            Outcome::Reconnect { to, resume: r } => {
+                if g.result.reconnects >= opts.max_reconnects || pcm.is_none() {
+                    break;
+                }
+                g.result.reconnects += 1;
+                g.result.error = None;
+                at = to % targets.len();
+                resume = Some(r);
+            }
+        }
+    }
+    let Gathered {
+        mut result,
+        received,
+        sent,
+        delay,
+        ..
+    } = g;
+    let frame_bytes = opts.config.channels.max(1) as usize * if opts.config.float { 4 } else { 2 };
+    if let Some(e) = sent.read_error {
+        result.error.get_or_insert(e);
+    }
+    if sent.trailing > 0 {
+        result.warnings.push(format!(
+            "the audio ended {} bytes into a sample frame of {frame_bytes} bytes; those bytes were not sent",
+            sent.trailing
+        ));
+    }
+    result.expected = frame_count(intended.unwrap_or(sent.frames), rate, opts.config.fps);
+    result.audio_seconds = sent.frames as f64 / f64::from(rate);
+    let sends = sent.sends;
+    let first_send = sends.first().map(|s| s.1);
+    for (index, at, server) in &received {
+        result.indices.push(*index);
+        result.server_latency.push(*server);
+        let need = samples_needed(
+            *index,
+            rate,
+            opts.config.fps,
+            result.look_ahead_ms / 1000.0,
+            delay,
+        )
+        .min(intended.unwrap_or(sent.frames));
+        // The chunk whose end first covers `need` completed this frame's window.
+        let pos = sends.partition_point(|(end, _)| *end < need);
+        if let Some((_, sent_at)) = sends.get(pos) {
+            result
+                .end_to_end
+                .push(at.saturating_duration_since(*sent_at).as_secs_f64());
+        }
+    }
+    if let (Some(first), Some((_, at, _))) = (first_send, received.first()) {
+        result.first_frame = Some(at.saturating_duration_since(first).as_secs_f64());
+    }
+    result
+}
+
+/// Error codes that mean the connection failed rather than the session: worth a resume
+/// by token.
+fn connection_failed(code: &str) -> bool {
+    matches!(
+        code,
+        "DROPPED" | "TRANSPORT" | "Unknown" | "Cancelled" | "Unavailable" | "close 1006"
+    )
+}
+
+/// A resume by token can reach the server before it has seen the old connection fail;
+/// this many tries, `RETRY_GAP` apart, give it time.
+const TOKEN_TRIES: u32 = 10;
+const RETRY_GAP: Duration = Duration::from_millis(200);
+
+/// One connection: open it (retrying a token the server does not know yet), send the
+/// audio from where the server has it, and gather what comes back.
+async fn connection(
+    opts: &SessionOptions,
+    target: &Target,
+    config: &ClientConfig,
+    source: Source,
+    drop_after: Option<f64>,
+    g: &mut Gathered,
+    on_frame: &mut impl FnMut(&Frame),
+) -> Outcome {
+    let rate = opts.config.sample_rate;
+    let mut tries = 0;
+    let (conn, started) = loop {
+        tries += 1;
+        let mut conn = match conn::open(target, config).await {
+            Ok(c) => c,
+            Err(e) if config.resume.is_some() && tries < TOKEN_TRIES => {
+                let _ = e;
+                tokio::time::sleep(RETRY_GAP).await;
+                continue;
+            }
+            Err(e) => {
+                g.result.error = Some(error_chain(&e));
+                return Outcome::Over;
+            }
+        };
+        // Audio goes once the server has said where the session stands.
+        match conn.rx.recv().await {
+            Some((_, ev @ Event::Started { .. })) => break (conn, ev),
+            Some((_, Event::Error { code, message })) => {
+                let early = config.resume.as_ref().is_some_and(|r| r.token.is_some())
+                    && message.contains("not known here");
+                if early && tries < TOKEN_TRIES {
+                    tokio::time::sleep(RETRY_GAP).await;
+                    continue;
+                }
+                g.result.refused = refused_code(&code) && g.received.is_empty();
+                g.result.error = Some(format!("{code}: {message}"));
+                return Outcome::Over;
+            }
+            _ => {
+                g.result.error = Some("connection closed before the session started".into());
+                return Outcome::Over;
+            }
+        }
+    };
+    let conn::Conn { tx, mut rx } = conn;
+    let mut token = String::new();
+    let mut offset = 0;
+    if let Event::Started {
+        session_id,
+        channels,
+        look_ahead_ms,
+        resampler_delay_ms,
+        resume_token,
+        audio_samples,
+        ..
+    } = started
+    {
+        g.result.session_id.get_or_insert(session_id);
+        g.result.channels = channels;
+        g.result.look_ahead_ms = look_ahead_ms;
+        g.delay = resampler_delay_ms / 1000.0;
+        token = resume_token;
+        offset = audio_samples;
+    }
     let frame_bytes = opts.config.channels.max(1) as usize * if opts.config.float { 4 } else { 2 };
     let chunk_frames = ((opts.chunk_ms / 1000.0 * f64::from(rate)).round() as usize).max(1);
     let chunk_bytes = chunk_frames * frame_bytes;
     let realtime = opts.realtime;
-    let chunk_dur = Duration::from_secs_f64(chunk_frames as f64 / f64::from(rate));
+    let start = *g.start.get_or_insert_with(Instant::now);
+    let per_sample = 1.0 / f64::from(rate);
+    // What was sent past the server's point is sent again.
+    g.sent.sends.retain(|(end, _)| *end <= offset);
+    g.sent.frames = offset;
+    let already = std::mem::take(&mut g.sent);
     let sender = tokio::spawn(async move {
-        let mut sent = Sent::default();
+        let mut sent = already;
         match source {
             Source::Memory(pcm) => {
-                let start = Instant::now();
-                for (k, c) in pcm.bytes.chunks(chunk_bytes).enumerate() {
+                let from = (offset as usize * frame_bytes).min(pcm.bytes.len());
+                for c in pcm.bytes[from..].chunks(chunk_bytes) {
                     if realtime {
-                        sleep_until((start + chunk_dur * k as u32).into()).await;
+                        let due = start + Duration::from_secs_f64(sent.frames as f64 * per_sample);
+                        sleep_until(due.into()).await;
+                    }
+                    if drop_after.is_some_and(|d| sent.frames as f64 * per_sample >= d) {
+                        let _ = tx.send(Outgoing::Drop).await;
+                        return sent;
                     }
                     sent.frames += (c.len() / frame_bytes) as u64;
                     sent.sends.push((sent.frames, Instant::now()));
@@ -204,95 +411,98 @@ pub async fn run_source(
         let _ = tx.send(Outgoing::End).await;
         sent
     });
-    let mut received: Vec<(u64, Instant, f64)> = Vec::new();
-    let mut delay = 0.0;
+    let mut snapshot: Option<(Vec<u8>, u64)> = None;
+    let mut drained = false;
+    let mut outcome = Outcome::Over;
     while let Some((at, ev)) = rx.recv().await {
         match ev {
-            Event::Started {
-                session_id,
-                channels,
-                look_ahead_ms,
-                resampler_delay_ms,
-                ..
-            } => {
-                result.session_id = Some(session_id);
-                result.channels = channels;
-                result.look_ahead_ms = look_ahead_ms;
-                delay = resampler_delay_ms / 1000.0;
-            }
+            Event::Started { .. } => {}
             Event::Frame(f) => {
                 on_frame(&f);
-                received.push((f.index, at, f.server_latency));
+                g.next_frame = g.next_frame.max(f.index + 1);
+                g.received.push((f.index, at, f.server_latency));
             }
+            Event::Snapshot {
+                data, next_frame, ..
+            } => snapshot = Some((data, next_frame)),
             Event::Ended {
                 frames,
                 audio_seconds,
                 reason,
             } => {
-                result.ended = Some((frames, audio_seconds));
+                g.result.ended = Some((frames, audio_seconds));
                 if reason == "completed" {
                     break;
                 }
+                drained = reason == "draining";
                 // Every frame the server owed came, but the session was cut short: the
                 // error that follows says why (this stands if none comes).
-                result.error = Some(format!(
+                g.result.error = Some(format!(
                     "the server ended the session early ({reason}) after {audio_seconds:.2} s of audio"
                 ));
             }
             Event::Error { code, message } => {
-                result.refused = refused_code(&code) && received.is_empty();
-                result.error = Some(format!("{code}: {message}"));
+                g.result.refused = refused_code(&code) && g.received.is_empty();
+                g.result.error = Some(format!("{code}: {message}"));
+                if let (true, Some((data, from_frame))) = (drained, snapshot.take()) {
+                    outcome = Outcome::Reconnect {
+                        to: opts_index(opts, target) + 1,
+                        resume: ResumeWith {
+                            token: None,
+                            snapshot: Some(data),
+                            from_frame,
+                        },
+                    };
+                } else if !drained && !token.is_empty() && connection_failed(&code) {
+                    outcome = Outcome::Reconnect {
+                        to: opts_index(opts, target),
+                        resume: ResumeWith {
+                            token: Some(token.clone()),
+                            snapshot: None,
+                            from_frame: g.next_frame,
+                        },
+                    };
+                }
                 break;
             }
             Event::Closed => {
-                if result.ended.is_none() {
-                    result.error = Some("connection closed before the session ended".into());
+                if g.result.ended.is_none() {
+                    g.result.error = Some("connection closed before the session ended".into());
+                    if !token.is_empty() {
+                        outcome = Outcome::Reconnect {
+                            to: opts_index(opts, target),
+                            resume: ResumeWith {
+                                token: Some(token.clone()),
+                                snapshot: None,
+                                from_frame: g.next_frame,
+                            },
+                        };
+                    }
                 }
                 break;
             }
         }
     }
     drop(rx);
-    if result.error.is_some() {
+    if g.result.error.is_some() {
         sender.abort();
     }
-    let sent = sender.await.unwrap_or_default();
-    if let Some(e) = sent.read_error {
-        result.error.get_or_insert(e);
+    g.sent = sender.await.unwrap_or_default();
+    if matches!(outcome, Outcome::Reconnect { .. }) {
+        g.result.ended = None;
     }
-    if sent.trailing > 0 {
-        result.warnings.push(format!(
-            "the audio ended {} bytes into a sample frame of {frame_bytes} bytes; those bytes were not sent",
-            sent.trailing
-        ));
+    outcome
+}
+
+/// Where `target` is in the session's list (the first, then `others`).
+fn opts_index(opts: &SessionOptions, target: &Target) -> usize {
+    if *target == opts.target {
+        return 0;
     }
-    result.expected = frame_count(intended.unwrap_or(sent.frames), rate, opts.config.fps);
-    result.audio_seconds = sent.frames as f64 / f64::from(rate);
-    let sends = sent.sends;
-    let first_send = sends.first().map(|s| s.1);
-    for (index, at, server) in &received {
-        result.indices.push(*index);
-        result.server_latency.push(*server);
-        let need = samples_needed(
-            *index,
-            rate,
-            opts.config.fps,
-            result.look_ahead_ms / 1000.0,
-            delay,
-        )
-        .min(intended.unwrap_or(sent.frames));
-        // The chunk whose end first covers `need` completed this frame's window.
-        let pos = sends.partition_point(|(end, _)| *end < need);
-        if let Some((_, sent_at)) = sends.get(pos) {
-            result
-                .end_to_end
-                .push(at.saturating_duration_since(*sent_at).as_secs_f64());
-        }
-    }
-    if let (Some(first), Some((_, at, _))) = (first_send, received.first()) {
-        result.first_frame = Some(at.saturating_duration_since(first).as_secs_f64());
-    }
-    result
+    opts.others
+        .iter()
+        .position(|t| t == target)
+        .map_or(0, |i| i + 1)
 }
 
 /// `e` and its causes on one line, leaving out a cause its parent already quotes (tonic

@@ -57,6 +57,7 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
         idle_timeout: Duration::from_secs(3600),
         send_timeout: Duration::from_secs(3600),
         max_session: None,
+        resume_window: Duration::ZERO,
     };
     let service = Service::new(engine.handle(), default, limits);
 
@@ -74,6 +75,7 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
         smoothing: args.smoothing,
         output: Default::default(),
         client_label: "animate".into(),
+        resume: None,
     })];
     for c in samples.chunks(chunk) {
         let bytes: Vec<u8> = c.iter().flat_map(|s| s.to_le_bytes()).collect();
@@ -149,6 +151,8 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
                     );
                 }
             }
+            // A file session never drains: there is no snapshot to write.
+            ServerMessage::Snapshot(_) => {}
             ServerMessage::Ended(e) => {
                 if format == OutputFormat::Json {
                     writeln!(out, "\n]}}")?;

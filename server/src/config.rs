@@ -50,6 +50,11 @@ pub struct ServeConfig {
     /// the server is open to anyone who can reach it.
     #[arg(long, env = "FACESTREAM_API_KEYS_FILE")]
     pub api_keys_file: Option<PathBuf>,
+    /// Secret shared by the replicas (at least 16 bytes) that seals the state snapshots
+    /// drained sessions get, so any replica with it can resume them. Without it, drained
+    /// sessions get no snapshot and flush their last frames instead.
+    #[arg(long, env = "FACESTREAM_RESUME_KEY", hide_env_values = true)]
+    pub resume_key: Option<String>,
     /// Serve `/metrics` on this address instead of the HTTP address (keep it off the
     /// public port).
     #[arg(long, env = "FACESTREAM_METRICS_ADDR")]
@@ -221,9 +226,20 @@ pub struct LimitsConfig {
     /// Longest a session may last (default: no limit).
     #[arg(long, env = "FACESTREAM_MAX_SESSION_SECS")]
     pub max_session_secs: Option<f64>,
-    /// Seconds live sessions get to flush and end at shutdown.
+    /// Seconds after SIGTERM that live sessions may go on streaming; then each is ended
+    /// with reason draining (with a state snapshot under --resume-key) and the server
+    /// exits.
     #[arg(long, env = "FACESTREAM_SHUTDOWN_TIMEOUT_SECS", default_value_t = 10.0)]
     pub shutdown_timeout_secs: f64,
+    /// Seconds after SIGTERM that the listeners stay open, answering /readyz and health
+    /// with "not serving" and new sessions with UNAVAILABLE, so a load balancer sees
+    /// the pod leave before its connections are refused. 0: close them at once.
+    #[arg(long, env = "FACESTREAM_DRAIN_GRACE_SECS", default_value_t = 5.0)]
+    pub drain_grace_secs: f64,
+    /// Seconds a session whose connection failed is kept for its client to resume with
+    /// SessionStarted.resume_token, and how old a state snapshot may be. 0: no resuming.
+    #[arg(long, env = "FACESTREAM_RESUME_WINDOW_SECS", default_value_t = 30.0)]
+    pub resume_window_secs: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -6,7 +6,9 @@
 //!   (WebSocket `/v1/animate`, `/healthz`, `/readyz`, `/v1/models`, `/metrics`). Thin:
 //!   decode, call the session driver, encode, map errors.
 //! - [`session`]: one client's session and the driver both transports share: config
-//!   validation, the audio clock, frame readiness, end-of-audio flushing.
+//!   validation, the audio clock, frame readiness, end-of-audio flushing, resuming.
+//! - [`resume`]: the sealed state snapshot and the sessions kept after a dropped
+//!   connection, by resume token.
 //! - [`engine`]: inference worker threads, the batching policy, the queue handle.
 //! - [`model`]: manifests, model folders, the `Backend` trait and its tract implementation.
 //! - [`dsp`]: PCM decoding, resampling, the column STFT, frame timing.
@@ -33,6 +35,7 @@ pub mod engine;
 pub mod error;
 pub mod metrics;
 pub mod model;
+pub mod resume;
 pub mod rig;
 pub mod service;
 pub mod session;
@@ -158,7 +161,16 @@ pub fn limits(l: &LimitsConfig) -> anyhow::Result<Limits> {
             .max_session_secs
             .map(|v| seconds("max-session-secs", v))
             .transpose()?,
+        resume_window: non_negative_seconds("resume-window-secs", l.resume_window_secs)?,
     })
+}
+
+fn non_negative_seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
+    anyhow::ensure!(
+        v.is_finite() && v >= 0.0,
+        "--{name} must be 0 or a positive number of seconds, not {v}"
+    );
+    Ok(Duration::from_secs_f64(v))
 }
 
 pub fn connection_limits(c: &ConnectionConfig) -> anyhow::Result<ConnectionLimits> {
@@ -212,7 +224,10 @@ pub struct Server {
     gate: Gate,
     /// TLS for the gRPC, HTTP and A2F listeners, reloadable.
     tls: Option<Arc<Tls>>,
+    /// From SIGTERM to the end of live sessions.
     shutdown_timeout: Duration,
+    /// From SIGTERM to the listeners' close.
+    drain_grace: Duration,
 }
 
 impl std::fmt::Debug for Server {
@@ -230,6 +245,11 @@ impl Server {
         let default = default_model_index(&models, config.models.default_model.as_deref())?;
         let engine = Engine::start(models, engine_options(&config.engine)?)?;
         let limits = limits(&config.limits)?;
+        let resume_key = config
+            .resume_key
+            .as_deref()
+            .map(|k| resume::ResumeKey::new(k.as_bytes()).map_err(anyhow::Error::msg))
+            .transpose()?;
         let service = match &config.api_keys_file {
             Some(path) => {
                 let text = std::fs::read_to_string(path)
@@ -245,6 +265,13 @@ impl Server {
                 );
                 Service::new(engine.handle(), default, limits)
             }
+        };
+        let service = match resume_key {
+            Some(key) => {
+                tracing::info!("--resume-key set: drained sessions get a state snapshot");
+                Service::with_resume_key(service, key)
+            }
+            None => service,
         };
         Ok(Self {
             service,
@@ -263,6 +290,7 @@ impl Server {
                 "shutdown-timeout-secs",
                 config.limits.shutdown_timeout_secs,
             )?,
+            drain_grace: non_negative_seconds("drain-grace-secs", config.limits.drain_grace_secs)?,
         })
     }
 
@@ -288,8 +316,9 @@ impl Server {
     }
 
     /// Serves until `shutdown` completes, then drains in order: readiness goes false and
-    /// new sessions are refused, live sessions flush and end, their tasks are awaited
-    /// under the shutdown timeout, and the engine stops.
+    /// new sessions are refused (UNAVAILABLE) while the listeners stay open for the drain
+    /// grace; live sessions go on until they end or the shutdown timeout ends them
+    /// (reason draining, with a snapshot under `--resume-key`); then the engine stops.
     pub async fn run(
         mut self,
         grpc: TcpListener,
@@ -315,7 +344,7 @@ impl Server {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1alpha()
             .context("building the reflection service")?;
-        let max_message = self.service.limits.max_chunk_bytes + (64 << 10);
+        let max_message = self.service.limits.max_message_bytes();
         let animation = FaceAnimationServer::new(api::grpc::GrpcApi::new(
             Arc::clone(&service),
             tracker.clone(),
@@ -329,13 +358,23 @@ impl Server {
             .max_decoding_message_size(max_message)
         };
 
+        // Shutdown in three steps: readiness false and new sessions refused at once; the
+        // listeners close after the drain grace; live sessions end at the shutdown
+        // timeout, unless they have ended before.
         let drain = service.draining().clone();
+        let close = tokio_util::sync::CancellationToken::new();
         let drain_trigger = {
             let service = Arc::clone(&service);
             let health = health.clone();
+            let close = close.clone();
+            let (grace, timeout) = (self.drain_grace, self.shutdown_timeout);
             async move {
                 shutdown.await;
-                tracing::info!("shutdown requested: draining");
+                tracing::info!(
+                    grace_secs = grace.as_secs_f64(),
+                    timeout_secs = timeout.as_secs_f64(),
+                    "shutdown requested: not ready, refusing new sessions"
+                );
                 health
                     .set_not_serving::<FaceAnimationServer<api::grpc::GrpcApi>>()
                     .await;
@@ -343,7 +382,19 @@ impl Server {
                 health
                     .set_service_status("", tonic_health::ServingStatus::NotServing)
                     .await;
-                service.start_drain();
+                service.stop_admitting();
+                let ending = {
+                    let service = Arc::clone(&service);
+                    async move {
+                        tokio::time::sleep(timeout).await;
+                        tracing::info!("shutdown timeout: ending live sessions (draining)");
+                        service.start_drain();
+                    }
+                };
+                tokio::spawn(ending);
+                tokio::time::sleep(grace).await;
+                tracing::info!("drain grace over: listeners closed");
+                close.cancel();
             }
         };
         tokio::spawn(drain_trigger);
@@ -363,10 +414,10 @@ impl Server {
             .add_service(a2f())
             .serve_with_incoming_shutdown(
                 self.gate
-                    .accept(grpc, "grpc", self.tls.clone(), drain.clone()),
+                    .accept(grpc, "grpc", self.tls.clone(), close.clone()),
                 {
-                    let drain = drain.clone();
-                    async move { drain.cancelled().await }
+                    let close = close.clone();
+                    async move { close.cancelled().await }
                 },
             );
         let a2f_server = self.a2f.take().map(|listener| {
@@ -375,10 +426,10 @@ impl Server {
                 .add_service(a2f())
                 .serve_with_incoming_shutdown(
                     self.gate
-                        .accept(listener, "a2f", self.tls.clone(), drain.clone()),
+                        .accept(listener, "a2f", self.tls.clone(), close.clone()),
                     {
-                        let drain = drain.clone();
-                        async move { drain.cancelled().await }
+                        let close = close.clone();
+                        async move { close.cancelled().await }
                     },
                 )
         });
@@ -390,20 +441,20 @@ impl Server {
         );
         let metrics_server = self.metrics_listener.take().map(|l| {
             api::listen::serve_http(
-                self.gate.accept(l, "metrics", None, drain.clone()),
+                self.gate.accept(l, "metrics", None, close.clone()),
                 api::http::metrics_router(self.metrics.clone()),
                 &limits,
-                drain.clone(),
+                close.clone(),
             )
         });
         let http_server = api::listen::serve_http(
             self.gate
-                .accept(http, "http", self.tls.clone(), drain.clone()),
+                .accept(http, "http", self.tls.clone(), close.clone()),
             app,
             &limits,
-            drain.clone(),
+            close.clone(),
         );
-        let grace = self.shutdown_timeout;
+        let grace = ENDING_GRACE;
         let (g, h, a, _) = tokio::join!(
             bounded(grpc_server, drain.clone(), grace),
             bounded(http_server, drain.clone(), grace),
@@ -446,7 +497,12 @@ impl Server {
     }
 }
 
-/// Runs `fut` to completion, or until `grace` after the drain began, whichever is first.
+/// How long sessions ended by the drain get to send their last frames, snapshot and
+/// `ended` before the server stops.
+const ENDING_GRACE: Duration = Duration::from_secs(5);
+
+/// Runs `fut` to completion, or until `grace` after live sessions were ended, whichever
+/// is first.
 async fn bounded<F: Future>(
     fut: F,
     drain: tokio_util::sync::CancellationToken,

@@ -24,6 +24,9 @@ pub const ERRORS_TOTAL: &str = "facestream_errors_total";
 pub const CONNECTIONS: &str = "facestream_connections";
 pub const CONNECTIONS_REFUSED_TOTAL: &str = "facestream_connections_refused_total";
 pub const ACCEPT_ERRORS_TOTAL: &str = "facestream_accept_errors_total";
+pub const RESUMES_TOTAL: &str = "facestream_resumes_total";
+pub const PARKED_SESSIONS: &str = "facestream_parked_sessions";
+pub const SNAPSHOTS_TOTAL: &str = "facestream_snapshots_total";
 
 const LATENCY_BUCKETS: &[f64] = &[
     0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0,
@@ -98,6 +101,18 @@ fn describe() {
     describe_counter!(
         ACCEPT_ERRORS_TOTAL,
         "Failed accepts (out of file descriptors or memory), by listener; each backs off up to 1 s"
+    );
+    describe_counter!(
+        RESUMES_TOTAL,
+        "Resume requests (a config with resume_token or resume_snapshot), by outcome (resumed, refused)"
+    );
+    describe_gauge!(
+        PARKED_SESSIONS,
+        "Sessions whose connection failed, kept for --resume-window-secs to be resumed by token"
+    );
+    describe_counter!(
+        SNAPSHOTS_TOTAL,
+        "State snapshots sent to drained sessions (with --resume-key)"
     );
 }
 

@@ -252,6 +252,44 @@ pub struct OutputControls {
 }
 
 impl OutputControls {
+    /// Multipliers and offsets by output channel, and whether weights are clamped.
+    pub fn parts(&self) -> (&[f32], &[f32], bool) {
+        (&self.multipliers, &self.offsets, self.clamp)
+    }
+
+    /// Controls of `channels` outputs from [`Self::parts`], checked as a request is.
+    pub fn from_parts(
+        channels: usize,
+        multipliers: Vec<f32>,
+        offsets: Vec<f32>,
+        clamp: bool,
+    ) -> Result<Self, String> {
+        if multipliers.len() != channels || offsets.len() != channels {
+            return Err(format!(
+                "output controls for {} and {} channels; the rig has {channels}",
+                multipliers.len(),
+                offsets.len()
+            ));
+        }
+        let in_range = multipliers
+            .iter()
+            .all(|m| (0.0..=MAX_MULTIPLIER).contains(m))
+            && offsets
+                .iter()
+                .all(|o| (-MAX_OFFSET..=MAX_OFFSET).contains(o));
+        if !in_range {
+            return Err("output controls out of range".into());
+        }
+        let identity =
+            clamp && multipliers.iter().all(|&m| m == 1.0) && offsets.iter().all(|&o| o == 0.0);
+        Ok(Self {
+            multipliers,
+            offsets,
+            clamp,
+            identity,
+        })
+    }
+
     /// No change: multipliers 1, offsets 0, clamped.
     pub fn identity(channels: usize) -> Self {
         Self {

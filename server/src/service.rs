@@ -15,6 +15,8 @@ use crate::dsp::resample::ResamplerBank;
 use crate::engine::EngineHandle;
 use crate::error::Error;
 use crate::model::Model;
+use crate::resume::{Parked, ResumeKey};
+use crate::session::ParkedSession;
 
 /// Per-session limits, from the config.
 #[derive(Debug, Clone)]
@@ -32,6 +34,19 @@ pub struct Limits {
     pub send_timeout: Duration,
     /// Longest a session may last.
     pub max_session: Option<Duration>,
+    /// How long a session whose connection failed waits for its client to resume it,
+    /// and how old a snapshot may be; zero turns resuming off.
+    pub resume_window: Duration,
+}
+
+impl Limits {
+    /// Largest message a transport reads: room above the chunk limit so an oversized
+    /// chunk gets the session's own clear error, and room for a config carrying a
+    /// snapshot (base64 on WebSocket).
+    pub fn max_message_bytes(&self) -> usize {
+        let snapshot = crate::resume::MAX_SNAPSHOT_BYTES / 3 * 4 + 4;
+        self.max_chunk_bytes.max(snapshot) + (64 << 10)
+    }
 }
 
 pub struct Service {
@@ -40,8 +55,16 @@ pub struct Service {
     pub limits: Limits,
     permits: Arc<Semaphore>,
     ready: AtomicBool,
-    /// Fired at shutdown: new sessions are refused, live ones flush and end.
+    /// Fired when shutdown begins: readiness goes false and new sessions are refused;
+    /// live ones go on.
+    stopping: CancellationToken,
+    /// Fired when live sessions must end (the shutdown timeout): each sends what it
+    /// owes, a snapshot when it can resume elsewhere, and `ended` (draining).
     drain: CancellationToken,
+    /// Sessions whose connection failed, waiting to be resumed by token.
+    parked: Parked<ParkedSession>,
+    /// Seals drained sessions' snapshots and opens presented ones; `None`: no snapshots.
+    resume_key: Option<ResumeKey>,
     /// Sessions at the same input rate share resampler instances (a channel each).
     resamplers: ResamplerBank,
     /// The API keys sessions need; `None`: the server is open. Swapped whole on reload.
@@ -81,12 +104,15 @@ impl std::fmt::Debug for Service {
 impl Service {
     pub fn new(engine: EngineHandle, default_model: usize, limits: Limits) -> Arc<Self> {
         Arc::new(Self {
+            parked: Parked::new(limits.resume_window, limits.max_sessions),
             permits: Arc::new(Semaphore::new(limits.max_sessions)),
             engine,
             default_model,
             limits,
             ready: AtomicBool::new(true),
+            stopping: CancellationToken::new(),
             drain: CancellationToken::new(),
+            resume_key: None,
             resamplers: ResamplerBank::new(),
             keys: RwLock::new(None),
             keys_file: None,
@@ -108,6 +134,23 @@ impl Service {
         s.keys = RwLock::new(Some(Arc::new(keys)));
         s.keys_file = Some(file);
         Arc::new(s)
+    }
+
+    /// The same, sealing snapshots with `key` (`--resume-key`).
+    pub fn with_resume_key(service: Arc<Self>, key: ResumeKey) -> Arc<Self> {
+        let mut s = Arc::into_inner(service).expect("set before the service is shared");
+        s.resume_key = Some(key);
+        Arc::new(s)
+    }
+
+    /// The replicas' snapshot key, when snapshots are on.
+    pub fn resume_key(&self) -> Option<&ResumeKey> {
+        self.resume_key.as_ref()
+    }
+
+    /// Sessions waiting to be resumed by token.
+    pub fn parked(&self) -> &Parked<ParkedSession> {
+        &self.parked
     }
 
     /// Whether sessions need a key.
@@ -209,13 +252,13 @@ impl Service {
 
     pub fn is_ready(&self) -> bool {
         self.ready.load(Ordering::SeqCst)
-            && !self.drain.is_cancelled()
+            && !self.stopping.is_cancelled()
             && self.engine.live_workers() > 0
     }
 
     /// A place for one more session, or why there is none.
     pub fn admit(&self) -> Result<OwnedSemaphorePermit, Error> {
-        if self.drain.is_cancelled() {
+        if self.stopping.is_cancelled() {
             return Err(Error::unavailable(
                 "the server is shutting down; connect to another instance",
             ));
@@ -228,13 +271,25 @@ impl Service {
         })
     }
 
+    /// Fires when live sessions must end.
     pub fn draining(&self) -> &CancellationToken {
         &self.drain
     }
 
-    /// Readiness goes false and sessions start to flush.
-    pub fn start_drain(&self) {
+    /// Fires when shutdown begins.
+    pub fn stopping(&self) -> &CancellationToken {
+        &self.stopping
+    }
+
+    /// Readiness goes false and new sessions are refused; live ones go on.
+    pub fn stop_admitting(&self) {
         self.ready.store(false, Ordering::SeqCst);
+        self.stopping.cancel();
+    }
+
+    /// Live sessions end now (with the refusal of new ones, if that had not begun).
+    pub fn start_drain(&self) {
+        self.stop_admitting();
         self.drain.cancel();
     }
 }

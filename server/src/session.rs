@@ -10,6 +10,7 @@
 //! the input has passed `t / fps` (frames are owed for `ceil(D * fps)`) and the 44.1 kHz
 //! signal reaches the window's end. No frame waits for later audio than that.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -28,6 +29,7 @@ use crate::engine::Step;
 use crate::error::{Error, ErrorKind};
 use crate::metrics as m;
 use crate::model::Model;
+use crate::resume::{self, Reader, SnapshotError, Writer};
 pub use crate::rig::{ControlRequest, Rig};
 use crate::rig::{OutputControls, RigMap};
 use crate::service::Service;
@@ -55,6 +57,12 @@ pub enum Transport {
 }
 
 impl Transport {
+    /// Whether its clients can resume a session (tokens and snapshots are in the
+    /// facestream API only).
+    pub fn resumes(self) -> bool {
+        matches!(self, Transport::Grpc | Transport::WebSocket)
+    }
+
     pub fn label(self) -> &'static str {
         match self {
             Transport::Grpc => "grpc",
@@ -78,6 +86,24 @@ pub struct SessionConfig {
     /// Per-channel strength, offset and clamping of the output rig's weights.
     pub output: ControlRequest,
     pub client_label: String,
+    /// Continue an earlier session instead of starting one.
+    pub resume: Option<Resume>,
+}
+
+/// What a config continues: a session whose connection dropped (by its token, on the
+/// replica that issued it) or a drained session (by its snapshot, on any replica).
+#[derive(Debug, Clone)]
+pub enum ResumeFrom {
+    Token(String),
+    Snapshot(Bytes),
+}
+
+/// A config's request to continue a session.
+#[derive(Debug, Clone)]
+pub struct Resume {
+    pub from: ResumeFrom,
+    /// The first frame the client still needs.
+    pub from_frame: u64,
 }
 
 /// A change of a live session's output: frames made after it use it.
@@ -106,6 +132,22 @@ pub struct SessionStarted {
     pub look_ahead_ms: f64,
     pub resampler_delay_ms: f64,
     pub sample_rate: u32,
+    /// Continues this session after a dropped connection; empty when it cannot resume.
+    pub resume_token: String,
+    /// Whether this stream continues an earlier one.
+    pub resumed: bool,
+    /// The first frame index this stream sends.
+    pub next_frame: u64,
+    /// Sample frames of audio the session already holds: the client sends from there.
+    pub audio_samples: u64,
+}
+
+/// A drained session's sealed state, sent before `ended` (see [`crate::resume`]).
+#[derive(Debug, Clone)]
+pub struct StateSnapshot {
+    pub data: Bytes,
+    pub next_frame: u64,
+    pub audio_samples: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -174,12 +216,16 @@ struct Ending {
     reason: EndReason,
     /// What follows `ended`: none after a completed session.
     error: Option<Error>,
+    /// Whether a snapshot goes before `ended` (a drain of a session that can resume
+    /// elsewhere: its last frames are left to the resumed session, not padded).
+    snapshot: bool,
 }
 
 #[derive(Debug, Clone)]
 pub enum ServerMessage {
     Started(SessionStarted),
     Frame(FrameOut),
+    Snapshot(StateSnapshot),
     Ended(SessionEnded),
 }
 
@@ -349,6 +395,13 @@ pub struct Session {
     /// The output rig's channel names, in frame order.
     output_channels: Arc<[String]>,
     ended: bool,
+    /// The last frames made, at most `replay` of them: what a resume by token sends
+    /// again, since frames in flight when a connection fails are lost with it.
+    recent: VecDeque<FrameOut>,
+    replay: usize,
+    /// Audio already counted in `facestream_audio_seconds_total` (a resumed session
+    /// counts each second once).
+    audio_reported: f64,
 }
 
 impl std::fmt::Debug for Session {
@@ -389,7 +442,208 @@ impl Session {
             model_name: model.name.as_str().into(),
             model,
             ended: false,
+            recent: VecDeque::new(),
+            replay: 0,
+            audio_reported: 0.0,
         })
+    }
+
+    /// Keeps the last `frames` frames for a resume by token to send again.
+    fn keep_recent(&mut self, frames: usize) {
+        self.replay = frames;
+        self.recent.truncate(frames);
+    }
+
+    /// Whether the session can continue on another connection: not ended, and its
+    /// resampler's state can be saved (not the sinc path).
+    pub fn resumable(&self) -> bool {
+        !self.ended && self.resampler.state().is_some()
+    }
+
+    /// The session's state as a snapshot body (PROTOCOL.md, "State snapshot"); `None`
+    /// when it cannot resume.
+    fn snapshot_body(&self, id: &str, tenant: &str) -> Option<Vec<u8>> {
+        let r = self.resampler.state()?;
+        if self.ended {
+            return None;
+        }
+        let s = &self.settings;
+        let mut w = Writer::default();
+        w.u64(resume::unix_ms());
+        w.str(id);
+        w.str(tenant);
+        w.str(&self.model.name);
+        w.bytes32(&self.model.fingerprint);
+        w.u32(s.sample_rate);
+        w.u8(match s.encoding {
+            Encoding::S16le => 1,
+            Encoding::F32le => 2,
+        });
+        w.u16(s.channels);
+        w.f64(s.fps);
+        w.u8(match s.rig {
+            Rig::FaceWarehouse46 => 1,
+            Rig::Arkit52 => 2,
+        });
+        w.f32(s.smoothing);
+        let (multipliers, offsets, clamp) = s.controls.parts();
+        w.f32s(multipliers);
+        w.f32s(offsets);
+        w.u8(clamp as u8);
+        w.str(&s.label);
+        w.u64(self.next_frame);
+        w.u64(self.resampled);
+        w.u64(r.input_samples);
+        w.u32(r.skip as u32);
+        w.f32s(&r.pending);
+        w.f32s(&r.last_chunk);
+        let (base, next, signal) = self.columns.parts();
+        w.i64(base);
+        w.i64(next);
+        w.f32s(signal);
+        match &self.step {
+            None => w.u8(0),
+            Some(step) => {
+                w.u8(1);
+                let (data, head, len, seen) = step.ring.parts();
+                w.u32(head as u32);
+                w.u32(len as u32);
+                w.u64(seen as u64);
+                w.f32s(data);
+                w.f32s(&step.state);
+            }
+        }
+        for v in self.smooth_rotation {
+            w.f32(v);
+        }
+        w.f32s(&self.smooth_weights);
+        Some(w.0)
+    }
+
+    /// The session a snapshot body holds, checked against this server's models; with its
+    /// id and tenant.
+    fn from_snapshot(
+        service: &Service,
+        body: &[u8],
+    ) -> Result<(Self, String, String), SnapshotError> {
+        let bad = |m: String| SnapshotError::Mismatch(m);
+        let mut r = Reader::new(body);
+        resume::check_age(r.u64()?, service.parked().window())?;
+        let id = r.str()?;
+        let tenant = r.str()?;
+        let model_name = r.str()?;
+        let fingerprint = r.bytes32()?;
+        let index = service
+            .models()
+            .iter()
+            .position(|m| m.name == model_name)
+            .ok_or_else(|| {
+                bad(format!(
+                    "it was made by model {:?}, which this server does not serve",
+                    crate::error::truncate(&model_name)
+                ))
+            })?;
+        let model = Arc::clone(&service.models()[index]);
+        if model.fingerprint != fingerprint {
+            return Err(bad(format!(
+                "it was made by another build of model {model_name:?} (its graphs or manifest differ here)"
+            )));
+        }
+        let sample_rate = r.u32()?;
+        let encoding = match r.u8()? {
+            1 => Encoding::S16le,
+            2 => Encoding::F32le,
+            e => return Err(bad(format!("unknown encoding {e}"))),
+        };
+        let channels = r.u16()?;
+        let fps = r.f64()?;
+        let rig = match r.u8()? {
+            1 => Rig::FaceWarehouse46,
+            2 => Rig::Arkit52,
+            g => return Err(bad(format!("unknown rig {g}"))),
+        };
+        let smoothing = r.f32()?;
+        if !(dsp::resample::MIN_RATE..=dsp::resample::MAX_RATE).contains(&sample_rate)
+            || !(1..=MAX_CHANNELS as u16).contains(&channels)
+            || !FPS_RANGE.contains(&fps)
+            || !(0.0..=MAX_SMOOTHING).contains(&smoothing)
+        {
+            return Err(bad("its settings are out of range".into()));
+        }
+        let outputs = rig_channels(&model, rig).map_err(|e| bad(e.message))?;
+        let (multipliers, offsets) = (r.f32s()?, r.f32s()?);
+        let clamp = r.u8()? != 0;
+        let controls =
+            OutputControls::from_parts(outputs.len(), multipliers, offsets, clamp).map_err(bad)?;
+        let label = r.str()?;
+        let settings = Settings {
+            sample_rate,
+            encoding,
+            channels,
+            fps,
+            model: index,
+            smoothing,
+            rig,
+            controls,
+            label,
+        };
+        let mut session = Session::new(settings, Arc::clone(&model), service.resamplers())
+            .map_err(|e| bad(e.message))?;
+        session.next_frame = r.u64()?;
+        session.resampled = r.u64()?;
+        let state = dsp::resample::ResamplerState {
+            input_samples: r.u64()?,
+            skip: r.u32()? as usize,
+            pending: r.f32s()?,
+            last_chunk: r.f32s()?,
+        };
+        session.resampler = service
+            .resamplers()
+            .restore(sample_rate, state)
+            .map_err(bad)?;
+        let (base, next) = (r.i64()?, r.i64()?);
+        session.columns = ColumnStream::from_parts(Arc::clone(&model.stft), base, next, r.f32s()?)
+            .map_err(bad)?;
+        session.step = match r.u8()? {
+            0 => None,
+            1 => {
+                let (head, len, seen) = (r.u32()? as usize, r.u32()? as usize, r.u64()? as usize);
+                let mut step = Step::new(index, &model, fps);
+                step.ring = crate::engine::ColumnRing::from_parts(
+                    model.layout.column_width(),
+                    fps,
+                    r.f32s()?,
+                    head,
+                    len,
+                    seen,
+                )
+                .map_err(bad)?;
+                step.state = r.f32s()?;
+                if step.state.len() != model.state_size {
+                    return Err(bad(format!(
+                        "its recurrent state has {} values; model {model_name:?} has {}",
+                        step.state.len(),
+                        model.state_size
+                    )));
+                }
+                Some(step)
+            }
+            _ => return Err(SnapshotError::Truncated),
+        };
+        for v in &mut session.smooth_rotation {
+            *v = r.f32()?;
+        }
+        session.smooth_weights = r.f32s()?;
+        r.finish()?;
+        let owed = session.owed();
+        if session.smooth_weights.len() != model.expression_channels()
+            || session.next_frame > owed
+            || (session.step.is_none() != (session.next_frame == 0))
+            || session.resampled > session.resampler.output_target()
+        {
+            return Err(bad("its counts do not agree with each other".into()));
+        }
+        Ok((session, id, tenant))
     }
 
     /// Audio in; nothing is kept from a chunk that fails. It waits, decoded, at its own
@@ -544,6 +798,12 @@ impl Session {
         };
         self.next_frame += 1;
         self.step = Some(step);
+        if self.replay > 0 {
+            if self.recent.len() == self.replay {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(frame.clone());
+        }
         frame
     }
 
@@ -733,47 +993,133 @@ where
         Ok(t) => t,
         Err(e) => return Ok(Err(e)),
     };
-    let settings = match validate(service, first) {
-        Ok(s) => s,
-        Err(e) => return Ok(Err(e)),
+    let tenant = tenant.unwrap_or_default();
+    let mut first = first;
+    let resume = first.resume.take();
+    let resumed = resume.is_some();
+    let (mut session, id, replay_from) = match resume {
+        None => {
+            let settings = match validate(service, first) {
+                Ok(s) => s,
+                Err(e) => return Ok(Err(e)),
+            };
+            let model = Arc::clone(&service.models()[settings.model]);
+            match Session::new(settings, model, service.resamplers()) {
+                Ok(s) => (s, uuid::Uuid::new_v4().to_string(), 0),
+                Err(e) => return Ok(Err(e)),
+            }
+        }
+        Some(r) => match take_back(service, &tenant, &first, r) {
+            Ok(found) => found,
+            Err(e) => {
+                ::metrics::counter!(m::RESUMES_TOTAL, "outcome" => "refused").increment(1);
+                return Ok(Err(e));
+            }
+        },
     };
-    let model = Arc::clone(&service.models()[settings.model]);
+    let model = Arc::clone(&session.model);
     let _admission = Admission::new(permit, transport, &model.name);
     #[cfg(feature = "fault-injection")]
-    if settings.label == "fault:panic-in-session" {
+    if session.settings.label == "fault:panic-in-session" {
         panic!("fault injection: a panic in a session task");
     }
-    let mut session = match Session::new(settings, Arc::clone(&model), service.resamplers()) {
-        Ok(s) => s,
-        Err(e) => return Ok(Err(e)),
-    };
-    let id = uuid::Uuid::new_v4().to_string();
-    let tenant = tenant.unwrap_or_default();
-    if !tenant.is_empty() {
+    if !tenant.is_empty() && !resumed {
         ::metrics::counter!(m::TENANT_SESSIONS_TOTAL, "tenant" => tenant.clone()).increment(1);
     }
+    // One second of frames is what a resume by token can send again.
+    let resumable =
+        !service.limits.resume_window.is_zero() && session.resumable() && transport.resumes();
+    session.keep_recent(if resumable {
+        session.settings.fps.ceil() as usize
+    } else {
+        0
+    });
+    let token = resumable.then(resume::new_token);
     let span = tracing::info_span!("session", %id, transport = transport.label(), model = %model.name, %tenant);
     let _enter = span.enter();
-    tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = ?session.settings.label, "session started");
+    tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = ?session.settings.label, resumed, "session started");
     drop(_enter);
     send!(
         service,
         outbound,
         ServerMessage::Started(SessionStarted {
-            session_id: id,
+            session_id: id.clone(),
             model: model.name.clone(),
             channels: Arc::clone(session.output_channels()),
             fps: session.settings.fps,
             look_ahead_ms: model.look_ahead_ms(),
             resampler_delay_ms: session.resampler.delay_seconds() * 1000.0,
             sample_rate: session.settings.sample_rate,
+            resume_token: token.clone().unwrap_or_default(),
+            resumed,
+            next_frame: if resumed { replay_from } else { 0 },
+            audio_samples: session.resampler.input_samples(),
         })
     );
+    if resumed {
+        ::metrics::counter!(m::RESUMES_TOTAL, "outcome" => "resumed").increment(1);
+        // Frames made before the connection failed that the client may not have: again,
+        // stamped as sent now.
+        let again: Vec<FrameOut> = session
+            .recent
+            .iter()
+            .filter(|f| f.index >= replay_from)
+            .cloned()
+            .collect();
+        for mut frame in again {
+            frame.audio_arrived = Instant::now();
+            send!(service, outbound, ServerMessage::Frame(frame));
+        }
+    }
 
     let result = stream_frames(service, transport, &mut session, &mut inbound, outbound).await;
-    metrics_for(&session, transport);
-    let result = match result? {
+    metrics_for(&mut session, transport);
+    let ending = match result {
+        Err(ClientGone) => {
+            if let Some(token) = token {
+                if session.resumable() {
+                    span.in_scope(|| {
+                        tracing::info!(
+                            frames = session.frames_made(),
+                            window_secs = service.limits.resume_window.as_secs_f64(),
+                            "connection lost; the session waits to be resumed"
+                        )
+                    });
+                    service.parked().park(
+                        token,
+                        ParkedSession {
+                            session,
+                            id,
+                            tenant,
+                        },
+                    );
+                    ::metrics::gauge!(m::PARKED_SESSIONS).set(service.parked().purge() as f64);
+                }
+            }
+            return Err(ClientGone);
+        }
+        Ok(r) => r,
+    };
+    let result = match ending {
         Ok(ending) => {
+            if ending.snapshot {
+                let body = session
+                    .snapshot_body(&id, &tenant)
+                    .expect(bug!("a snapshot is asked for only of a resumable session"));
+                let key = service
+                    .resume_key()
+                    .expect(bug!("a snapshot is asked for only with a key"));
+                ::metrics::counter!(m::SNAPSHOTS_TOTAL).increment(1);
+                send!(
+                    service,
+                    outbound,
+                    ServerMessage::Snapshot(StateSnapshot {
+                        data: key.seal(&body).into(),
+                        next_frame: session.frames_made(),
+                        audio_samples: session.resampler.input_samples(),
+                    })
+                );
+            }
             send!(
                 service,
                 outbound,
@@ -797,12 +1143,88 @@ where
     Ok(result)
 }
 
-fn metrics_for(session: &Session, transport: Transport) {
+/// A session whose connection failed, kept for a resume by token.
+pub struct ParkedSession {
+    session: Session,
+    id: String,
+    tenant: String,
+}
+
+/// The session a resume asks for, with its id and the first frame to send, or why it
+/// cannot be had. The config's own fields may be unset; set, they must agree.
+fn take_back(
+    service: &Service,
+    tenant: &str,
+    config: &SessionConfig,
+    resume: Resume,
+) -> Result<(Session, String, u64), Error> {
+    let (session, id, owner) = match resume.from {
+        ResumeFrom::Token(token) => {
+            let parked = service.parked().take(&token).ok_or_else(|| {
+                Error::invalid(format!(
+                    "config.resume_token is not known here: a token continues a session whose connection failed, on the replica that issued it, for {} s",
+                    service.limits.resume_window.as_secs_f64()
+                ))
+            })?;
+            ::metrics::gauge!(m::PARKED_SESSIONS).set(service.parked().purge() as f64);
+            (parked.session, parked.id, parked.tenant)
+        }
+        ResumeFrom::Snapshot(data) => {
+            let key = service.resume_key().ok_or_else(|| {
+                Error::invalid("config.resume_snapshot: this server takes no snapshots (it runs without --resume-key)")
+            })?;
+            key.open(&data)
+                .and_then(|body| Session::from_snapshot(service, body))
+                .map_err(|e| Error::invalid(e.to_string()))?
+        }
+    };
+    if owner != tenant {
+        return Err(Error::invalid(
+            "the session to resume belongs to another API key's tenant",
+        ));
+    }
+    let s = &session.settings;
+    let differs = [
+        (
+            "sample_rate",
+            config.sample_rate != 0 && config.sample_rate != s.sample_rate,
+        ),
+        ("encoding", config.encoding.is_some_and(|e| e != s.encoding)),
+        (
+            "channels",
+            config.channels != 0 && config.channels != u32::from(s.channels),
+        ),
+        ("fps", config.fps != 0.0 && config.fps != s.fps),
+        (
+            "model",
+            !config.model.is_empty() && config.model != session.model.name,
+        ),
+        ("rig", config.rig != Rig::default() && config.rig != s.rig),
+    ];
+    if let Some((field, _)) = differs.iter().find(|(_, d)| *d) {
+        return Err(Error::invalid(format!(
+            "config.{field} differs from the resumed session's; leave it unset on a resume"
+        )));
+    }
+    let next = session.frames_made();
+    let oldest = session.recent.front().map_or(next, |f| f.index);
+    if !(oldest..=next).contains(&resume.from_frame) {
+        return Err(Error::invalid(format!(
+            "config.resume_from_frame {} is out of reach: this session can go on from frame {oldest} to {next}",
+            resume.from_frame
+        )));
+    }
+    Ok((session, id, resume.from_frame))
+}
+
+fn metrics_for(session: &mut Session, transport: Transport) {
+    let seconds = session.audio_seconds();
     m::add_audio_seconds(
         transport.label(),
         &session.model.name,
-        session.audio_seconds(),
+        seconds - session.audio_reported,
     );
+    session.audio_reported = seconds;
 }
 
 async fn stream_frames<S>(
@@ -829,20 +1251,28 @@ where
         let msg = tokio::select! {
             biased;
             _ = service.draining().cancelled() => {
-                ending = Some(Ending { reason: EndReason::Draining, error: Some(Error::unavailable(
-                    "the server is shutting down; this session's frames are all sent: connect again (another replica) to go on")) });
+                // A session that can go on elsewhere leaves its last frames to the resumed
+                // session (they need audio not yet here); any other flushes what it owes.
+                let snapshot =
+                    service.resume_key().is_some() && session.resumable() && transport.resumes();
+                let error = Error::unavailable(if snapshot {
+                    "the server is shutting down; resume with the snapshot just sent on another replica"
+                } else {
+                    "the server is shutting down; this session's frames are all sent: connect again (another replica) to go on"
+                });
+                ending = Some(Ending { reason: EndReason::Draining, error: Some(error), snapshot });
                 None
             }
             msg = tokio::time::timeout_at(deadline, inbound.next()) => match msg {
                 Err(_) if session_end.is_some_and(|e| e <= idle_end) => {
                     ending = Some(Ending { reason: EndReason::MaxDuration, error: Some(Error::deadline(format!(
                         "the session reached its maximum length of {} s; start a new one",
-                        service.limits.max_session.unwrap_or_default().as_secs_f64()))) });
+                        service.limits.max_session.unwrap_or_default().as_secs_f64()))), snapshot: false });
                     None
                 }
                 Err(_) => {
                     ending = Some(Ending { reason: EndReason::Idle, error: Some(Error::deadline(format!(
-                        "no audio for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64()))) });
+                        "no audio for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64()))), snapshot: false });
                     None
                 }
                 // The client finished sending (a half-close, a close frame) without `end`:
@@ -880,6 +1310,8 @@ where
                     return Ok(Err(e));
                 }
             }
+            // A drain that leaves the rest to a resumed session: no flush.
+            None if ending.as_ref().is_some_and(|e| e.snapshot) => {}
             // End of audio, the input's end, a drain or a time limit: flush what is owed.
             Some(Ok(ClientMessage::End)) | None => session.end(),
         }
@@ -893,10 +1325,14 @@ where
             send!(service, outbound, ServerMessage::Frame(frame));
             frames_counter.increment(1);
         }
+        if let Some(ending) = ending.take_if(|e| e.snapshot) {
+            return Ok(Ok(ending));
+        }
         if session.ended {
             debug_assert_eq!(session.frames_made(), session.owed());
             return Ok(Ok(ending.unwrap_or(Ending {
                 reason: EndReason::Completed,
+                snapshot: false,
                 error: None,
             })));
         }

@@ -18,8 +18,10 @@ BIN = Path(os.environ.get("FACESTREAM_SERVER_BIN", ROOT / "target" / "debug" / "
 def spawn_server(extra, listeners=("grpc", "http"), env=None):
     """The server binary on port 0 with `extra` flags (and `env` added to the environment);
     (process, {listener: address})."""
+    # Tests stop servers often: no drain grace (the wait a load balancer needs) unless asked.
+    env = {"FACESTREAM_DRAIN_GRACE_SECS": "0", **(env or {})}
     proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *extra],
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, **env})
     found = {}
     def read():
         for line in proc.stderr:

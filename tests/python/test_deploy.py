@@ -121,3 +121,62 @@ def test_the_secure_overlay_runs_the_server_with_keys_and_tls(tmp_path):
 def test_dockerfile_lints_clean():
     out = subprocess.run(["hadolint", str(ROOT / "Dockerfile")], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_the_deployments_shutdown_settings_keep_readiness_served_and_fit_the_grace_period():
+    """The server run with the Deployment's own environment: on SIGTERM /readyz answers 503
+    (not a refused connection) for the drain grace and new WebSocket sessions get 4503;
+    a live session is ended (draining, close 1001) at the shutdown timeout; the process
+    exits well inside terminationGracePeriodSeconds."""
+    import time
+    import websockets
+    import yaml
+    deployment = yaml.safe_load((K8S / "base" / "deployment.yaml").read_text())
+    pod = deployment["spec"]["template"]["spec"]
+    env = {e["name"]: e["value"] for e in pod["containers"][0]["env"] if "value" in e}
+    grace, timeout = float(env["FACESTREAM_DRAIN_GRACE_SECS"]), float(env["FACESTREAM_SHUTDOWN_TIMEOUT_SECS"])
+    # The server's own bound after the shutdown timeout for the last messages: 5 s.
+    assert grace <= timeout and timeout + 5 < pod["terminationGracePeriodSeconds"]
+    # The same settings, scaled down tenfold so the test is quick.
+    proc, found = spawn_server([], env={"FACESTREAM_DRAIN_GRACE_SECS": str(grace / 10),
+                                        "FACESTREAM_SHUTDOWN_TIMEOUT_SECS": str(timeout / 10)})
+    http_addr = found["http"]
+    host, port = http_addr.rsplit(":", 1)
+
+    def readyz():
+        c = http.client.HTTPConnection(host, int(port), timeout=5)
+        c.request("GET", "/readyz")
+        return c.getresponse().status
+
+    async def scenario():
+        live = await websockets.connect(f"ws://{http_addr}/v1/animate", open_timeout=10)
+        await live.send(json.dumps({"type": "config", "sample_rate": 16000, "encoding": "pcm_s16le"}))
+        await live.send(b"\x00\x10" * 8000)
+        assert json.loads(await live.recv())["type"] == "started"
+        assert readyz() == 200
+        sigterm = time.monotonic()
+        proc.terminate()
+        await asyncio.sleep(0.2)
+        assert readyz() == 503, "readiness is served, and false, during the drain grace"
+        async with websockets.connect(f"ws://{http_addr}/v1/animate", open_timeout=10) as late:
+            await late.send(json.dumps({"type": "config", "sample_rate": 16000, "encoding": "pcm_s16le"}))
+            msg = json.loads(await late.recv())
+            assert msg["code"] == "UNAVAILABLE", msg
+            try:
+                await late.recv()
+            except websockets.exceptions.ConnectionClosed:
+                pass
+            assert late.close_code == 4503
+        reasons = []
+        try:
+            async for m in live:
+                if isinstance(m, str):
+                    reasons.append(json.loads(m).get("reason"))
+        except websockets.exceptions.ConnectionClosed:
+            pass
+        assert "draining" in reasons and live.close_code == 1001
+        assert time.monotonic() - sigterm >= timeout / 10 - 0.05, "the live session went on until the timeout"
+
+    asyncio.run(scenario())
+    proc.wait(timeout=pod["terminationGracePeriodSeconds"])
+    assert proc.returncode == 0

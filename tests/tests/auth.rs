@@ -33,6 +33,9 @@ async fn session_with(target: &str, key: Option<&str>) -> session::SessionResult
         config,
         chunk_ms: 20.0,
         realtime: false,
+        others: vec![],
+        max_reconnects: 0,
+        drop_after: None,
     };
     session::run(&opts, &pcm, |_| {}).await
 }
@@ -236,6 +239,9 @@ fn a_bad_key_file_stops_the_server_and_sighup_reloads_a_good_one() {
             config,
             chunk_ms: 20.0,
             realtime: true,
+            others: vec![],
+            max_reconnects: 0,
+            drop_after: None,
         };
         let live = tokio::spawn(async move { session::run(&opts, &pcm, |_| {}).await });
         tokio::time::sleep(Duration::from_millis(500)).await;

@@ -23,6 +23,9 @@ async fn frames(
         config,
         chunk_ms: 20.0,
         realtime: false,
+        others: vec![],
+        max_reconnects: 0,
+        drop_after: None,
     };
     let mut out = vec![];
     let r = session::run(&opts, pcm, |f| out.push(f.clone())).await;

@@ -249,6 +249,9 @@ async fn good_session(target: String) -> session::SessionResult {
         config,
         chunk_ms: 20.0,
         realtime: true,
+        others: vec![],
+        max_reconnects: 0,
+        drop_after: None,
     };
     session::run(&opts, &pcm, |_| {}).await
 }
@@ -599,6 +602,9 @@ async fn time_limits_end_sessions_with_deadline_exceeded_and_cannot_be_gamed() {
         config: client_config(16_000),
         chunk_ms: 20.0,
         realtime: true,
+        others: vec![],
+        max_reconnects: 0,
+        drop_after: None,
     };
     let t0 = Instant::now();
     let r = session::run(&opts, &pcm, |_| {}).await;

@@ -11,13 +11,19 @@ use facestream_tests::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_flushes_live_sessions_and_ends_them() {
-    let server = TestServer::start(&[]).await.unwrap();
+    // No --resume-key: a drained session flushes what it owes.
+    let server = TestServer::start(&["--shutdown-timeout-secs", "0.5"])
+        .await
+        .unwrap();
     let pcm = audio::speech_like(16_000, 5.0, 2);
     let opts = SessionOptions {
         target: server.grpc_target().parse().unwrap(),
         config: client_config(16_000),
         chunk_ms: 20.0,
         realtime: true,
+        others: vec![],
+        max_reconnects: 0,
+        drop_after: None,
     };
     let live = tokio::spawn(async move { session::run(&opts, &pcm, |_| {}).await });
     tokio::time::sleep(Duration::from_millis(1200)).await;
@@ -212,6 +218,9 @@ async fn load_of_a_few_sessions_in_process_has_no_errors() {
             config: client_config(16_000),
             chunk_ms: 20.0,
             realtime: true,
+            others: vec![],
+            max_reconnects: 0,
+            drop_after: None,
         },
         sessions: 5,
         ramp_per_second: 20.0,
@@ -277,7 +286,9 @@ async fn a_drained_session_says_so_on_both_transports() {
     use facestream_proto::v1 as pb;
     use futures::{SinkExt, StreamExt};
     use tokio_tungstenite::tungstenite::Message;
-    let server = TestServer::start(&[]).await.unwrap();
+    let server = TestServer::start(&["--shutdown-timeout-secs", "0.5"])
+        .await
+        .unwrap();
     // gRPC: a session that has sent half a second and is waiting for more.
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))

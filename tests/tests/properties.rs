@@ -92,6 +92,7 @@ fn plausible_config() -> impl Strategy<Value = SessionConfig> {
                 smoothing,
                 output,
                 client_label: "proptest".into(),
+                resume: None,
             },
         )
 }
@@ -142,6 +143,7 @@ fn wild_config() -> impl Strategy<Value = SessionConfig> {
                 smoothing,
                 output,
                 client_label,
+                resume: None,
             },
         )
 }
@@ -241,6 +243,9 @@ proptest! {
                     frames += 1;
                     prop_assert!(f.weights.iter().all(|w| w.is_finite()));
                     prop_assert!(f.rotation.iter().all(|x| x.is_finite()));
+                }
+                Ok(ServerMessage::Snapshot(_)) => {
+                    prop_assert!(false, "a snapshot without a drain");
                 }
                 Ok(ServerMessage::Ended(e)) => {
                     // The input's end is the end of audio, `end` or not.

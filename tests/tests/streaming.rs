@@ -29,6 +29,9 @@ async fn collect(
         config: cfg,
         chunk_ms: 20.0,
         realtime,
+        others: vec![],
+        max_reconnects: 0,
+        drop_after: None,
     };
     let mut frames = vec![];
     let r = session::run(&opts, pcm, |f| frames.push(f.clone())).await;
@@ -447,6 +450,9 @@ async fn smoothing_is_an_exponential_average_of_the_raw_frames() {
                 config: cfg,
                 chunk_ms: 20.0,
                 realtime: false,
+                others: vec![],
+                max_reconnects: 0,
+                drop_after: None,
             };
             let mut frames = vec![];
             let r = session::run(&opts, &pcm, |f| frames.push(f.clone())).await;

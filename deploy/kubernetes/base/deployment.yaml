@@ -16,7 +16,12 @@ spec:
         prometheus.io/port: "8080"
         prometheus.io/path: /metrics
     spec:
-      # Sessions flush and end within FACESTREAM_SHUTDOWN_TIMEOUT_SECS after SIGTERM.
+      # After SIGTERM the server reports not ready but keeps its listeners open for
+      # FACESTREAM_DRAIN_GRACE_SECS, refusing new sessions, so the endpoints drop the pod
+      # before connections are refused: no preStop hook is needed. Live sessions go on
+      # until FACESTREAM_SHUTDOWN_TIMEOUT_SECS after SIGTERM, then get their snapshot
+      # (with FACESTREAM_RESUME_KEY) and `ended`, which takes at most 5 s more. The grace
+      # period covers both: 20 + 5 < 30.
       terminationGracePeriodSeconds: 30
       automountServiceAccountToken: false
       securityContext:
@@ -39,6 +44,18 @@ spec:
               value: "150"
             - name: FACESTREAM_SHUTDOWN_TIMEOUT_SECS
               value: "20"
+            - name: FACESTREAM_DRAIN_GRACE_SECS
+              value: "5"
+            # Shared by the replicas so a drained session resumes on any of them:
+            # kubectl create secret generic facestream-resume-key \
+            #   --from-literal=key="$(head -c 32 /dev/urandom | base64)"
+            # Without the Secret, drained sessions are flushed instead.
+            - name: FACESTREAM_RESUME_KEY
+              valueFrom:
+                secretKeyRef:
+                  name: facestream-resume-key
+                  key: key
+                  optional: true
             - name: FACESTREAM_LOG_FORMAT
               value: json
           # Empty here; the api-keys and tls components (overlays/secure) mount their

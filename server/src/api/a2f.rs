@@ -131,6 +131,7 @@ fn header(h: messages::AudioWithEmotionStreamHeader) -> Result<Header, Error> {
             smoothing: 0.0,
             output,
             client_label: "a2f".into(),
+            resume: None,
         },
         audio: a,
         ignored,
@@ -260,6 +261,8 @@ fn encode(msg: &ServerMessage, call: &Mutex<Call>) -> Vec<messages::A2f3dAnimati
                 ..Default::default()
             }))]
         }
+        // Never made for this transport (it has no resume).
+        ServerMessage::Snapshot(_) => vec![],
         ServerMessage::Ended(ended) => {
             let mut out = vec![];
             if let Some(rest) = take_audio(call, None) {

@@ -7,7 +7,8 @@ use crate::dsp::pcm::Encoding;
 use crate::error::{Error, ErrorKind};
 use crate::model::Model;
 use crate::session::{
-    ClientMessage, ControlRequest, FrameOut, OutputUpdate, Rig, ServerMessage, SessionConfig,
+    ClientMessage, ControlRequest, FrameOut, OutputUpdate, Resume, ResumeFrom, Rig, ServerMessage,
+    SessionConfig,
 };
 
 pub fn grpc_code(kind: ErrorKind) -> tonic::Code {
@@ -105,7 +106,33 @@ pub fn session_config(c: pb::SessionConfig) -> Result<SessionConfig, Error> {
         smoothing: c.smoothing,
         output: c.output.map(controls).unwrap_or_default(),
         client_label: c.client_label,
+        resume: resume(c.resume_token, c.resume_snapshot, c.resume_from_frame)?,
     })
+}
+
+/// A config's resume fields as a resume request: none when both are empty.
+pub fn resume(
+    token: String,
+    snapshot: impl Into<bytes::Bytes>,
+    from_frame: u64,
+) -> Result<Option<Resume>, Error> {
+    let snapshot: bytes::Bytes = snapshot.into();
+    let from = match (token.is_empty(), snapshot.is_empty()) {
+        (true, true) if from_frame == 0 => return Ok(None),
+        (true, true) => {
+            return Err(Error::invalid(
+                "config.resume_from_frame is set without resume_token or resume_snapshot",
+            ))
+        }
+        (false, false) => {
+            return Err(Error::invalid(
+                "config has both resume_token and resume_snapshot; send one",
+            ))
+        }
+        (false, true) => ResumeFrom::Token(token),
+        (true, false) => ResumeFrom::Snapshot(snapshot),
+    };
+    Ok(Some(Resume { from, from_frame }))
 }
 
 /// Map order is not meaningful; sorting by name makes the first error reported the same
@@ -175,6 +202,15 @@ pub fn response(msg: &ServerMessage, transport: crate::session::Transport) -> pb
             look_ahead_ms: s.look_ahead_ms,
             resampler_delay_ms: s.resampler_delay_ms,
             sample_rate: s.sample_rate,
+            resume_token: s.resume_token.clone(),
+            resumed: s.resumed,
+            next_frame: s.next_frame,
+            audio_samples: s.audio_samples,
+        }),
+        ServerMessage::Snapshot(snap) => Kind::Snapshot(pb::StateSnapshot {
+            data: snap.data.to_vec(),
+            next_frame: snap.next_frame,
+            audio_samples: snap.audio_samples,
         }),
         ServerMessage::Frame(f) => Kind::Frame(frame(f, f.finish_latency(transport))),
         ServerMessage::Ended(e) => Kind::Ended(pb::SessionEnded {

@@ -122,13 +122,9 @@ async fn animate(
                 .into_response();
         }
     }
-    if !s.service.is_ready() {
-        return Error::unavailable("the server is shutting down; connect to another instance")
-            .into_response();
-    }
-    // Leave room above the chunk limit so an oversized chunk gets the session's own
-    // clear error; far beyond it the socket layer refuses the message.
-    let max = s.service.limits.max_chunk_bytes + (64 << 10);
+    // A server that is shutting down still upgrades: the session driver refuses the
+    // session with UNAVAILABLE (close 4503), which a WebSocket client can read.
+    let max = s.service.limits.max_message_bytes();
     let service = Arc::clone(&s.service);
     let tracker = s.tracker.clone();
     // Small socket buffers: the default 128 KiB read buffer per socket costs more than

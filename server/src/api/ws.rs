@@ -74,6 +74,10 @@ struct JsonConfig {
     frame_encoding: Option<String>,
     client_label: String,
     output: Option<JsonControls>,
+    resume_token: String,
+    /// Base64 (standard alphabet, padded), as the snapshot message gives it.
+    resume_snapshot: String,
+    resume_from_frame: u64,
 }
 
 /// Enum names are accepted as the proto spells them (`AUDIO_ENCODING_PCM_S16LE`) or
@@ -129,7 +133,24 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
             )))
         }
     };
+    let snapshot = if c.resume_snapshot.is_empty() {
+        Vec::new()
+    } else {
+        use base64::Engine as _;
+        // Checked before decoding: a base64 text is 4/3 of its bytes.
+        if c.resume_snapshot.len() > crate::resume::MAX_SNAPSHOT_BYTES / 3 * 4 + 4 {
+            return Err(Error::invalid(format!(
+                "config.resume_snapshot is longer than a snapshot can be ({} bytes)",
+                crate::resume::MAX_SNAPSHOT_BYTES
+            )));
+        }
+        base64::engine::general_purpose::STANDARD
+            .decode(c.resume_snapshot.as_bytes())
+            .map_err(|e| Error::invalid(format!("config.resume_snapshot is not base64: {e}")))?
+    };
+    let resume = convert::resume(c.resume_token, snapshot, c.resume_from_frame)?;
     let config = SessionConfig {
+        resume,
         sample_rate: c.sample_rate,
         encoding,
         channels: c.channels,
@@ -174,8 +195,17 @@ pub fn frame_json(msg: &ServerMessage) -> serde_json::Value {
         ServerMessage::Started(s) => json!({
             "type": "started", "session_id": s.session_id, "model": s.model, "channels": &*s.channels,
             "fps": s.fps, "look_ahead_ms": s.look_ahead_ms, "resampler_delay_ms": s.resampler_delay_ms,
-            "sample_rate": s.sample_rate,
+            "sample_rate": s.sample_rate, "resume_token": s.resume_token, "resumed": s.resumed,
+            "next_frame": s.next_frame, "audio_samples": s.audio_samples,
         }),
+        ServerMessage::Snapshot(snap) => {
+            use base64::Engine as _;
+            json!({
+                "type": "snapshot",
+                "data": base64::engine::general_purpose::STANDARD.encode(&snap.data),
+                "next_frame": snap.next_frame, "audio_samples": snap.audio_samples,
+            })
+        }
         ServerMessage::Frame(f) => {
             let [w, x, y, z] = f.rotation;
             json!({
@@ -209,6 +239,14 @@ fn read_error(e: axum::Error, max_message: usize) -> (u16, Error) {
                 "a text message is not UTF-8 ({}); audio goes in binary messages",
                 crate::error::truncate(detail)
             )),
+        ),
+        // The peer's TCP connection ended without a close frame: it is gone (a network
+        // failure, a killed process), not a client breaking the protocol.
+        Some(WsError::Protocol(
+            tungstenite::error::ProtocolError::ResetWithoutClosingHandshake,
+        )) => (
+            0,
+            Error::cancelled("the connection ended without a close frame"),
         ),
         Some(WsError::Protocol(p)) => (
             1002,
@@ -384,5 +422,17 @@ mod properties {
             let flag = AtomicBool::new(false);
             prop_assert!(matches!(decode(Message::Binary(bytes.into()), &flag), Some(Ok(ClientMessage::Audio(_)))));
         }
+    }
+
+    #[test]
+    fn a_connection_that_ends_without_a_close_frame_is_gone_not_a_violation() {
+        use tungstenite::error::{Error as WsError, ProtocolError};
+        let reset = axum::Error::new(WsError::Protocol(
+            ProtocolError::ResetWithoutClosingHandshake,
+        ));
+        let (code, e) = read_error(reset, 1024);
+        assert_eq!((code, e.kind), (0, crate::error::ErrorKind::Cancelled));
+        let violation = axum::Error::new(WsError::Protocol(ProtocolError::NonZeroReservedBits));
+        assert_eq!(read_error(violation, 1024).0, 1002);
     }
 }

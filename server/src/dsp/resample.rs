@@ -106,12 +106,51 @@ impl ResamplerBank {
             rate,
             path,
             pending: Vec::new(),
+            last_chunk: Vec::new(),
             skip,
             delay: skip,
             reach,
             input_samples: 0,
             finished: false,
         })
+    }
+
+    /// A resampler in the state `state` describes ([`Resampler::state`]): a clean channel
+    /// runs the last chunk again, which leaves it the overlap it had (an FFT chunk's
+    /// overlap depends on that chunk alone), and the output of that run is dropped.
+    pub fn restore(&self, rate: u32, state: ResamplerState) -> Result<Resampler, String> {
+        let mut r = self.resampler(rate).map_err(|e| e.to_string())?;
+        let chunk_in = match &r.path {
+            Path::Through => 0,
+            Path::Shared(lease) => lease.group.chunk_in,
+            Path::Own(_) => {
+                return Err(format!(
+                    "{rate} Hz takes the sinc resampler, whose position cannot be restored"
+                ))
+            }
+        };
+        if !state.last_chunk.is_empty() && state.last_chunk.len() != chunk_in {
+            return Err(format!(
+                "the resampler's last chunk holds {} samples; at {rate} Hz a chunk is {chunk_in}",
+                state.last_chunk.len()
+            ));
+        }
+        if state.skip > r.delay || state.pending.len() as u64 > state.input_samples {
+            return Err("the resampler's counts do not agree".into());
+        }
+        if let Path::Shared(lease) = &r.path {
+            if !state.last_chunk.is_empty() {
+                let mut discard = Vec::with_capacity(lease.group.chunk_out);
+                lease
+                    .group
+                    .process(lease.channel, &state.last_chunk, &mut 0, &mut discard);
+            }
+        }
+        r.pending = state.pending;
+        r.last_chunk = state.last_chunk;
+        r.skip = state.skip;
+        r.input_samples = state.input_samples;
+        Ok(r)
     }
 
     fn lease(&self, rate: u32) -> Result<Lease, ResampleError> {
@@ -376,12 +415,27 @@ enum Path {
     Own(Box<OwnSinc>),
 }
 
+/// What a resampler on the FFT path (or pass-through) needs to go on elsewhere exactly.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResamplerState {
+    pub input_samples: u64,
+    /// Delay samples still to drop from the output.
+    pub skip: usize,
+    /// Input waiting, at the input rate.
+    pub pending: Vec<f32>,
+    /// The last chunk the FFT ran (empty before the first, and at 44.1 kHz).
+    pub last_chunk: Vec<f32>,
+}
+
 /// One stream's resampler; pass-through at 44.1 kHz.
 pub struct Resampler {
     rate: u32,
     path: Path,
     /// Input samples waiting for a whole resampler chunk.
     pending: Vec<f32>,
+    /// The last chunk the shared FFT ran for this stream: what its overlap came from, so
+    /// [`ResamplerBank::restore`] can rebuild it.
+    last_chunk: Vec<f32>,
     /// Delay samples not yet dropped from the front of the output.
     skip: usize,
     delay: usize,
@@ -423,6 +477,20 @@ impl Resampler {
 
     pub fn input_samples(&self) -> u64 {
         self.input_samples
+    }
+
+    /// The state [`ResamplerBank::restore`] rebuilds this resampler from; `None` on the
+    /// sinc path, whose fractional position rubato does not give out.
+    pub fn state(&self) -> Option<ResamplerState> {
+        if matches!(self.path, Path::Own(_)) || self.finished {
+            return None;
+        }
+        Some(ResamplerState {
+            input_samples: self.input_samples,
+            skip: self.skip,
+            pending: self.pending.clone(),
+            last_chunk: self.last_chunk.clone(),
+        })
     }
 
     /// 44.1 kHz samples owed for all the input so far, once flushed.
@@ -489,6 +557,11 @@ impl Resampler {
                     &mut self.skip,
                     out,
                 );
+                if used > 0 {
+                    self.last_chunk.clear();
+                    self.last_chunk
+                        .extend_from_slice(&self.pending[used - chunk_in..used]);
+                }
                 self.pending.drain(..used);
             }
         }
@@ -742,6 +815,31 @@ mod tests {
         assert_eq!(bank.instances(), 1, "the freed channel was not reused");
         assert_eq!(out, run(16_000, &quiet, 4_000));
         drop(keep);
+    }
+
+    #[test]
+    fn a_restored_resampler_goes_on_bit_for_bit() {
+        let bank = ResamplerBank::new();
+        for rate in [8_000, 16_000, 22_050, 44_100, 48_000] {
+            let input = signal(rate as usize, 3);
+            let mut whole = bank.resampler(rate).unwrap();
+            let mut expected = Vec::new();
+            whole.push(&input, &mut expected);
+            whole.finish(expected.len() as u64, &mut expected);
+            for cut in [0, 1, 777, rate as usize / 3] {
+                let mut first = bank.resampler(rate).unwrap();
+                let mut got = Vec::new();
+                first.defer(&input[..cut]);
+                first.drain_at_least(cut as u64 / 2, &mut got);
+                let state = first.state().expect("the FFT path can be restored");
+                drop(first);
+                let mut second = bank.restore(rate, state).unwrap();
+                second.push(&input[cut..], &mut got);
+                second.finish(got.len() as u64, &mut got);
+                assert_eq!(got, expected, "{rate} Hz cut at {cut}");
+            }
+        }
+        assert!(bank.resampler(16_001).unwrap().state().is_none());
     }
 
     #[test]

@@ -120,6 +120,35 @@ impl ColumnStream {
         super::extend_exact(&mut self.signal, samples);
     }
 
+    /// The stream's whole state: the absolute index of its first held sample, its next
+    /// column, and the samples held.
+    pub fn parts(&self) -> (i64, i64, &[f32]) {
+        (self.base, self.next, &self.signal)
+    }
+
+    /// A stream in the state [`Self::parts`] gave, or why those parts cannot be one.
+    pub fn from_parts(
+        plan: Arc<StftPlan>,
+        base: i64,
+        next: i64,
+        signal: Vec<f32>,
+    ) -> Result<Self, String> {
+        // `take_columns` keeps at least the overlap into `next`; the silence held before
+        // the stream's start is under one FFT long.
+        let keep = HOP as i64 * next - FFT_SIZE as i64;
+        if next < 1 || base > keep || base < -(FFT_SIZE as i64) {
+            return Err(format!(
+                "the column stream's positions do not agree (first sample {base}, next column {next})"
+            ));
+        }
+        Ok(Self {
+            plan,
+            signal,
+            base,
+            next,
+        })
+    }
+
     /// Next column that `take_columns` will consider.
     pub fn next_column(&self) -> i64 {
         self.next

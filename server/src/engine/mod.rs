@@ -73,6 +73,41 @@ impl ColumnRing {
         self.keep
     }
 
+    /// The ring's state: its slots, the slot after the newest column, how many slots
+    /// hold real columns, and how many columns were ever pushed.
+    pub fn parts(&self) -> (&[f32], usize, usize, usize) {
+        (&self.data, self.head, self.len, self.seen)
+    }
+
+    /// The ring of a stream at `fps` in the state [`Self::parts`] gave, or why those
+    /// parts cannot be one.
+    pub fn from_parts(
+        width: usize,
+        fps: f64,
+        data: Vec<f32>,
+        head: usize,
+        len: usize,
+        seen: usize,
+    ) -> Result<Self, String> {
+        let mut ring = Self::new(width, fps);
+        if data.len() != ring.data.len()
+            || head >= ring.keep.max(1)
+            || len > ring.keep
+            || len > seen
+        {
+            return Err(format!(
+                "the column ring does not fit this model and frame rate ({} floats, head {head}, {len} of {} slots)",
+                data.len(),
+                ring.keep
+            ));
+        }
+        ring.data = data;
+        ring.head = head;
+        ring.len = len;
+        ring.seen = seen;
+        Ok(ring)
+    }
+
     /// Writes the window of the frame that brings `new` (whole columns, oldest first) as
     /// [`Backend::frames`](crate::model::Backend::frames) takes it: 32 columns of
     /// `width`, oldest first, `silent` where the stream had not begun. Then keeps what

@@ -167,6 +167,33 @@ pub struct Model {
     /// a new session's window is full of it, since audio before the session is silence.
     pub silent_column: Vec<f32>,
     pub runtime: Arc<dyn Runtime>,
+    /// SHA-256 of the manifest, the graphs and the layout served: a resumed snapshot's
+    /// state means something only to the same network run the same way.
+    pub fingerprint: [u8; 32],
+}
+
+/// The model's [`Model::fingerprint`].
+fn fingerprint(folder: &Path, manifest: &Manifest, layout: Layout) -> Result<[u8; 32], ModelError> {
+    let mut hash = ring::digest::Context::new(&ring::digest::SHA256);
+    let g = &manifest.graphs;
+    let files = std::iter::once("manifest.json").chain(
+        [&g.column, &g.frame, &g.window]
+            .into_iter()
+            .flatten()
+            .map(|s| s.file.as_str()),
+    );
+    for file in files {
+        let bytes = std::fs::read(folder.join(file))
+            .map_err(|e| ModelError::invalid(folder, format!("cannot read {file}: {e}")))?;
+        hash.update(&(bytes.len() as u64).to_le_bytes());
+        hash.update(&bytes);
+    }
+    hash.update(&[matches!(layout, Layout::Split) as u8]);
+    Ok(hash
+        .finish()
+        .as_ref()
+        .try_into()
+        .expect("SHA-256 is 32 bytes"))
 }
 
 impl std::fmt::Debug for Model {
@@ -260,7 +287,9 @@ impl Model {
             }
         };
         let arkit52 = load_arkit_map(folder, &manifest)?;
+        let fingerprint = fingerprint(folder, &manifest, layout)?;
         Ok(Self {
+            fingerprint,
             name: manifest.name.clone(),
             folder: folder.to_owned(),
             layout,

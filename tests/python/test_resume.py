@@ -1,0 +1,140 @@
+"""Resuming with clients we did not write: websockets drops its TCP connection mid-session
+and resumes by token; grpcio takes a drained session's snapshot to a second server. Both
+get every frame of the audio, once, in order."""
+
+import asyncio
+import json
+import math
+import queue
+import threading
+
+import grpc
+
+from conftest import spawn_server, stop_server
+
+KEY = "python-replicas-share-this-key"
+CHUNK = 640  # 20 ms at 16 kHz s16
+
+
+def owed(samples):
+    return math.ceil(samples * 30 / 16000 - 1e-9)
+
+
+def test_websockets_resumes_by_token_after_its_connection_drops(speech16k):
+    import websockets
+    pcm, samples = speech16k
+    proc, found = spawn_server([])
+    url = f"ws://{found['http']}/v1/animate"
+    config = {"type": "config", "sample_rate": 16000, "encoding": "pcm_s16le"}
+
+    async def scenario():
+        indices = []
+        ws = await websockets.connect(url, open_timeout=10)
+        await ws.send(json.dumps(config))
+        started = json.loads(await ws.recv())
+        token = started["resume_token"]
+        assert len(token) == 32 and started["next_frame"] == 0
+        half = len(pcm) // 2 // CHUNK * CHUNK
+        for i in range(0, half, CHUNK):
+            await ws.send(pcm[i:i + CHUNK])
+        # Take some frames, then the network fails: no close frame, no end.
+        while len(indices) < 10:
+            m = json.loads(await ws.recv())
+            if m["type"] == "frame":
+                indices.append(m["index"])
+        ws.transport.abort()
+        await asyncio.sleep(0.3)
+        resumed = None
+        for _ in range(20):
+            ws = await websockets.connect(url, open_timeout=10)
+            await ws.send(json.dumps({"type": "config", "resume_token": token,
+                                      "resume_from_frame": indices[-1] + 1}))
+            m = json.loads(await ws.recv())
+            if m["type"] == "started":
+                resumed = m
+                break
+            assert "not known here" in m["message"], m
+            await ws.close()
+            await asyncio.sleep(0.2)
+        assert resumed and resumed["resumed"] and resumed["next_frame"] == indices[-1] + 1
+        # The audio goes on from where the server has it.
+        at = resumed["audio_samples"] * 2
+        assert 0 < at <= half
+        for i in range(at, len(pcm), CHUNK):
+            await ws.send(pcm[i:i + CHUNK])
+        await ws.send(json.dumps({"type": "end"}))
+        ended = None
+        async for m in ws:
+            m = json.loads(m)
+            if m["type"] == "frame":
+                indices.append(m["index"])
+            elif m["type"] == "ended":
+                ended = m
+        assert ended["reason"] == "completed" and ws.close_code == 1000
+        return indices, ended
+
+    try:
+        indices, ended = asyncio.run(scenario())
+    finally:
+        stop_server(proc)
+    assert indices == list(range(owed(samples))), indices
+    assert ended["frames"] == owed(samples)
+
+
+def test_grpcio_resumes_a_drained_session_on_another_server(pb, speech16k):
+    fs, fs_grpc = pb
+    pcm, samples = speech16k
+    flags = ["--resume-key", KEY, "--shutdown-timeout-secs", "0.5"]
+    a, found_a = spawn_server(flags)
+    b, found_b = spawn_server(flags)
+    try:
+        requests = queue.Queue()
+        requests.put(fs.AnimateRequest(config=fs.SessionConfig(
+            sample_rate=16000, encoding=fs.AUDIO_ENCODING_PCM_S16LE)))
+        half = len(pcm) // 2 // CHUNK * CHUNK
+        for i in range(0, half, CHUNK):
+            requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK])))
+
+        def stream():
+            while True:
+                r = requests.get()
+                if r is None:
+                    return
+                yield r
+
+        indices, snapshot = [], None
+        with grpc.insecure_channel(found_a["grpc"]) as channel:
+            responses = fs_grpc.FaceAnimationStub(channel).Animate(stream(), timeout=30)
+            threading.Timer(0.5, a.terminate).start()
+            try:
+                for r in responses:
+                    kind = r.WhichOneof("kind")
+                    if kind == "frame":
+                        indices.append(r.frame.index)
+                    elif kind == "snapshot":
+                        snapshot = r.snapshot
+                    elif kind == "ended":
+                        assert r.ended.reason == fs.END_REASON_DRAINING
+                raise AssertionError("a drained session ends with UNAVAILABLE")
+            except grpc.RpcError as e:
+                assert e.code() == grpc.StatusCode.UNAVAILABLE, e
+            finally:
+                requests.put(None)
+        assert snapshot is not None and snapshot.next_frame == len(indices)
+        assert indices == list(range(len(indices)))
+        rest = [fs.AnimateRequest(config=fs.SessionConfig(
+            resume_snapshot=snapshot.data, resume_from_frame=snapshot.next_frame))]
+        at = snapshot.audio_samples * 2
+        rest += [fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK]))
+                 for i in range(at, len(pcm), CHUNK)]
+        rest.append(fs.AnimateRequest(end=fs.EndOfAudio()))
+        with grpc.insecure_channel(found_b["grpc"]) as channel:
+            got = list(fs_grpc.FaceAnimationStub(channel).Animate(iter(rest), timeout=30))
+        assert got[0].started.resumed and got[0].started.next_frame == snapshot.next_frame
+        indices += [r.frame.index for r in got if r.WhichOneof("kind") == "frame"]
+        assert got[-1].ended.reason == fs.END_REASON_COMPLETED
+        assert indices == list(range(owed(samples)))
+        assert got[-1].ended.frames == owed(samples)
+    finally:
+        a.wait(timeout=20)
+        stop_server(b)

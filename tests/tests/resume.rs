@@ -1,0 +1,355 @@
+//! Sessions that outlive their connection: a drained session resumed from its snapshot on
+//! another replica, a dropped connection resumed by its token, a rolling restart of two
+//! real server binaries under load, and what the server refuses to resume.
+
+use std::process::Command;
+use std::time::Duration;
+
+use facestream_client::audio::{self, Pcm};
+use facestream_client::conn::Frame;
+use facestream_client::session::{self, SessionOptions, SessionResult};
+use facestream_tests::*;
+
+const KEY: &str = "a-resume-key-shared-by-the-replicas";
+
+fn options(target: String, others: Vec<String>, pcm: &Pcm) -> SessionOptions {
+    SessionOptions {
+        target: target.parse().unwrap(),
+        others: others.iter().map(|t| t.parse().unwrap()).collect(),
+        config: client_config(pcm.rate),
+        chunk_ms: 20.0,
+        realtime: true,
+        max_reconnects: 3,
+        drop_after: None,
+    }
+}
+
+async fn run(opts: SessionOptions, pcm: Pcm) -> (SessionResult, Vec<Frame>) {
+    tokio::spawn(async move {
+        let mut frames = vec![];
+        let r = session::run(&opts, &pcm, |f| frames.push(f.clone())).await;
+        (r, frames)
+    })
+    .await
+    .unwrap()
+}
+
+/// The same audio in one unbroken session, as fast as it goes.
+async fn reference(target: String, pcm: &Pcm) -> Vec<Frame> {
+    let mut opts = options(target, vec![], pcm);
+    opts.realtime = false;
+    let (r, frames) = run(opts, pcm.clone()).await;
+    assert_eq!(r.error, None);
+    frames
+}
+
+/// Every frame owed, once, in order, and each equal to the unbroken session's.
+fn assert_continuous(r: &SessionResult, frames: &[Frame], reference: &[Frame], what: &str) {
+    assert_eq!(r.error, None, "{what}");
+    assert_eq!(r.missing(), 0, "{what}: frames lost");
+    assert_eq!(r.duplicated(), 0, "{what}: frames twice");
+    assert_eq!(frames.len(), reference.len(), "{what}: ceil(D·fps) frames");
+    for (i, (f, g)) in frames.iter().zip(reference).enumerate() {
+        assert_eq!(f.index, i as u64, "{what}: indices contiguous");
+        let worst = f
+            .weights
+            .iter()
+            .zip(&g.weights)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        let rot = f
+            .rotation
+            .iter()
+            .zip(&g.rotation)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f64, f64::max);
+        assert!(
+            worst <= 1e-5 && rot <= 1e-5,
+            "{what}: frame {i} differs from the unbroken session by {worst} (weights), {rot} (rotation)"
+        );
+    }
+}
+
+fn speech(name: &str) -> Pcm {
+    let dir = tempdir(name);
+    let wav = espeak_wav(
+        &dir,
+        "Bob bought a blue boat; we moved it over the pool, and you opened the window.",
+        16_000,
+    )
+    .unwrap();
+    let pcm = audio::read(&wav, None).unwrap();
+    // Three seconds: the drain or the drop falls in the middle of speech.
+    let keep = (3 * pcm.rate) as usize * 2;
+    Pcm {
+        bytes: pcm.bytes[..keep.min(pcm.bytes.len())].to_vec(),
+        ..pcm
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drained_session_resumes_from_its_snapshot_on_another_replica() {
+    let pcm = speech("resume-snapshot");
+    let flags = [
+        "--resume-key",
+        KEY,
+        "--shutdown-timeout-secs",
+        "1",
+        "--drain-grace-secs",
+        "0",
+    ];
+    let b = TestServer::start(&flags).await.unwrap();
+    let expected = reference(b.grpc_target(), &pcm).await;
+    for ws in [false, true] {
+        let a = TestServer::start(&flags).await.unwrap();
+        let (at, to) = if ws {
+            (a.ws_target(), b.ws_target())
+        } else {
+            (a.grpc_target(), b.grpc_target())
+        };
+        let live = tokio::spawn(run(options(at, vec![to], &pcm), pcm.clone()));
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        // Live sessions go on for the shutdown timeout, then get their snapshot.
+        a.stop().await.unwrap();
+        let (r, frames) = live.await.unwrap();
+        assert_eq!(r.reconnects, 1, "one move (ws {ws}): {:?}", r.error);
+        assert_continuous(
+            &r,
+            &frames,
+            &expected,
+            if ws { "websocket" } else { "grpc" },
+        );
+    }
+    b.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dropped_connection_resumes_by_its_token() {
+    let pcm = speech("resume-token");
+    let server = TestServer::start(&[]).await.unwrap();
+    let expected = reference(server.grpc_target(), &pcm).await;
+    for target in [server.grpc_target(), server.ws_target()] {
+        let mut opts = options(target.clone(), vec![], &pcm);
+        opts.drop_after = Some(1.3);
+        let (r, frames) = run(opts, pcm.clone()).await;
+        assert_eq!(r.reconnects, 1, "{target}: {:?}", r.error);
+        assert_continuous(&r, &frames, &expected, &target);
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn resumes_that_cannot_be_are_refused() {
+    use facestream_proto::v1 as pb;
+    let a = TestServer::start(&["--resume-key", KEY]).await.unwrap();
+    let other_key = TestServer::start(&["--resume-key", "another-key-of-the-replicas"])
+        .await
+        .unwrap();
+    let resume = |token: &str, snapshot: Vec<u8>, from: u64| pb::AnimateRequest {
+        kind: Some(pb::animate_request::Kind::Config(pb::SessionConfig {
+            resume_token: token.into(),
+            resume_snapshot: snapshot,
+            resume_from_frame: from,
+            ..Default::default()
+        })),
+    };
+    let refused = |status: Option<tonic::Status>, needle: &str| {
+        let s = status.expect("refused");
+        assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+        assert!(
+            s.message().contains(needle),
+            "{needle:?} in {:?}",
+            s.message()
+        );
+    };
+    let (_, status) = grpc_raw(a.grpc, vec![resume("0123abcd", vec![], 0)])
+        .await
+        .unwrap();
+    refused(status, "resume_token is not known here");
+    let (_, status) = grpc_raw(a.grpc, vec![resume("", b"FSRS\x01\x00".to_vec(), 0)])
+        .await
+        .unwrap();
+    refused(status, "not a facestream snapshot");
+    let (_, status) = grpc_raw(a.grpc, vec![resume("", vec![0; 300 << 10], 0)])
+        .await
+        .unwrap();
+    refused(status, "more than the");
+    let (_, status) = grpc_raw(a.grpc, vec![resume("t", vec![1], 0)])
+        .await
+        .unwrap();
+    refused(status, "send one");
+
+    // A real snapshot: a drained session's.
+    let b = TestServer::start(&["--resume-key", KEY, "--shutdown-timeout-secs", "0.3"])
+        .await
+        .unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
+        .await
+        .unwrap();
+    tx.send(audio_request(s16_bytes(&vec![0.1; 8_000])))
+        .await
+        .unwrap();
+    let mut client =
+        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", b.grpc))
+            .await
+            .unwrap();
+    let mut stream = client
+        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let stopping = tokio::spawn(b.stop());
+    let mut snapshot = None;
+    let status = loop {
+        match stream.message().await {
+            Ok(Some(m)) => {
+                if let Some(pb::animate_response::Kind::Snapshot(s)) = m.kind {
+                    snapshot = Some(s);
+                }
+            }
+            Ok(None) => break None,
+            Err(s) => break Some(s),
+        }
+    };
+    assert_eq!(status.map(|s| s.code()), Some(tonic::Code::Unavailable));
+    stopping.await.unwrap().unwrap();
+    drop(tx);
+    let snap = snapshot.expect("a drained session under --resume-key gets a snapshot");
+    assert_eq!(snap.audio_samples, 8_000);
+    assert!(snap.next_frame > 0 && snap.next_frame <= 15);
+
+    // Another key: forged. One changed byte: forged. The wrong frame: out of reach. Other
+    // settings: refused. Another build of the model: refused.
+    let (_, status) = grpc_raw(
+        other_key.grpc,
+        vec![resume("", snap.data.clone(), snap.next_frame)],
+    )
+    .await
+    .unwrap();
+    refused(status, "does not verify");
+    let mut changed = snap.data.clone();
+    let at = changed.len() / 2;
+    changed[at] ^= 0x10;
+    let (_, status) = grpc_raw(a.grpc, vec![resume("", changed, snap.next_frame)])
+        .await
+        .unwrap();
+    refused(status, "does not verify");
+    let (_, status) = grpc_raw(
+        a.grpc,
+        vec![resume("", snap.data.clone(), snap.next_frame + 1)],
+    )
+    .await
+    .unwrap();
+    refused(status, "out of reach");
+    let mut other_rate = resume("", snap.data.clone(), snap.next_frame);
+    if let Some(pb::animate_request::Kind::Config(c)) = &mut other_rate.kind {
+        c.sample_rate = 48_000;
+    }
+    let (_, status) = grpc_raw(a.grpc, vec![other_rate]).await.unwrap();
+    refused(status, "config.sample_rate differs");
+    let dir = tempdir("resume-other-model");
+    let window = window_only_model(&dir).unwrap();
+    let rebuilt = TestServer::start(&["--resume-key", KEY, "--models", window.to_str().unwrap()])
+        .await
+        .unwrap();
+    let (_, status) = grpc_raw(
+        rebuilt.grpc,
+        vec![resume("", snap.data.clone(), snap.next_frame)],
+    )
+    .await
+    .unwrap();
+    refused(status, "resume_snapshot");
+    rebuilt.stop().await.unwrap();
+    // The real one resumes: the rest of its frames for the audio it holds, then more.
+    let (responses, status) = grpc_raw(
+        a.grpc,
+        vec![
+            resume("", snap.data.clone(), snap.next_frame),
+            audio_request(s16_bytes(&vec![0.1; 8_000])),
+            end_request(),
+        ],
+    )
+    .await
+    .unwrap();
+    assert!(status.is_none(), "{status:?}");
+    let Some(pb::animate_response::Kind::Started(s)) = &responses[0].kind else {
+        panic!("started first");
+    };
+    assert!(s.resumed);
+    assert_eq!((s.next_frame, s.audio_samples), (snap.next_frame, 8_000));
+    assert_eq!(frame_count(&responses) as u64, 30 - snap.next_frame);
+    a.stop().await.unwrap();
+    other_key.stop().await.unwrap();
+}
+
+/// Two real server binaries with one --resume-key, a load over both, and each restarted
+/// in turn: every session completes with every frame, in order, once.
+#[test]
+fn a_rolling_restart_loses_no_frame() {
+    let flags = [
+        "--resume-key",
+        KEY,
+        "--shutdown-timeout-secs",
+        "1",
+        "--drain-grace-secs",
+        "0.5",
+    ];
+    let a = ChildServer::spawn(&flags).unwrap();
+    let b = ChildServer::spawn(&flags).unwrap();
+    let (grpc_a, grpc_b) = (a.grpc.clone(), b.grpc.clone());
+    let targets = format!("grpc://{grpc_a},grpc://{grpc_b}");
+    let client = std::thread::spawn(move || {
+        Command::new(binary("facestream-client"))
+            .args([
+                "--target",
+                &targets,
+                "--json",
+                "load",
+                "--sessions",
+                "4",
+                "--duration",
+                "9",
+                "--ramp",
+                "100",
+                "--quiet",
+            ])
+            .output()
+            .unwrap()
+    });
+    let stop = |mut s: ChildServer| {
+        s.signal("TERM");
+        let begin = std::time::Instant::now();
+        while s.child.try_wait().unwrap().is_none() {
+            assert!(
+                begin.elapsed() < Duration::from_secs(20),
+                "no exit after SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    std::thread::sleep(Duration::from_millis(1500));
+    stop(a);
+    // The same address again: the client knows the replicas by address.
+    let a = ChildServer::spawn_at(&grpc_a, &flags).unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    stop(b);
+    let out = client.join().unwrap();
+    drop(a);
+    let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{e}: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    assert!(out.status.success(), "{rep}");
+    assert_eq!(rep["completed"], 4, "{rep}");
+    assert_eq!(rep["failed"], 0, "{rep}");
+    assert_eq!(rep["frames_missing"], 0, "{rep}");
+    assert_eq!(rep["frames_duplicated"], 0, "{rep}");
+    assert_eq!(rep["frames_out_of_order"], 0, "{rep}");
+    assert_eq!(rep["frames_expected"], 4 * 270, "{rep}");
+    // Each session was on a restarted server at least once.
+    assert!(rep["reconnects"].as_u64().unwrap() >= 4, "{rep}");
+}

@@ -234,8 +234,8 @@ fn cases() -> Vec<(
         ),
         (
             "message beyond the transport limit",
-            vec![cfg(|_| {}), audio_request(vec![0; 200_000])],
-            vec![ws_cfg(""), Message::binary(vec![0u8; 200_000])],
+            vec![cfg(|_| {}), audio_request(vec![0; 600_000])],
+            vec![ws_cfg(""), Message::binary(vec![0u8; 600_000])],
             "message",
         ),
     ]

@@ -98,6 +98,10 @@ def quantile(q: float, before: dict[float, float], after: dict[float, float]) ->
     return None
 
 
+def fmt(ms: float | None) -> str:
+    return "n/a" if ms is None else f"{ms:.2f}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=1800.0, help="length of the load")
@@ -192,7 +196,7 @@ def main() -> int:
         print(f"soak: {a.sessions} {a.transport} sessions for {a.seconds:.0f} s (warm-up {warmup:.0f} s, "
               f"{len(steady)} samples)\n"
               f"  RSS    {report['rss_first_mib']:.1f} -> {report['rss_last_mib']:.1f} MiB ({report['rss_growth']:+.1%})\n"
-              f"  p99    {p99_first} -> {p99_last} ms ({drift})\n"
+              f"  p99    {fmt(p99_first)} -> {fmt(p99_last)} ms ({drift})\n"
               f"  frames {report['frames_received']} of {report['frames_expected']}, "
               f"{report['frames_lost']} lost, {report['sessions_failed']} sessions failed")
         for f in failures:

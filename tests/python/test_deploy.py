@@ -88,6 +88,12 @@ def test_the_secure_overlay_runs_the_server_with_keys_and_tls(tmp_path):
         (root / path.lstrip("/")).write_text(text)
     env = {}
     for e in container["env"]:
+        if "valueFrom" in e:
+            # The resume key's Secret, optional: given here as the Secret would give it.
+            ref = e["valueFrom"]["secretKeyRef"]
+            assert ref["name"] == "facestream-resume-key" and ref["optional"] is True
+            env[e["name"]] = "a-resume-key-as-its-secret-holds-it"
+            continue
         value = e["value"]
         if value.startswith("/etc/"):
             value = str(root / value.lstrip("/"))
@@ -174,7 +180,7 @@ def test_the_deployments_shutdown_settings_keep_readiness_served_and_fit_the_gra
                     reasons.append(json.loads(m).get("reason"))
         except websockets.exceptions.ConnectionClosed:
             pass
-        assert "draining" in reasons and live.close_code == 1001
+        assert "draining" in reasons and live.close_code == 1001, (reasons[-3:], live.close_code, live.close_reason)
         assert time.monotonic() - sigterm >= timeout / 10 - 0.05, "the live session went on until the timeout"
 
     asyncio.run(scenario())

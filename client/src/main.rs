@@ -341,7 +341,7 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
     let summary = serde_json::json!({
         "session_id": r.session_id, "frames_expected": r.expected, "frames_received": r.indices.len(),
         "frames_missing": r.missing(), "frames_duplicated": r.duplicated(), "audio_seconds": r.audio_seconds,
-        "live_link_packets": live_link_packets,
+        "reconnects": r.reconnects, "live_link_packets": live_link_packets,
         "time_to_first_frame_ms": r.first_frame.map(|v| v * 1000.0), "end_to_end": Percentiles::of(&e2e),
         "server": rep.server, "error": r.error,
     });
@@ -357,6 +357,9 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
             Percentiles::of(&e2e).row(),
             rep.server.row()
         );
+        if r.reconnects > 0 {
+            eprintln!("resumed over {} new connections", r.reconnects);
+        }
         if let Some(e) = &r.error {
             eprintln!("error: {e}");
         }

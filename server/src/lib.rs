@@ -473,7 +473,10 @@ impl Server {
         // WebSocket sessions outlive their HTTP connection's task: they are awaited here,
         // as long as they may go on (until the drain ends them, and its grace after).
         tracker.close();
-        if bounded(tracker.wait(), drain.clone(), grace).await.is_none() {
+        if bounded(tracker.wait(), drain.clone(), grace)
+            .await
+            .is_none()
+        {
             tracing::warn!(
                 remaining = tracker.len(),
                 "sessions still open after the shutdown timeout"

@@ -98,6 +98,10 @@ fn the_binary_logs_its_addresses_and_serves() {
     );
 }
 
+/// `kill -9` leaves nothing to resume: no snapshot was made and the token's session died
+/// with the process. Each session tries its token again (the client cannot tell a dead
+/// server from a dropped connection), then fails with what it had; the frames it had not
+/// received are lost, and counted.
 #[test]
 fn a_server_killed_mid_run_is_reported_as_failures() {
     let mut server = ChildServer::spawn(&[]).unwrap();
@@ -130,6 +134,18 @@ fn a_server_killed_mid_run_is_reported_as_failures() {
     let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(rep["failed"], 4, "{rep}");
     assert!(rep["frames_missing"].as_u64().unwrap() > 0);
+    assert_eq!(
+        rep["frames_received"].as_u64().unwrap() + rep["frames_missing"].as_u64().unwrap(),
+        rep["frames_expected"].as_u64().unwrap(),
+        "what is lost is counted: {rep}"
+    );
+    assert!(
+        rep["errors"][0]
+            .as_str()
+            .unwrap()
+            .contains("cannot connect"),
+        "the last try names the dead server: {rep}"
+    );
 }
 
 #[test]

@@ -299,6 +299,29 @@ fn a_rolling_restart_loses_no_frame() {
     let b = ChildServer::spawn(&flags).unwrap();
     let (grpc_a, grpc_b) = (a.grpc.clone(), b.grpc.clone());
     let targets = format!("grpc://{grpc_a},grpc://{grpc_b}");
+    // Beside the load, one session of real speech writes its frames, to hold them to an
+    // unbroken session's.
+    let dir = tempdir("rolling-restart");
+    let wav = espeak_wav(
+        &dir,
+        "Bob bought a blue boat. We moved the boat over the pool, and you opened the window \
+         wide, so the moon and the warm wind came in, by the open door, before the morning.",
+        16_000,
+    )
+    .unwrap();
+    let moved = dir.join("moved.jsonl");
+    let streamed = {
+        let (targets, wav, moved) = (targets.clone(), wav.clone(), moved.clone());
+        std::thread::spawn(move || {
+            Command::new(binary("facestream-client"))
+                .args(["--target", &targets, "stream"])
+                .arg(&wav)
+                .arg("-o")
+                .arg(&moved)
+                .output()
+                .unwrap()
+        })
+    };
     let client = std::thread::spawn(move || {
         Command::new(binary("facestream-client"))
             .args([
@@ -335,7 +358,46 @@ fn a_rolling_restart_loses_no_frame() {
     std::thread::sleep(Duration::from_millis(1000));
     stop(b);
     let out = client.join().unwrap();
+    let streamed = streamed.join().unwrap();
+    let reference = dir.join("reference.jsonl");
+    let st = Command::new(binary("facestream-client"))
+        .args(["--target", &format!("grpc://{grpc_a}"), "stream", "--fast"])
+        .arg(&wav)
+        .arg("-o")
+        .arg(&reference)
+        .status()
+        .unwrap();
+    assert!(st.success());
     drop(a);
+    let log = String::from_utf8_lossy(&streamed.stderr);
+    assert!(streamed.status.success(), "{log}");
+    assert!(log.contains("resumed over"), "the stream moved: {log}");
+    let frames = |p: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let (got, want) = (frames(&moved), frames(&reference));
+    assert_eq!(got.len(), want.len(), "ceil(D·fps) frames");
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert_eq!(g["index"], i, "contiguous");
+        for key in ["weights", "rotation"] {
+            for (x, y) in g[key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .zip(w[key].as_array().unwrap())
+            {
+                let d = (x.as_f64().unwrap() - y.as_f64().unwrap()).abs();
+                assert!(
+                    d <= 1e-5,
+                    "frame {i} {key} differs by {d} from the unbroken session"
+                );
+            }
+        }
+    }
     let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
         panic!(
             "{e}: {}{}",

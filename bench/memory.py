@@ -20,43 +20,14 @@ import argparse
 import asyncio
 import json
 import math
-import re
-import subprocess
-import threading
 import time
 from pathlib import Path
 
 import websockets
 
+from serverproc import rss_kib, start
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def rss_kib(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    raise RuntimeError("no VmRSS")
-
-
-def start(binary: str, extra: list[str]) -> tuple[subprocess.Popen, str]:
-    proc = subprocess.Popen([binary, "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *extra],
-                            stderr=subprocess.PIPE, text=True)
-    found: dict[str, str] = {}
-
-    def read():
-        for line in proc.stderr:
-            m = re.search(r"http listening on (\S+)", line)
-            if m:
-                found["http"] = m.group(1)
-
-    threading.Thread(target=read, daemon=True).start()
-    deadline = time.time() + 60
-    while "http" not in found:
-        if time.time() > deadline or proc.poll() is not None:
-            proc.kill()
-            raise SystemExit("server did not start")
-        time.sleep(0.05)
-    return proc, found["http"]
 
 
 def settle(pid: int) -> int:
@@ -72,7 +43,8 @@ def settle(pid: int) -> int:
 
 
 async def main_async(args) -> dict:
-    proc, http = start(args.server, args.server_args)
+    proc, found = start(args.server, args.server_args)
+    http = found["http"]
     try:
         await asyncio.sleep(0.5)
         base = settle(proc.pid)

@@ -28,42 +28,14 @@ import json
 import re
 import subprocess
 import sys
-import threading
 import time
 import urllib.request
 from pathlib import Path
 
+from serverproc import rss_kib, start
+
 ROOT = Path(__file__).resolve().parents[1]
 METRIC = "facestream_frame_latency_seconds_bucket"
-
-
-def rss_kib(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    raise RuntimeError("no VmRSS")
-
-
-def start(binary: Path, extra: list[str]) -> tuple[subprocess.Popen, dict[str, str]]:
-    proc = subprocess.Popen([str(binary), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0",
-                             "--drain-grace-secs", "0", *extra],
-                            stderr=subprocess.PIPE, text=True)
-    found: dict[str, str] = {}
-
-    def read():
-        for line in proc.stderr:
-            m = re.search(r"(grpc|http) listening on (\S+)", line)
-            if m:
-                found[m.group(1)] = m.group(2)
-
-    threading.Thread(target=read, daemon=True).start()
-    deadline = time.time() + 60
-    while len(found) < 2:
-        if time.time() > deadline or proc.poll() is not None:
-            proc.kill()
-            raise SystemExit("the server did not start")
-        time.sleep(0.05)
-    return proc, found
 
 
 def buckets(http: str) -> dict[float, float]:
@@ -118,7 +90,7 @@ def main() -> int:
     if a.seconds <= warmup + 5 * a.sample_secs:
         ap.error("--seconds must leave at least five samples after the warm-up")
 
-    server, found = start(a.bin_dir / "facestream-server", a.server_flags)
+    server, found = start(a.bin_dir / "facestream-server", ["--drain-grace-secs", "0", *a.server_flags])
     target = f"grpc://{found['grpc']}" if a.transport == "grpc" else f"ws://{found['http']}/v1/animate"
     client = subprocess.Popen(
         [str(a.bin_dir / "facestream-client"), "--target", target, "--json", "load",

@@ -665,6 +665,32 @@ pub async fn held_session_at(
     (tx, held)
 }
 
+/// A gRPC session opened with `first` sent, whose requests go on through the sender;
+/// the response stream.
+pub async fn open_stream(
+    addr: std::net::SocketAddr,
+    first: Vec<facestream_proto::v1::AnimateRequest>,
+) -> (
+    tokio::sync::mpsc::Sender<facestream_proto::v1::AnimateRequest>,
+    tonic::Streaming<facestream_proto::v1::AnimateResponse>,
+) {
+    use facestream_proto::v1 as pb;
+    let (tx, rx) = tokio::sync::mpsc::channel(first.len().max(8));
+    for r in first {
+        tx.send(r).await.expect("the request stream is open");
+    }
+    let mut client =
+        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{addr}"))
+            .await
+            .expect("the server accepts connections");
+    let stream = client
+        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .expect("the call opens")
+        .into_inner();
+    (tx, stream)
+}
+
 /// `OutputControls` from (channel, value) pairs.
 pub fn output_controls(
     multipliers: &[(&str, f32)],

@@ -258,7 +258,7 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
             }
         };
         let config = client_config(c, &pcm);
-        (session::Source::Memory(pcm), config)
+        (session::Source::Memory(std::sync::Arc::new(pcm)), config)
     };
     let live_link = match &a.live_link {
         None => None,

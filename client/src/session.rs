@@ -2,6 +2,7 @@
 //! the connection takes it), collect every event with its arrival time, and work out
 //! each frame's end-to-end latency afterwards.
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use tokio::time::sleep_until;
@@ -107,8 +108,9 @@ fn refused_code(code: &str) -> bool {
 
 /// Where a session's audio comes from.
 pub enum Source {
-    /// Audio held in memory, sent in chunks (paced at real time when `realtime`).
-    Memory(Pcm),
+    /// Audio held in memory, sent in chunks (paced at real time when `realtime`); shared,
+    /// since a load's sessions all send the same audio, and a reconnection sends it again.
+    Memory(Arc<Pcm>),
     /// A live stream (a pipe from a microphone): each chunk is sent as soon as it has
     /// been read, in the config's encoding, unpaced (the source keeps its own time).
     Reader(Box<dyn tokio::io::AsyncRead + Send + Unpin>),
@@ -128,7 +130,7 @@ struct Sent {
 /// Streams `pcm` (s16le, as [`crate::audio`] holds it; `opts.config` says s16 at its rate
 /// and channels) and collects what comes back.
 pub async fn run(opts: &SessionOptions, pcm: &Pcm, on_frame: impl FnMut(&Frame)) -> SessionResult {
-    run_source(opts, Source::Memory(pcm.clone()), on_frame).await
+    run_source(opts, Source::Memory(Arc::new(pcm.clone())), on_frame).await
 }
 
 /// How one connection of a session ended.
@@ -170,7 +172,7 @@ pub async fn run_source(
         Source::Memory(pcm) => (Some(pcm), None),
         Source::Reader(r) => (None, Some(r)),
     };
-    let intended = pcm.as_ref().map(Pcm::frames);
+    let intended = pcm.as_ref().map(|p| p.frames());
     let targets: Vec<&Target> = std::iter::once(&opts.target).chain(&opts.others).collect();
     let mut g = Gathered {
         result: SessionResult::default(),
@@ -184,7 +186,7 @@ pub async fn run_source(
     let mut drop_after = opts.drop_after;
     loop {
         let source = match (&pcm, reader.take()) {
-            (Some(p), _) => Source::Memory(p.clone()),
+            (Some(p), _) => Source::Memory(Arc::clone(p)),
             (None, Some(r)) => Source::Reader(r),
             (None, None) => break,
         };
@@ -411,6 +413,20 @@ async fn connection(
         let _ = tx.send(Outgoing::End).await;
         sent
     });
+    // After a failed connection: the same server, by the token (if it gave one).
+    let by_token = |from_frame| {
+        if token.is_empty() {
+            return Outcome::Over;
+        }
+        Outcome::Reconnect {
+            to: opts_index(opts, target),
+            resume: ResumeWith {
+                token: Some(token.clone()),
+                snapshot: None,
+                from_frame,
+            },
+        }
+    };
     let mut snapshot: Option<(Vec<u8>, u64)> = None;
     let mut drained = false;
     let mut outcome = Outcome::Over;
@@ -453,31 +469,15 @@ async fn connection(
                             from_frame,
                         },
                     };
-                } else if !drained && !token.is_empty() && connection_failed(&code) {
-                    outcome = Outcome::Reconnect {
-                        to: opts_index(opts, target),
-                        resume: ResumeWith {
-                            token: Some(token.clone()),
-                            snapshot: None,
-                            from_frame: g.next_frame,
-                        },
-                    };
+                } else if !drained && connection_failed(&code) {
+                    outcome = by_token(g.next_frame);
                 }
                 break;
             }
             Event::Closed => {
                 if g.result.ended.is_none() {
                     g.result.error = Some("connection closed before the session ended".into());
-                    if !token.is_empty() {
-                        outcome = Outcome::Reconnect {
-                            to: opts_index(opts, target),
-                            resume: ResumeWith {
-                                token: Some(token.clone()),
-                                snapshot: None,
-                                from_frame: g.next_frame,
-                            },
-                        };
-                    }
+                    outcome = by_token(g.next_frame);
                 }
                 break;
             }

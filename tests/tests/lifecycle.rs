@@ -306,22 +306,14 @@ async fn a_drained_session_says_so_on_both_transports() {
         .await
         .unwrap();
     // gRPC: a session that has sent half a second and is waiting for more.
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
-        .await
-        .unwrap();
-    tx.send(audio_request(s16_bytes(&vec![0.1; 8_000])))
-        .await
-        .unwrap();
-    let mut client =
-        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", server.grpc))
-            .await
-            .unwrap();
-    let mut grpc = client
-        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let (tx, mut grpc) = open_stream(
+        server.grpc,
+        vec![
+            config_request(16_000, pb::AudioEncoding::PcmS16le),
+            audio_request(s16_bytes(&vec![0.1; 8_000])),
+        ],
+    )
+    .await;
     // WebSocket: the same.
     let (mut ws, _) = tokio_tungstenite::connect_async(server.ws_target())
         .await

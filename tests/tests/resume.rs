@@ -153,52 +153,33 @@ async fn resumes_that_cannot_be_are_refused() {
             ..Default::default()
         })),
     };
-    let refused = |status: Option<tonic::Status>, needle: &str| {
-        let s = status.expect("refused");
-        assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
-        assert!(
-            s.message().contains(needle),
-            "{needle:?} in {:?}",
-            s.message()
-        );
-    };
-    let (_, status) = grpc_raw(a.grpc, vec![resume("0123abcd", vec![], 0)])
-        .await
-        .unwrap();
-    refused(status, "resume_token is not known here");
-    let (_, status) = grpc_raw(a.grpc, vec![resume("", b"FSRS\x01\x00".to_vec(), 0)])
-        .await
-        .unwrap();
-    refused(status, "not a facestream snapshot");
-    let (_, status) = grpc_raw(a.grpc, vec![resume("", vec![0; 300 << 10], 0)])
-        .await
-        .unwrap();
-    refused(status, "more than the");
-    let (_, status) = grpc_raw(a.grpc, vec![resume("t", vec![1], 0)])
-        .await
-        .unwrap();
-    refused(status, "send one");
+    refused(
+        a.grpc,
+        resume("0123abcd", vec![], 0),
+        "resume_token is not known here",
+    )
+    .await;
+    refused(
+        a.grpc,
+        resume("", b"FSRS\x01\x00".to_vec(), 0),
+        "not a facestream snapshot",
+    )
+    .await;
+    refused(a.grpc, resume("", vec![0; 300 << 10], 0), "more than the").await;
+    refused(a.grpc, resume("t", vec![1], 0), "send one").await;
 
     // A real snapshot: a drained session's.
     let b = TestServer::start(&["--resume-key", KEY, "--shutdown-timeout-secs", "0.3"])
         .await
         .unwrap();
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    tx.send(config_request(16_000, pb::AudioEncoding::PcmS16le))
-        .await
-        .unwrap();
-    tx.send(audio_request(s16_bytes(&vec![0.1; 8_000])))
-        .await
-        .unwrap();
-    let mut client =
-        pb::face_animation_client::FaceAnimationClient::connect(format!("http://{}", b.grpc))
-            .await
-            .unwrap();
-    let mut stream = client
-        .animate(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let (tx, mut stream) = open_stream(
+        b.grpc,
+        vec![
+            config_request(16_000, pb::AudioEncoding::PcmS16le),
+            audio_request(s16_bytes(&vec![0.1; 8_000])),
+        ],
+    )
+    .await;
     let stopping = tokio::spawn(b.stop());
     let mut snapshot = None;
     let status = loop {
@@ -221,46 +202,77 @@ async fn resumes_that_cannot_be_are_refused() {
 
     // Another key: forged. One changed byte: forged. The wrong frame: out of reach. Other
     // settings: refused. Another build of the model: refused.
-    let (_, status) = grpc_raw(
+    refused(
         other_key.grpc,
-        vec![resume("", snap.data.clone(), snap.next_frame)],
+        resume("", snap.data.clone(), snap.next_frame),
+        "does not verify",
     )
-    .await
-    .unwrap();
-    refused(status, "does not verify");
+    .await;
     let mut changed = snap.data.clone();
     let at = changed.len() / 2;
     changed[at] ^= 0x10;
-    let (_, status) = grpc_raw(a.grpc, vec![resume("", changed, snap.next_frame)])
-        .await
-        .unwrap();
-    refused(status, "does not verify");
-    let (_, status) = grpc_raw(
+    refused(
         a.grpc,
-        vec![resume("", snap.data.clone(), snap.next_frame + 1)],
+        resume("", changed, snap.next_frame),
+        "does not verify",
     )
-    .await
-    .unwrap();
-    refused(status, "out of reach");
+    .await;
+    refused(
+        a.grpc,
+        resume("", snap.data.clone(), snap.next_frame + 1),
+        "out of reach",
+    )
+    .await;
     let mut other_rate = resume("", snap.data.clone(), snap.next_frame);
     if let Some(pb::animate_request::Kind::Config(c)) = &mut other_rate.kind {
         c.sample_rate = 48_000;
     }
-    let (_, status) = grpc_raw(a.grpc, vec![other_rate]).await.unwrap();
-    refused(status, "config.sample_rate differs");
+    refused(a.grpc, other_rate, "config.sample_rate differs").await;
     let dir = tempdir("resume-other-model");
     let window = window_only_model(&dir).unwrap();
     let rebuilt = TestServer::start(&["--resume-key", KEY, "--models", window.to_str().unwrap()])
         .await
         .unwrap();
-    let (_, status) = grpc_raw(
+    refused(
         rebuilt.grpc,
-        vec![resume("", snap.data.clone(), snap.next_frame)],
+        resume("", snap.data.clone(), snap.next_frame),
+        "does not serve",
     )
-    .await
-    .unwrap();
-    refused(status, "resume_snapshot");
+    .await;
     rebuilt.stop().await.unwrap();
+    // The same name on other files: the default model's, its manifest written anew.
+    let copy = dir.join("default");
+    std::fs::create_dir_all(&copy).unwrap();
+    for f in ["column.onnx", "frame.onnx", "window.onnx"] {
+        std::fs::copy(default_model_dir().join(f), copy.join(f)).unwrap();
+    }
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(default_model_dir().join("manifest.json")).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(copy.join("manifest.json"), manifest.to_string()).unwrap();
+    let rebuilt = TestServer::start(&["--resume-key", KEY, "--models", copy.to_str().unwrap()])
+        .await
+        .unwrap();
+    refused(
+        rebuilt.grpc,
+        resume("", snap.data.clone(), snap.next_frame),
+        "another build",
+    )
+    .await;
+    rebuilt.stop().await.unwrap();
+    // Older than the window of the server it is shown to.
+    let brief = TestServer::start(&["--resume-key", KEY, "--resume-window-secs", "0.2"])
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    refused(
+        brief.grpc,
+        resume("", snap.data.clone(), snap.next_frame),
+        "resume window",
+    )
+    .await;
+    brief.stop().await.unwrap();
     // The real one resumes: the rest of its frames for the audio it holds, then more.
     let (responses, status) = grpc_raw(
         a.grpc,
@@ -281,6 +293,22 @@ async fn resumes_that_cannot_be_are_refused() {
     assert_eq!(frame_count(&responses) as u64, 30 - snap.next_frame);
     a.stop().await.unwrap();
     other_key.stop().await.unwrap();
+}
+
+/// `request` is refused with INVALID_ARGUMENT, its message holding `needle`.
+async fn refused(
+    addr: std::net::SocketAddr,
+    request: facestream_proto::v1::AnimateRequest,
+    needle: &str,
+) {
+    let (_, status) = grpc_raw(addr, vec![request]).await.unwrap();
+    let s = status.expect("refused");
+    assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+    assert!(
+        s.message().contains(needle),
+        "{needle:?} in {:?}",
+        s.message()
+    );
 }
 
 /// Two real server binaries with one --resume-key, a load over both, and each restarted

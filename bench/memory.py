@@ -1,10 +1,11 @@
 """Bytes per session: the server's RSS over N WebSocket sessions, idle and then active.
 
-    python3 bench/memory.py [--sessions 1000] [--server target/debug/facestream-server] [-- server flags]
+    python3 bench/memory.py [--sessions 1000] [--audio-ms 200] [--server target/debug/facestream-server]
+                            [-- server flags]
 
 Starts the server on 127.0.0.1 port 0, reads its RSS (/proc/PID/status VmRSS), opens N
-sessions that send their config and no audio ("idle"), then sends each of them 200 ms of
-16 kHz audio in 20 ms chunks and waits for their frames ("active": rings, state and DSP
+sessions that send their config and no audio ("idle"), then sends each of them 200 ms
+(`--audio-ms`) of 16 kHz audio in 20 ms chunks and waits for their frames ("active": rings, state and DSP
 buffers in use), and prints the growth per session in KiB at each step. The sessions
 stay open until the end, so each step's figure includes everything the server holds.
 
@@ -57,10 +58,11 @@ async def main_async(args) -> dict:
             assert started["type"] == "started", started
             socks.append(ws)
         idle = settle(proc.pid)
-        # 200 ms of a 220 Hz tone per session, in 20 ms chunks; 6 frames each come back.
+        # --audio-ms (200) of a 220 Hz tone per session, in 20 ms chunks; 6 frames each
+        # come back at 200 ms.
         chunk = b"".join(int(8000 * math.sin(2 * math.pi * 220 * t / 16000)).to_bytes(2, "little", signed=True)
                          for t in range(320))
-        frames = math.ceil(0.2 * 30 - 1e-9)
+        frames = math.ceil(args.audio_ms / 1000 * 30 - 1e-9)
 
         async def drain(ws):
             got = 0
@@ -70,7 +72,7 @@ async def main_async(args) -> dict:
                     got += 1
 
         async def activate(group):
-            for _ in range(10):
+            for _ in range(max(1, round(args.audio_ms / 20))):
                 await asyncio.gather(*(ws.send(chunk) for ws in group))
             await asyncio.wait_for(asyncio.gather(*(drain(ws) for ws in group)), 120)
 
@@ -94,6 +96,8 @@ async def main_async(args) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sessions", type=int, default=1000)
+    p.add_argument("--audio-ms", type=float, default=200.0,
+                   help="audio each session sends to turn active, ms (in 20 ms chunks)")
     p.add_argument("--server", default=str(ROOT / "target" / "debug" / "facestream-server"))
     p.add_argument("server_args", nargs="*", help="extra server flags (after --)")
     args = p.parse_args()

@@ -197,6 +197,11 @@ async fn resumes_that_cannot_be_are_refused() {
     stopping.await.unwrap().unwrap();
     drop(tx);
     let snap = snapshot.expect("a drained session under --resume-key gets a snapshot");
+    eprintln!(
+        "snapshot of a session at frame {}: {} bytes",
+        snap.next_frame,
+        snap.data.len()
+    );
     assert_eq!(snap.audio_samples, 8_000);
     assert!(snap.next_frame > 0 && snap.next_frame <= 15);
 

@@ -235,16 +235,16 @@ async fn resumes_that_cannot_be_are_refused() {
     refused(a.grpc, other_rate, "config.sample_rate differs").await;
     let dir = tempdir("resume-other-model");
     let window = window_only_model(&dir).unwrap();
-    let rebuilt = TestServer::start(&["--resume-key", KEY, "--models", window.to_str().unwrap()])
-        .await
-        .unwrap();
-    refused(
-        rebuilt.grpc,
-        resume("", snap.data.clone(), snap.next_frame),
-        "does not serve",
-    )
-    .await;
-    rebuilt.stop().await.unwrap();
+    let again = || resume("", snap.data.clone(), snap.next_frame);
+    let flags = |models: &std::path::Path| {
+        vec![
+            "--resume-key".to_owned(),
+            KEY.into(),
+            "--models".into(),
+            models.display().to_string(),
+        ]
+    };
+    refused_by(&flags(&window), again(), "does not serve").await;
     // The same name on other files: the default model's, its manifest written anew.
     let copy = dir.join("default");
     std::fs::create_dir_all(&copy).unwrap();
@@ -256,28 +256,11 @@ async fn resumes_that_cannot_be_are_refused() {
     )
     .unwrap();
     std::fs::write(copy.join("manifest.json"), manifest.to_string()).unwrap();
-    let rebuilt = TestServer::start(&["--resume-key", KEY, "--models", copy.to_str().unwrap()])
-        .await
-        .unwrap();
-    refused(
-        rebuilt.grpc,
-        resume("", snap.data.clone(), snap.next_frame),
-        "another build",
-    )
-    .await;
-    rebuilt.stop().await.unwrap();
+    refused_by(&flags(&copy), again(), "another build").await;
     // Older than the window of the server it is shown to.
-    let brief = TestServer::start(&["--resume-key", KEY, "--resume-window-secs", "0.2"])
-        .await
-        .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
-    refused(
-        brief.grpc,
-        resume("", snap.data.clone(), snap.next_frame),
-        "resume window",
-    )
-    .await;
-    brief.stop().await.unwrap();
+    let brief = ["--resume-key", KEY, "--resume-window-secs", "0.2"].map(String::from);
+    refused_by(&brief, again(), "resume window").await;
     // The real one resumes: the rest of its frames for the audio it holds, then more.
     let (responses, status) = grpc_raw(
         a.grpc,
@@ -314,6 +297,14 @@ async fn refused(
         "{needle:?} in {:?}",
         s.message()
     );
+}
+
+/// [`refused`] by a server of its own, started with `flags`.
+async fn refused_by(flags: &[String], request: facestream_proto::v1::AnimateRequest, needle: &str) {
+    let flags: Vec<&str> = flags.iter().map(String::as_str).collect();
+    let server = TestServer::start(&flags).await.unwrap();
+    refused(server.grpc, request, needle).await;
+    server.stop().await.unwrap();
 }
 
 /// Two real server binaries with one --resume-key, a load over both, and each restarted

@@ -399,6 +399,25 @@ impl Server {
         };
         tokio::spawn(drain_trigger);
 
+        // Parked sessions are dropped when their window ends, not at the next park or
+        // take: what they hold (a resampler channel, the ring) goes back on time.
+        let window = service.limits.resume_window;
+        if !window.is_zero() {
+            let (service, drain) = (Arc::clone(&service), drain.clone());
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval((window / 4).max(Duration::from_millis(250)));
+                loop {
+                    tokio::select! {
+                        _ = tick.tick() => {
+                            let kept = service.parked().purge();
+                            ::metrics::gauge!(crate::metrics::PARKED_SESSIONS).set(kept as f64);
+                        }
+                        _ = drain.cancelled() => break,
+                    }
+                }
+            });
+        }
+
         let limits = self.gate.limits().clone();
         let grpc_builder = || {
             tonic::transport::Server::builder()

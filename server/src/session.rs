@@ -799,12 +799,30 @@ impl Session {
         self.next_frame += 1;
         self.step = Some(step);
         if self.replay > 0 {
-            if self.recent.len() == self.replay {
-                self.recent.pop_front();
-            }
-            self.recent.push_back(frame.clone());
+            self.keep(&frame);
         }
         frame
+    }
+
+    /// Keeps a copy of `frame` among the recent ones, in the oldest one's buffers once
+    /// they are all in use: no allocation per frame.
+    fn keep(&mut self, frame: &FrameOut) {
+        let oldest = (self.recent.len() == self.replay)
+            .then(|| self.recent.pop_front())
+            .flatten();
+        let kept = match oldest {
+            Some(mut old) => {
+                old.index = frame.index;
+                old.timestamp = frame.timestamp;
+                old.rotation = frame.rotation;
+                old.head_angles = frame.head_angles;
+                old.weights.clone_from(&frame.weights);
+                old.audio_arrived = frame.audio_arrived;
+                old
+            }
+            None => frame.clone(),
+        };
+        self.recent.push_back(kept);
     }
 
     pub fn frames_made(&self) -> u64 {
@@ -1367,6 +1385,27 @@ mod tests {
             label: String::new(),
         };
         Session::new(settings, model, bank).unwrap()
+    }
+
+    #[test]
+    fn the_frames_kept_for_a_resume_are_the_last_ones_made() {
+        let bank = ResamplerBank::new();
+        let mut s = session(model_with_look_ahead(0), &bank);
+        s.keep_recent(3);
+        let pcm: Vec<u8> = (0..44_100)
+            .flat_map(|i| ((i % 200) as i16 * 50).to_le_bytes())
+            .collect();
+        s.feed(&pcm).unwrap();
+        let mut made = vec![];
+        while s.frame_ready() {
+            let step = s.begin_frame(Vec::new());
+            made.push(s.finish_frame(step, Instant::now()));
+        }
+        assert!(made.len() > 3, "{} frames", made.len());
+        let view = |f: &FrameOut| (f.index, f.weights.clone(), f.rotation);
+        let kept: Vec<_> = s.recent.iter().map(view).collect();
+        let last: Vec<_> = made[made.len() - 3..].iter().map(view).collect();
+        assert_eq!(kept, last);
     }
 
     /// Feeds `total` samples of 44.1 kHz audio in chunks of `chunk`, then ends; returns,

@@ -51,23 +51,24 @@ fn assert_continuous(r: &SessionResult, frames: &[Frame], reference: &[Frame], w
     assert_eq!(frames.len(), reference.len(), "{what}: ceil(D·fps) frames");
     for (i, (f, g)) in frames.iter().zip(reference).enumerate() {
         assert_eq!(f.index, i as u64, "{what}: indices contiguous");
-        let worst = f
-            .weights
-            .iter()
-            .zip(&g.weights)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        let rot = f
-            .rotation
-            .iter()
-            .zip(&g.rotation)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f64, f64::max);
+        let worst = max_difference(
+            f.weights.iter().map(|&w| f64::from(w)),
+            g.weights.iter().map(|&w| f64::from(w)),
+        );
+        let rot = max_difference(f.rotation, g.rotation);
         assert!(
             worst <= 1e-5 && rot <= 1e-5,
             "{what}: frame {i} differs from the unbroken session by {worst} (weights), {rot} (rotation)"
         );
     }
+}
+
+/// The largest absolute difference between two sequences, item by item.
+fn max_difference(a: impl IntoIterator<Item = f64>, b: impl IntoIterator<Item = f64>) -> f64 {
+    a.into_iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 fn speech(name: &str) -> Pcm {

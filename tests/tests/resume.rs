@@ -181,6 +181,17 @@ async fn resumes_that_cannot_be_are_refused() {
         ],
     )
     .await;
+    // Stopping before the server has taken the audio would refuse the session or drain it
+    // with nothing to hold: the first frame says all 8000 samples are in.
+    loop {
+        match stream.message().await {
+            Ok(Some(pb::AnimateResponse {
+                kind: Some(pb::animate_response::Kind::Frame(_)),
+            })) => break,
+            Ok(Some(_)) => {}
+            other => panic!("a frame before the drain: {other:?}"),
+        }
+    }
     let stopping = tokio::spawn(b.stop());
     let mut snapshot = None;
     let status = loop {

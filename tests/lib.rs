@@ -479,6 +479,7 @@ pub fn client_config(rate: u32) -> facestream_client::conn::ClientConfig {
         protobuf_frames: false,
         api_key: None,
         resume: None,
+        snapshot_interval_ms: 0,
     }
 }
 

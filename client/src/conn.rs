@@ -146,7 +146,8 @@ pub enum Event {
         audio_samples: u64,
     },
     Frame(Frame),
-    /// A drained session's state, to resume it on another replica.
+    /// A session's sealed state (at a drain, and every `snapshot_interval_ms` when asked),
+    /// to resume it on another replica.
     Snapshot {
         data: Vec<u8>,
         next_frame: u64,
@@ -185,6 +186,9 @@ pub struct ClientConfig {
     pub api_key: Option<String>,
     /// Continue an earlier session (set by the session runner on a reconnect).
     pub resume: Option<ResumeWith>,
+    /// Ask for a snapshot every this many milliseconds of frames (0: none), to resume
+    /// from after a server dies.
+    pub snapshot_interval_ms: u32,
 }
 
 /// How a config continues an earlier session.
@@ -236,6 +240,7 @@ fn pb_config(c: &ClientConfig) -> pb::SessionConfig {
             .and_then(|r| r.snapshot.clone())
             .unwrap_or_default(),
         resume_from_frame: c.resume.as_ref().map_or(0, |r| r.from_frame),
+        snapshot_interval_ms: c.snapshot_interval_ms,
     }
 }
 
@@ -479,6 +484,9 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                 "rig": if c.arkit52 { "arkit_52" } else { "facewarehouse_46" },
                 "frame_encoding": if c.protobuf_frames { "protobuf" } else { "json" }, "client_label": "facestream-client",
             });
+            if c.snapshot_interval_ms > 0 {
+                cfg["snapshot_interval_ms"] = c.snapshot_interval_ms.into();
+            }
             if let Some(r) = &c.resume {
                 use base64::Engine as _;
                 cfg["resume_from_frame"] = r.from_frame.into();

@@ -45,6 +45,11 @@ struct Common {
     /// network failure would: to try resuming.
     #[arg(long, global = true, value_name = "SECONDS")]
     drop_after_secs: Option<f64>,
+    /// Ask the server for a snapshot of each session every this many seconds (it needs
+    /// --resume-key): a session whose server dies goes on from its last one on the next
+    /// --target, and loses no frame.
+    #[arg(long, global = true, value_name = "SECONDS")]
+    snapshot_interval_secs: Option<f64>,
     /// Video frames per second to ask for.
     #[arg(long, global = true, default_value_t = 30.0)]
     fps: f64,
@@ -190,6 +195,9 @@ fn client_config(c: &Common, pcm: &Pcm) -> ClientConfig {
         protobuf_frames: c.protobuf_frames,
         api_key: c.api_key.clone(),
         resume: None,
+        snapshot_interval_ms: c
+            .snapshot_interval_secs
+            .map_or(0, |s| (s * 1000.0).round() as u32),
     }
 }
 
@@ -377,6 +385,12 @@ async fn run(mut cli: Cli) -> anyhow::Result<bool> {
         anyhow::ensure!(
             d.is_finite() && d >= 0.0,
             "--drop-after-secs must be 0 or more"
+        );
+    }
+    if let Some(s) = cli.common.snapshot_interval_secs {
+        anyhow::ensure!(
+            s.is_finite() && s > 0.0 && s * 1000.0 <= f64::from(u32::MAX),
+            "--snapshot-interval-secs must be more than 0"
         );
     }
     let c = &cli.common;

@@ -139,6 +139,9 @@ enum Outcome {
     Over,
     /// Go on over a new connection.
     Reconnect { to: usize, resume: ResumeWith },
+    /// A resume by token found no server to take it (it died): go on from the last
+    /// snapshot instead, in place of that reconnection.
+    Fallback { to: usize, resume: ResumeWith },
 }
 
 /// What a session gathers over all its connections.
@@ -153,6 +156,9 @@ struct Gathered {
     next_frame: u64,
     /// When the first connection's audio started: real-time pacing keeps to it.
     start: Option<Instant>,
+    /// The last snapshot the server sent (its data and next frame): where the session
+    /// goes on after a drain, or after its server dies.
+    snapshot: Option<(Vec<u8>, u64)>,
 }
 
 /// Streams `source` at the config's rate, channels and encoding, and collects what comes
@@ -181,6 +187,7 @@ pub async fn run_source(
         delay: 0.0,
         next_frame: 0,
         start: None,
+        snapshot: None,
     };
     let (mut at, mut resume) = (0usize, None::<ResumeWith>);
     let mut drop_after = opts.drop_after;
@@ -209,6 +216,11 @@ pub async fn run_source(
                     break;
                 }
                 g.result.reconnects += 1;
+                g.result.error = None;
+                at = to % targets.len();
+                resume = Some(r);
+            }
+            Outcome::Fallback { to, resume: r } => {
                 g.result.error = None;
                 at = to % targets.len();
                 resume = Some(r);
@@ -298,6 +310,9 @@ async fn connection(
                 continue;
             }
             Err(e) => {
+                if let Some(o) = fallback(opts, target, config, g) {
+                    return o;
+                }
                 g.result.error = Some(error_chain(&e));
                 return Outcome::Over;
             }
@@ -306,17 +321,27 @@ async fn connection(
         match conn.rx.recv().await {
             Some((_, ev @ Event::Started { .. })) => break (conn, ev),
             Some((_, Event::Error { code, message })) => {
-                let early = config.resume.as_ref().is_some_and(|r| r.token.is_some())
-                    && message.contains("not known here");
-                if early && tries < TOKEN_TRIES {
+                // The token's server may not have seen the old connection fail yet, or
+                // be dying (its socket still takes a connection, then resets it).
+                let retry = config.resume.as_ref().is_some_and(|r| r.token.is_some())
+                    && (message.contains("not known here") || connection_failed(&code));
+                if retry && tries < TOKEN_TRIES {
                     tokio::time::sleep(RETRY_GAP).await;
                     continue;
+                }
+                if retry {
+                    if let Some(o) = fallback(opts, target, config, g) {
+                        return o;
+                    }
                 }
                 g.result.refused = refused_code(&code) && g.received.is_empty();
                 g.result.error = Some(format!("{code}: {message}"));
                 return Outcome::Over;
             }
             _ => {
+                if let Some(o) = fallback(opts, target, config, g) {
+                    return o;
+                }
                 g.result.error = Some("connection closed before the session started".into());
                 return Outcome::Over;
             }
@@ -427,12 +452,18 @@ async fn connection(
             },
         }
     };
-    let mut snapshot: Option<(Vec<u8>, u64)> = None;
+    // Going on from a snapshot older than the last frame received, the server sends the
+    // frames from the snapshot's on again: those this session has are not counted twice.
+    let resent_below = match &config.resume {
+        Some(r) if r.snapshot.is_some() => g.next_frame,
+        _ => 0,
+    };
     let mut drained = false;
     let mut outcome = Outcome::Over;
     while let Some((at, ev)) = rx.recv().await {
         match ev {
             Event::Started { .. } => {}
+            Event::Frame(f) if f.index < resent_below => {}
             Event::Frame(f) => {
                 on_frame(&f);
                 g.next_frame = g.next_frame.max(f.index + 1);
@@ -440,7 +471,7 @@ async fn connection(
             }
             Event::Snapshot {
                 data, next_frame, ..
-            } => snapshot = Some((data, next_frame)),
+            } => g.snapshot = Some((data, next_frame)),
             Event::Ended {
                 frames,
                 audio_seconds,
@@ -460,7 +491,7 @@ async fn connection(
             Event::Error { code, message } => {
                 g.result.refused = refused_code(&code) && g.received.is_empty();
                 g.result.error = Some(format!("{code}: {message}"));
-                if let (true, Some((data, from_frame))) = (drained, snapshot.take()) {
+                if let (true, Some((data, from_frame))) = (drained, g.snapshot.clone()) {
                     outcome = Outcome::Reconnect {
                         to: opts_index(opts, target) + 1,
                         resume: ResumeWith {
@@ -492,6 +523,26 @@ async fn connection(
         g.result.ended = None;
     }
     outcome
+}
+
+/// When a resume by token found no server that knows the token (it died, or came back
+/// without it): the session's last snapshot, on the next target.
+fn fallback(
+    opts: &SessionOptions,
+    target: &Target,
+    config: &ClientConfig,
+    g: &Gathered,
+) -> Option<Outcome> {
+    let by_token = config.resume.as_ref().is_some_and(|r| r.token.is_some());
+    let (data, from_frame) = g.snapshot.clone().filter(|_| by_token)?;
+    Some(Outcome::Fallback {
+        to: opts_index(opts, target) + 1,
+        resume: ResumeWith {
+            token: None,
+            snapshot: Some(data),
+            from_frame,
+        },
+    })
 }
 
 /// Where `target` is in the session's list (the first, then `others`).

@@ -76,6 +76,7 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
         output: Default::default(),
         client_label: "animate".into(),
         resume: None,
+        snapshot_interval_ms: 0,
     })];
     for c in samples.chunks(chunk) {
         let bytes: Vec<u8> = c.iter().flat_map(|s| s.to_le_bytes()).collect();

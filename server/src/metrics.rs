@@ -112,7 +112,7 @@ fn describe() {
     );
     describe_counter!(
         SNAPSHOTS_TOTAL,
-        "State snapshots sent to drained sessions (with --resume-key)"
+        "State snapshots sent (with --resume-key), by cause: drain (a drained session's last) or interval (a config's snapshot_interval_ms)"
     );
 }
 

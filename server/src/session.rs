@@ -38,6 +38,8 @@ use crate::service::Service;
 pub const MAX_SMOOTHING: f32 = 0.95;
 /// Frame rates a session may ask for.
 pub const FPS_RANGE: std::ops::RangeInclusive<f64> = 1.0..=120.0;
+/// Shortest `snapshot_interval_ms` taken: each snapshot costs a seal and its bytes.
+pub const MIN_SNAPSHOT_INTERVAL_MS: u32 = 500;
 /// Most interleaved channels accepted.
 pub const MAX_CHANNELS: u32 = 8;
 /// Longest client label kept for logs.
@@ -88,6 +90,9 @@ pub struct SessionConfig {
     pub client_label: String,
     /// Continue an earlier session instead of starting one.
     pub resume: Option<Resume>,
+    /// Send a snapshot every this many milliseconds of frames (0: only at a drain), so
+    /// that the client can go on from the last one if this server dies.
+    pub snapshot_interval_ms: u32,
 }
 
 /// What a config continues: a session whose connection dropped (by its token, on the
@@ -1013,6 +1018,10 @@ where
     };
     let tenant = tenant.unwrap_or_default();
     let mut first = first;
+    let interval_ms = first.snapshot_interval_ms;
+    if let Err(e) = check_snapshot_interval(service, interval_ms) {
+        return Ok(Err(e));
+    }
     let resume = first.resume.take();
     let resumed = resume.is_some();
     let (mut session, id, replay_from) = match resume {
@@ -1034,6 +1043,10 @@ where
                 return Ok(Err(e));
             }
         },
+    };
+    let snapshot_every = match snapshot_every(transport, &session, interval_ms) {
+        Ok(every) => every,
+        Err(e) => return Ok(Err(e)),
     };
     let model = Arc::clone(&session.model);
     let _admission = Admission::new(permit, transport, &model.name);
@@ -1090,7 +1103,21 @@ where
         }
     }
 
-    let result = stream_frames(service, transport, &mut session, &mut inbound, outbound).await;
+    let interval = snapshot_every.map(|every| Interval {
+        every,
+        next: session.frames_made() + every,
+        id: &id,
+        tenant: &tenant,
+    });
+    let result = stream_frames(
+        service,
+        transport,
+        &mut session,
+        &mut inbound,
+        outbound,
+        interval,
+    )
+    .await;
     metrics_for(&mut session, transport);
     let ending = match result {
         Err(ClientGone) => {
@@ -1121,22 +1148,8 @@ where
     let result = match ending {
         Ok(ending) => {
             if ending.snapshot {
-                let body = session
-                    .snapshot_body(&id, &tenant)
-                    .expect(bug!("a snapshot is asked for only of a resumable session"));
-                let key = service
-                    .resume_key()
-                    .expect(bug!("a snapshot is asked for only with a key"));
-                ::metrics::counter!(m::SNAPSHOTS_TOTAL).increment(1);
-                send!(
-                    service,
-                    outbound,
-                    ServerMessage::Snapshot(StateSnapshot {
-                        data: key.seal(&body).into(),
-                        next_frame: session.frames_made(),
-                        audio_samples: session.resampler.input_samples(),
-                    })
-                );
+                let snapshot = seal(service, &session, &id, &tenant, "drain");
+                send!(service, outbound, ServerMessage::Snapshot(snapshot));
             }
             send!(
                 service,
@@ -1159,6 +1172,75 @@ where
         )
     });
     Ok(result)
+}
+
+/// The session's state, sealed for a resume on any replica with the same key; `cause`
+/// labels the count (`drain` or `interval`).
+fn seal(
+    service: &Service,
+    session: &Session,
+    id: &str,
+    tenant: &str,
+    cause: &'static str,
+) -> StateSnapshot {
+    let body = session
+        .snapshot_body(id, tenant)
+        .expect(bug!("a snapshot is asked for only of a resumable session"));
+    let key = service
+        .resume_key()
+        .expect(bug!("a snapshot is asked for only with a key"));
+    ::metrics::counter!(m::SNAPSHOTS_TOTAL, "cause" => cause).increment(1);
+    StateSnapshot {
+        data: key.seal(&body).into(),
+        next_frame: session.frames_made(),
+        audio_samples: session.resampler.input_samples(),
+    }
+}
+
+/// Why a config's `snapshot_interval_ms` cannot be had on this server, if it cannot.
+/// Checked before a resume takes its session, so a refusal leaves it where it was.
+fn check_snapshot_interval(service: &Service, interval_ms: u32) -> Result<(), Error> {
+    if interval_ms == 0 {
+        return Ok(());
+    }
+    if service.resume_key().is_none() {
+        return Err(Error::invalid(
+            "config.snapshot_interval_ms: this server makes no snapshots (it runs without --resume-key)",
+        ));
+    }
+    let window = service.limits.resume_window;
+    if window.is_zero() {
+        return Err(Error::invalid(
+            "config.snapshot_interval_ms: resuming is off on this server (--resume-window-secs 0)",
+        ));
+    }
+    let longest = u32::try_from(window.as_millis()).unwrap_or(u32::MAX);
+    if !(MIN_SNAPSHOT_INTERVAL_MS..=longest).contains(&interval_ms) {
+        return Err(Error::invalid(format!(
+            "config.snapshot_interval_ms {interval_ms} is out of range: {MIN_SNAPSHOT_INTERVAL_MS} to {longest} (a snapshot older than this server's resume window is refused)"
+        )));
+    }
+    Ok(())
+}
+
+/// Frames between the snapshots `interval_ms` asks for (`None`: none asked), or why
+/// this session cannot have them.
+fn snapshot_every(
+    transport: Transport,
+    session: &Session,
+    interval_ms: u32,
+) -> Result<Option<u64>, Error> {
+    if interval_ms == 0 {
+        return Ok(None);
+    }
+    if !(session.resumable() && transport.resumes()) {
+        return Err(Error::invalid(format!(
+            "config.snapshot_interval_ms: a session at {} Hz cannot resume, so it has no snapshots (PROTOCOL.md, \"Resuming a session\")",
+            session.settings.sample_rate
+        )));
+    }
+    let frames = (f64::from(interval_ms) / 1000.0 * session.settings.fps).ceil() as u64;
+    Ok(Some(frames.max(1)))
 }
 
 /// A session whose connection failed, kept for a resume by token.
@@ -1245,12 +1327,24 @@ fn metrics_for(session: &mut Session, transport: Transport) {
     session.audio_reported = seconds;
 }
 
+/// When a session asked for snapshots as it goes (`snapshot_interval_ms`), the next.
+struct Interval<'a> {
+    /// Frames from one to the next.
+    every: u64,
+    /// The frame count that calls for the next one.
+    next: u64,
+    /// What the snapshot body names (the session's id and tenant).
+    id: &'a str,
+    tenant: &'a str,
+}
+
 async fn stream_frames<S>(
     service: &Arc<Service>,
     transport: Transport,
     session: &mut Session,
     inbound: &mut S,
     outbound: &Outbound,
+    mut interval: Option<Interval<'_>>,
 ) -> Result<Result<Ending, Error>, ClientGone>
 where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
@@ -1342,6 +1436,15 @@ where
             let frame = session.finish_frame(step, arrived);
             send!(service, outbound, ServerMessage::Frame(frame));
             frames_counter.increment(1);
+        }
+        // Between audio messages, with every frame it allows made: the state a resume
+        // continues exactly (as at a drain).
+        if let Some(i) = interval.as_mut() {
+            if ending.is_none() && !session.ended && session.frames_made() >= i.next {
+                let snapshot = seal(service, session, i.id, i.tenant, "interval");
+                send!(service, outbound, ServerMessage::Snapshot(snapshot));
+                i.next = session.frames_made() + i.every;
+            }
         }
         if let Some(ending) = ending.take_if(|e| e.snapshot) {
             return Ok(Ok(ending));

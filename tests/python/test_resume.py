@@ -1,8 +1,10 @@
 """Resuming with clients we did not write: websockets drops its TCP connection mid-session
-and resumes by token; grpcio takes a drained session's snapshot to a second server. Both
-get every frame of the audio, once, in order."""
+and resumes by token; grpcio takes a drained session's snapshot to a second server;
+websockets keeps the last of the snapshots it asked for and, after `kill -9` of its
+server, goes on from it on another. Each gets every frame of the audio, once, in order."""
 
 import asyncio
+import base64
 import json
 import math
 import queue
@@ -138,3 +140,61 @@ def test_grpcio_resumes_a_drained_session_on_another_server(pb, speech16k):
     finally:
         a.wait(timeout=20)
         stop_server(b)
+
+
+def test_websockets_goes_on_from_its_last_snapshot_after_its_server_is_killed(speech16k):
+    import websockets
+    pcm, samples = speech16k
+    a, found_a = spawn_server(["--resume-key", KEY])
+    b, found_b = spawn_server(["--resume-key", KEY])
+
+    async def scenario():
+        frames, snapshots = {}, []
+        ws = await websockets.connect(f"ws://{found_a['http']}/v1/animate", open_timeout=10)
+        await ws.send(json.dumps({"type": "config", "sample_rate": 16000,
+                                  "encoding": "pcm_s16le", "snapshot_interval_ms": 500}))
+        assert json.loads(await ws.recv())["type"] == "started"
+        most = len(pcm) * 3 // 4 // CHUNK * CHUNK
+        for i in range(0, most, CHUNK):
+            await ws.send(pcm[i:i + CHUNK])
+        # Frames past a snapshot, then the server dies.
+        while not snapshots or len(frames) < snapshots[-1]["next_frame"] + 5:
+            m = json.loads(await asyncio.wait_for(ws.recv(), 10))
+            if m["type"] == "frame":
+                frames[m["index"]] = m["weights"]
+            elif m["type"] == "snapshot":
+                assert m["next_frame"] == len(frames)
+                snapshots.append(m)
+        a.kill()
+        a.wait(timeout=10)
+        last = snapshots[-1]
+        assert [s["next_frame"] for s in snapshots] == [15 * (k + 1) for k in range(len(snapshots))]
+        ws = await websockets.connect(f"ws://{found_b['http']}/v1/animate", open_timeout=10)
+        await ws.send(json.dumps({"type": "config", "resume_snapshot": last["data"],
+                                  "resume_from_frame": last["next_frame"]}))
+        started = json.loads(await ws.recv())
+        assert started["resumed"] and started["next_frame"] == last["next_frame"], started
+        assert started["audio_samples"] == last["audio_samples"]
+        for i in range(last["audio_samples"] * 2, len(pcm), CHUNK):
+            await ws.send(pcm[i:i + CHUNK])
+        await ws.send(json.dumps({"type": "end"}))
+        again, ended = [], None
+        async for m in ws:
+            m = json.loads(m)
+            if m["type"] == "frame":
+                again.append((m["index"], m["weights"]))
+            elif m["type"] == "ended":
+                ended = m
+        return frames, last, again, ended
+
+    try:
+        frames, last, again, ended = asyncio.run(scenario())
+    finally:
+        stop_server(b)
+    assert len(base64.b64decode(last["data"])) > 0
+    # The frames after the snapshot come again, equal; then the rest, to ceil(D·fps).
+    assert [i for i, _ in again] == list(range(last["next_frame"], owed(samples)))
+    for i, w in again:
+        if i in frames:
+            assert max(abs(x - y) for x, y in zip(w, frames[i])) <= 1e-5, i
+    assert ended["reason"] == "completed" and ended["frames"] == owed(samples)

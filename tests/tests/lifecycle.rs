@@ -98,10 +98,10 @@ fn the_binary_logs_its_addresses_and_serves() {
     );
 }
 
-/// `kill -9` leaves nothing to resume: no snapshot was made and the token's session died
-/// with the process. Each session tries its token again (the client cannot tell a dead
-/// server from a dropped connection), then fails with what it had; the frames it had not
-/// received are lost, and counted.
+/// `kill -9` leaves sessions that asked for no snapshots nothing to resume: no snapshot
+/// was made and the token's session died with the process. Each session tries its token
+/// again (the client cannot tell a dead server from a dropped connection), then fails
+/// with what it had; the frames it had not received are lost, and counted.
 #[test]
 fn a_server_killed_mid_run_is_reported_as_failures() {
     let mut server = ChildServer::spawn(&[]).unwrap();
@@ -139,12 +139,15 @@ fn a_server_killed_mid_run_is_reported_as_failures() {
         rep["frames_expected"].as_u64().unwrap(),
         "what is lost is counted: {rep}"
     );
+    // Each session's last try found no server there (refused as it connected, or once
+    // its stream began on a socket the dying process still held).
     assert!(
-        rep["errors"][0]
-            .as_str()
+        rep["errors"]
+            .as_array()
             .unwrap()
-            .contains("cannot connect"),
-        "the last try names the dead server: {rep}"
+            .iter()
+            .all(|e| e.as_str().unwrap().contains("Connection refused")),
+        "the last tries name the dead server: {rep}"
     );
 }
 

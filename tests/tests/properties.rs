@@ -93,6 +93,7 @@ fn plausible_config() -> impl Strategy<Value = SessionConfig> {
                 output,
                 client_label: "proptest".into(),
                 resume: None,
+                snapshot_interval_ms: 0,
             },
         )
 }
@@ -121,6 +122,7 @@ fn wild_config() -> impl Strategy<Value = SessionConfig> {
         prop_oneof![0.0f32..0.99, Just(f32::NAN), Just(-1.0), Just(2.0)],
         controls(),
         text(),
+        prop_oneof![Just(0u32), any::<u32>()],
     )
         .prop_map(
             |(
@@ -133,6 +135,7 @@ fn wild_config() -> impl Strategy<Value = SessionConfig> {
                 smoothing,
                 output,
                 client_label,
+                snapshot_interval_ms,
             )| SessionConfig {
                 sample_rate,
                 encoding,
@@ -144,6 +147,7 @@ fn wild_config() -> impl Strategy<Value = SessionConfig> {
                 output,
                 client_label,
                 resume: None,
+                snapshot_interval_ms,
             },
         )
 }

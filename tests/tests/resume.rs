@@ -295,6 +295,79 @@ async fn resumes_that_cannot_be_are_refused() {
     other_key.stop().await.unwrap();
 }
 
+/// A config's snapshot_interval_ms: a snapshot after each interval's frames, every one of
+/// which a second replica resumes; and what cannot have them is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn snapshots_come_as_often_as_asked_and_each_resumes() {
+    use facestream_proto::v1 as pb;
+    let a = TestServer::start(&["--resume-key", KEY]).await.unwrap();
+    let b = TestServer::start(&["--resume-key", KEY]).await.unwrap();
+    let asking = |rate: u32, interval_ms: u32| {
+        let mut c = config_request(rate, pb::AudioEncoding::PcmS16le);
+        if let Some(pb::animate_request::Kind::Config(c)) = &mut c.kind {
+            c.snapshot_interval_ms = interval_ms;
+        }
+        c
+    };
+    // 3.2 s in 100 ms chunks, at 30 fps: snapshots after frames 30, 60 and 90.
+    let chunk = s16_bytes(&vec![0.1; 1_600]);
+    let mut requests = vec![asking(16_000, 1_000)];
+    requests.extend((0..32).map(|_| audio_request(chunk.clone())));
+    requests.push(end_request());
+    let (responses, status) = grpc_raw(a.grpc, requests).await.unwrap();
+    assert!(status.is_none(), "{status:?}");
+    let mut frames = 0u64;
+    let mut snapshots = vec![];
+    for r in &responses {
+        match &r.kind {
+            Some(pb::animate_response::Kind::Frame(_)) => frames += 1,
+            Some(pb::animate_response::Kind::Snapshot(s)) => {
+                assert_eq!(
+                    s.next_frame, frames,
+                    "a snapshot follows the frames it holds"
+                );
+                snapshots.push(s.clone());
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(frames, 96);
+    let at: Vec<u64> = snapshots.iter().map(|s| s.next_frame).collect();
+    // Each after the 100 ms chunk that completes its frame.
+    assert_eq!(at, [30, 60, 90], "{at:?}");
+    let ended = responses.last().and_then(|r| match &r.kind {
+        Some(pb::animate_response::Kind::Ended(e)) => Some(e.reason),
+        _ => None,
+    });
+    assert_eq!(ended, Some(pb::EndReason::Completed as i32));
+    // Each resumes elsewhere, with the rest of the audio, to the same 96 frames.
+    for s in &snapshots {
+        let from = s.audio_samples as usize;
+        assert_eq!(from % 1_600, 0, "taken between chunks");
+        let mut requests = vec![pb::AnimateRequest {
+            kind: Some(pb::animate_request::Kind::Config(pb::SessionConfig {
+                resume_snapshot: s.data.clone(),
+                resume_from_frame: s.next_frame,
+                ..Default::default()
+            })),
+        }];
+        requests.extend((from / 1_600..32).map(|_| audio_request(chunk.clone())));
+        requests.push(end_request());
+        let (again, status) = grpc_raw(b.grpc, requests).await.unwrap();
+        assert!(status.is_none(), "{status:?}");
+        assert_eq!(frame_count(&again) as u64, 96 - s.next_frame);
+    }
+    // What cannot have them.
+    refused(a.grpc, asking(16_000, 100), "out of range: 500 to 30000").await;
+    refused(a.grpc, asking(16_000, 31_000), "out of range").await;
+    refused(a.grpc, asking(16_001, 1_000), "cannot resume").await;
+    let plain = TestServer::start(&[]).await.unwrap();
+    refused(plain.grpc, asking(16_000, 1_000), "without --resume-key").await;
+    plain.stop().await.unwrap();
+    a.stop().await.unwrap();
+    b.stop().await.unwrap();
+}
+
 /// `request` is refused with INVALID_ARGUMENT, its message holding `needle`.
 async fn refused(
     addr: std::net::SocketAddr,
@@ -408,6 +481,15 @@ fn a_rolling_restart_loses_no_frame() {
     let log = String::from_utf8_lossy(&streamed.stderr);
     assert!(streamed.status.success(), "{log}");
     assert!(log.contains("resumed over"), "the stream moved: {log}");
+    assert_same_frames(&moved, &reference);
+    let rep = assert_lossless_load(&out, 4 * 270);
+    // Each session was on a restarted server at least once.
+    assert!(rep["reconnects"].as_u64().unwrap() >= 4, "{rep}");
+}
+
+/// Frames `stream -o` wrote: each equal (1e-5) to those of `reference`, an unbroken
+/// session's, with contiguous indices and as many.
+fn assert_same_frames(got: &std::path::Path, reference: &std::path::Path) {
     let frames = |p: &std::path::Path| -> Vec<serde_json::Value> {
         std::fs::read_to_string(p)
             .unwrap()
@@ -415,7 +497,7 @@ fn a_rolling_restart_loses_no_frame() {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect()
     };
-    let (got, want) = (frames(&moved), frames(&reference));
+    let (got, want) = (frames(got), frames(reference));
     assert_eq!(got.len(), want.len(), "ceil(D·fps) frames");
     for (i, (g, w)) in got.iter().zip(&want).enumerate() {
         assert_eq!(g["index"], i, "contiguous");
@@ -434,6 +516,11 @@ fn a_rolling_restart_loses_no_frame() {
             }
         }
     }
+}
+
+/// `load --json`'s report: every session completed with all `expected` frames, once and
+/// in order.
+fn assert_lossless_load(out: &std::process::Output, expected: u64) -> serde_json::Value {
     let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
         panic!(
             "{e}: {}{}",
@@ -442,12 +529,83 @@ fn a_rolling_restart_loses_no_frame() {
         )
     });
     assert!(out.status.success(), "{rep}");
-    assert_eq!(rep["completed"], 4, "{rep}");
+    assert_eq!(rep["completed"], rep["sessions"], "{rep}");
     assert_eq!(rep["failed"], 0, "{rep}");
     assert_eq!(rep["frames_missing"], 0, "{rep}");
     assert_eq!(rep["frames_duplicated"], 0, "{rep}");
     assert_eq!(rep["frames_out_of_order"], 0, "{rep}");
-    assert_eq!(rep["frames_expected"], 4 * 270, "{rep}");
-    // Each session was on a restarted server at least once.
-    assert!(rep["reconnects"].as_u64().unwrap() >= 4, "{rep}");
+    assert_eq!(rep["frames_expected"], expected, "{rep}");
+    assert_eq!(rep["frames_received"], expected, "{rep}");
+    rep
+}
+
+/// `kill -9` of a server whose sessions asked for snapshots as they go: each goes on from
+/// its last one on the other replica (its token's server is gone), resending the audio
+/// from there, and loses nothing: the frames after the snapshot come again, and the
+/// client keeps one of each.
+#[test]
+fn a_killed_servers_sessions_go_on_from_their_last_snapshot() {
+    let flags = ["--resume-key", KEY];
+    let mut a = ChildServer::spawn(&flags).unwrap();
+    let b = ChildServer::spawn(&flags).unwrap();
+    let dir = tempdir("kill-snapshot");
+    let wav = espeak_wav(
+        &dir,
+        "Bob bought a blue boat. We moved the boat over the pool, and you opened the window.",
+        16_000,
+    )
+    .unwrap();
+    let client = |args: Vec<String>| {
+        std::thread::spawn(move || {
+            Command::new(binary("facestream-client"))
+                .args(args)
+                .output()
+                .unwrap()
+        })
+    };
+    let args = |s: &str| s.split(' ').map(String::from).collect::<Vec<_>>();
+    // The stream over WebSocket, the load over gRPC; snapshots every second.
+    let moved = dir.join("moved.jsonl");
+    let mut stream = args(&format!(
+        "--target ws://{}/v1/animate,ws://{}/v1/animate --snapshot-interval-secs 1 stream",
+        a.http, b.http
+    ));
+    stream.extend([
+        wav.display().to_string(),
+        "-o".into(),
+        moved.display().to_string(),
+    ]);
+    let streamed = client(stream);
+    let load = client(args(&format!(
+        "--target grpc://{},grpc://{} --snapshot-interval-secs 1 --json load --sessions 4 --duration 5 --ramp 100 --quiet",
+        a.grpc, b.grpc
+    )));
+    std::thread::sleep(Duration::from_millis(2500));
+    a.child.kill().unwrap();
+    let out = load.join().unwrap();
+    let streamed = streamed.join().unwrap();
+    let reference = dir.join("reference.jsonl");
+    let st = Command::new(binary("facestream-client"))
+        .args([
+            "--target",
+            &format!("grpc://{}", b.grpc),
+            "stream",
+            "--fast",
+        ])
+        .arg(&wav)
+        .arg("-o")
+        .arg(&reference)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let log = String::from_utf8_lossy(&streamed.stderr);
+    assert!(streamed.status.success(), "{log}");
+    assert!(
+        log.contains("resumed over 1 new connection"),
+        "the stream moved once: {log}"
+    );
+    assert_same_frames(&moved, &reference);
+    let rep = assert_lossless_load(&out, 4 * 150);
+    // The two sessions that started on the killed server moved, once each.
+    assert_eq!(rep["reconnects"], 2, "{rep}");
 }

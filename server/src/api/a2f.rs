@@ -132,6 +132,7 @@ fn header(h: messages::AudioWithEmotionStreamHeader) -> Result<Header, Error> {
             output,
             client_label: "a2f".into(),
             resume: None,
+            snapshot_interval_ms: 0,
         },
         audio: a,
         ignored,

@@ -107,6 +107,7 @@ pub fn session_config(c: pb::SessionConfig) -> Result<SessionConfig, Error> {
         output: c.output.map(controls).unwrap_or_default(),
         client_label: c.client_label,
         resume: resume(c.resume_token, c.resume_snapshot, c.resume_from_frame)?,
+        snapshot_interval_ms: c.snapshot_interval_ms,
     })
 }
 

@@ -78,6 +78,7 @@ struct JsonConfig {
     /// Base64 (standard alphabet, padded), as the snapshot message gives it.
     resume_snapshot: String,
     resume_from_frame: u64,
+    snapshot_interval_ms: u32,
 }
 
 /// Enum names are accepted as the proto spells them (`AUDIO_ENCODING_PCM_S16LE`) or
@@ -151,6 +152,7 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
     let resume = convert::resume(c.resume_token, snapshot, c.resume_from_frame)?;
     let config = SessionConfig {
         resume,
+        snapshot_interval_ms: c.snapshot_interval_ms,
         sample_rate: c.sample_rate,
         encoding,
         channels: c.channels,

@@ -332,6 +332,20 @@ async fn snapshots_come_as_often_as_asked_and_each_resumes() {
         }
     }
     assert_eq!(frames, 96);
+    let bytes = |kind: fn(&pb::animate_response::Kind) -> bool| -> usize {
+        use prost::Message as _;
+        responses
+            .iter()
+            .filter(|r| r.kind.as_ref().is_some_and(kind))
+            .map(|r| r.encoded_len())
+            .sum()
+    };
+    eprintln!(
+        "on the wire (gRPC, protobuf): {} bytes of 96 frames, {} of {} snapshots",
+        bytes(|k| matches!(k, pb::animate_response::Kind::Frame(_))),
+        bytes(|k| matches!(k, pb::animate_response::Kind::Snapshot(_))),
+        snapshots.len()
+    );
     let at: Vec<u64> = snapshots.iter().map(|s| s.next_frame).collect();
     // Each after the 100 ms chunk that completes its frame.
     assert_eq!(at, [30, 60, 90], "{at:?}");

@@ -139,14 +139,13 @@ fn a_server_killed_mid_run_is_reported_as_failures() {
         rep["frames_expected"].as_u64().unwrap(),
         "what is lost is counted: {rep}"
     );
-    // Each session's last try found no server there (refused as it connected, or once
-    // its stream began on a socket the dying process still held).
+    // Each session's last try found no server there: refused as it connected, or cut
+    // off on a socket the dying process still held.
     assert!(
-        rep["errors"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .all(|e| e.as_str().unwrap().contains("Connection refused")),
+        rep["errors"].as_array().unwrap().iter().all(|e| {
+            let e = e.as_str().unwrap();
+            e.contains("Connection refused") || e.contains("transport error")
+        }),
         "the last tries name the dead server: {rep}"
     );
 }

@@ -482,28 +482,29 @@ fn a_rolling_restart_loses_no_frame() {
     stop(b);
     let out = client.join().unwrap();
     let streamed = streamed.join().unwrap();
-    let reference = dir.join("reference.jsonl");
-    let st = Command::new(binary("facestream-client"))
-        .args(["--target", &format!("grpc://{grpc_a}"), "stream", "--fast"])
-        .arg(&wav)
-        .arg("-o")
-        .arg(&reference)
-        .status()
-        .unwrap();
-    assert!(st.success());
-    drop(a);
     let log = String::from_utf8_lossy(&streamed.stderr);
     assert!(streamed.status.success(), "{log}");
     assert!(log.contains("resumed over"), "the stream moved: {log}");
-    assert_same_frames(&moved, &reference);
+    assert_same_as_unbroken(&grpc_a, &wav, &moved);
+    drop(a);
     let rep = assert_lossless_load(&out, 4 * 270);
     // Each session was on a restarted server at least once.
     assert!(rep["reconnects"].as_u64().unwrap() >= 4, "{rep}");
 }
 
-/// Frames `stream -o` wrote: each equal (1e-5) to those of `reference`, an unbroken
-/// session's, with contiguous indices and as many.
-fn assert_same_frames(got: &std::path::Path, reference: &std::path::Path) {
+/// The frames `stream -o` wrote to `got` for `wav`: each equal (1e-5) to an unbroken
+/// session's of the same audio on the server at `grpc`, with contiguous indices and as
+/// many.
+fn assert_same_as_unbroken(grpc: &str, wav: &std::path::Path, got: &std::path::Path) {
+    let reference = got.with_extension("reference.jsonl");
+    let st = Command::new(binary("facestream-client"))
+        .args(["--target", &format!("grpc://{grpc}"), "stream", "--fast"])
+        .arg(wav)
+        .arg("-o")
+        .arg(&reference)
+        .status()
+        .unwrap();
+    assert!(st.success());
     let frames = |p: &std::path::Path| -> Vec<serde_json::Value> {
         std::fs::read_to_string(p)
             .unwrap()
@@ -511,7 +512,7 @@ fn assert_same_frames(got: &std::path::Path, reference: &std::path::Path) {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect()
     };
-    let (got, want) = (frames(got), frames(reference));
+    let (got, want) = (frames(got), frames(&reference));
     assert_eq!(got.len(), want.len(), "ceil(D·fps) frames");
     for (i, (g, w)) in got.iter().zip(&want).enumerate() {
         assert_eq!(g["index"], i, "contiguous");
@@ -542,14 +543,16 @@ fn assert_lossless_load(out: &std::process::Output, expected: u64) -> serde_json
             String::from_utf8_lossy(&out.stderr)
         )
     });
-    assert!(out.status.success(), "{rep}");
-    assert_eq!(rep["completed"], rep["sessions"], "{rep}");
-    assert_eq!(rep["failed"], 0, "{rep}");
-    assert_eq!(rep["frames_missing"], 0, "{rep}");
-    assert_eq!(rep["frames_duplicated"], 0, "{rep}");
-    assert_eq!(rep["frames_out_of_order"], 0, "{rep}");
-    assert_eq!(rep["frames_expected"], expected, "{rep}");
-    assert_eq!(rep["frames_received"], expected, "{rep}");
+    // The client's log, if any, with the report: what a failure needs to be understood.
+    let why = format!("{rep}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{why}");
+    assert_eq!(rep["completed"], rep["sessions"], "{why}");
+    assert_eq!(rep["failed"], 0, "{why}");
+    assert_eq!(rep["frames_missing"], 0, "{why}");
+    assert_eq!(rep["frames_duplicated"], 0, "{why}");
+    assert_eq!(rep["frames_out_of_order"], 0, "{why}");
+    assert_eq!(rep["frames_expected"], expected, "{why}");
+    assert_eq!(rep["frames_received"], expected, "{why}");
     rep
 }
 
@@ -598,27 +601,13 @@ fn a_killed_servers_sessions_go_on_from_their_last_snapshot() {
     a.child.kill().unwrap();
     let out = load.join().unwrap();
     let streamed = streamed.join().unwrap();
-    let reference = dir.join("reference.jsonl");
-    let st = Command::new(binary("facestream-client"))
-        .args([
-            "--target",
-            &format!("grpc://{}", b.grpc),
-            "stream",
-            "--fast",
-        ])
-        .arg(&wav)
-        .arg("-o")
-        .arg(&reference)
-        .status()
-        .unwrap();
-    assert!(st.success());
     let log = String::from_utf8_lossy(&streamed.stderr);
     assert!(streamed.status.success(), "{log}");
     assert!(
         log.contains("resumed over 1 new connection"),
         "the stream moved once: {log}"
     );
-    assert_same_frames(&moved, &reference);
+    assert_same_as_unbroken(&b.grpc, &wav, &moved);
     let rep = assert_lossless_load(&out, 4 * 150);
     // The two sessions that started on the killed server moved, once each.
     assert_eq!(rep["reconnects"], 2, "{rep}");

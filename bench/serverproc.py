@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import threading
@@ -17,24 +18,26 @@ def rss_kib(pid: int) -> int:
     raise RuntimeError("no VmRSS")
 
 
-def start(binary, extra: list[str]) -> tuple[subprocess.Popen, dict[str, str]]:
-    """The server on 127.0.0.1 port 0 with `extra` flags; the process and the addresses it
-    logged ({"grpc": ..., "http": ...})."""
+def start(binary, extra: list[str], listeners=("grpc", "http"),
+          env: dict[str, str] | None = None) -> tuple[subprocess.Popen, dict[str, str]]:
+    """The server on 127.0.0.1 port 0 with `extra` flags (and `env` added to the
+    environment); the process and the addresses its `listeners` logged
+    ({"grpc": ..., "http": ...}). SystemExit when it does not start within a minute."""
     proc = subprocess.Popen([str(binary), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *extra],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
     found: dict[str, str] = {}
 
     def read():
         for line in proc.stderr:
-            m = re.search(r"(grpc|http) listening on (\S+)", line)
+            m = re.search(r"(grpc|http|a2f|metrics) listening on (\S+)", line)
             if m:
                 found[m.group(1)] = m.group(2)
 
     threading.Thread(target=read, daemon=True).start()
     deadline = time.time() + 60
-    while len(found) < 2:
+    while len(found) < len(listeners):
         if time.time() > deadline or proc.poll() is not None:
             proc.kill()
-            raise SystemExit("the server did not start")
+            raise SystemExit(f"the server did not start: {found}")
         time.sleep(0.05)
     return proc, found

@@ -1,18 +1,16 @@
 """A real facestream-server (the debug binary of this checkout) on 127.0.0.1 port 0."""
 
 import os
-import re
 import subprocess
 import sys
-import tempfile
-import threading
-import time
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(os.environ.get("FACESTREAM_SERVER_BIN", ROOT / "target" / "debug" / "facestream-server"))
+sys.path.insert(0, str(ROOT / "bench"))
+import serverproc  # noqa: E402  (the bench scripts' way to start the server, shared)
 
 
 def spawn_server(extra, listeners=("grpc", "http"), env=None):
@@ -20,22 +18,10 @@ def spawn_server(extra, listeners=("grpc", "http"), env=None):
     (process, {listener: address})."""
     # Tests stop servers often: no drain grace (the wait a load balancer needs) unless asked.
     env = {"FACESTREAM_DRAIN_GRACE_SECS": "0", **(env or {})}
-    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *extra],
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, **env})
-    found = {}
-    def read():
-        for line in proc.stderr:
-            m = re.search(r"(grpc|http|a2f|metrics) listening on (\S+)", line)
-            if m:
-                found[m.group(1)] = m.group(2)
-    threading.Thread(target=read, daemon=True).start()
-    deadline = time.time() + 60
-    while len(found) < len(listeners):
-        if time.time() > deadline or proc.poll() is not None:
-            proc.kill()
-            pytest.fail(f"server did not start: {found}")
-        time.sleep(0.05)
-    return proc, found
+    try:
+        return serverproc.start(BIN, extra, listeners, env)
+    except SystemExit as e:
+        pytest.fail(str(e))
 
 
 def stop_server(proc):

@@ -68,26 +68,11 @@ def test_the_page_streams_the_microphone_and_the_face_moves(server, speech_wav):
 
 def test_a_full_server_is_said_in_words_with_a_retry(tmp_path, speech_wav):
     """Also: a server with API keys, the page opened with ?access_token=KEY."""
-    import re
-    import threading
-    from conftest import BIN
+    from conftest import spawn_server, stop_server
     keys = tmp_path / "keys.txt"
     keys.write_text("demo:page-key\n")
-    proc = subprocess.Popen([str(BIN), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--max-sessions", "1",
-                             "--api-keys-file", str(keys)],
-                            stderr=subprocess.PIPE, text=True)
-    found = {}
-
-    def read():
-        for line in proc.stderr:
-            m = re.search(r"(grpc|http) listening on (\S+)", line)
-            if m:
-                found[m.group(1)] = m.group(2)
-    threading.Thread(target=read, daemon=True).start()
+    proc, found = spawn_server(["--max-sessions", "1", "--api-keys-file", str(keys)])
     try:
-        deadline = time.time() + 60
-        while len(found) < 2 and time.time() < deadline:
-            time.sleep(0.05)
         url = f"http://{found['http']}/?access_token=page-key"
         with sync_playwright() as p:
             b = browser(p, speech_wav)
@@ -114,8 +99,7 @@ def test_a_full_server_is_said_in_words_with_a_retry(tmp_path, speech_wav):
             page.wait_for_function("window.facestreamDemo.state === 'streaming'", timeout=30000)
             b.close()
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
+        stop_server(proc)
 
 
 def test_a_file_plays_and_a_refused_microphone_is_said_in_words(server, speech_wav):

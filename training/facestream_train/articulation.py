@@ -83,6 +83,15 @@ def score(predict: Predictor, items: list[dict]) -> dict:
             tjit.append(np.abs(np.diff(it["targets"][:, 3:], axis=0)).mean())
     p, t, c = np.concatenate(preds), np.concatenate(teach), np.concatenate(classes)
     mine, ref = contrasts(p, c), contrasts(t, c)
+    who = np.concatenate([[it.get("speaker", "")] * len(w) for it, w in zip(items, preds)])
+    speakers = sorted(set(who))
+    by_speaker = {}
+    if len(speakers) > 1:
+        for spk in speakers:
+            sel = who == spk
+            m, r = contrasts(p[sel], c[sel]), contrasts(t[sel], c[sel])
+            by_speaker[spk] = {f"{k}_fraction": m[k] / r[k] for k in m}
+            by_speaker[spk]["utterances"] = sum(1 for it in items if it.get("speaker", "") == spk)
     out = {f"{k}_fraction": mine[k] / ref[k] for k in mine}
     out.update({k: mine[k] for k in mine})
     out.update({f"teacher_{k}": ref[k] for k in ref})
@@ -93,6 +102,8 @@ def score(predict: Predictor, items: list[dict]) -> dict:
     out["frames"] = int(len(p))
     out["utterances"] = len(items)
     out["frames_by_class"] = {k: int(np.isin(c, v).sum()) for k, v in CLASSES.items()}
+    if by_speaker:
+        out["by_speaker"] = by_speaker
     return out
 
 
@@ -124,22 +135,78 @@ def evaluate(predict: Predictor, sets: dict[str, list[dict]]) -> dict:
 
 
 def corpus_sets(corpus: Path, max_items: int | None = None) -> dict[str, list[dict]]:
-    """The held-out sets of a corpus: `synthetic` (held-out actors, speech only) and
-    `real` (the real_test split: Allison vm-* and ARCTIC)."""
+    """The held-out sets of a corpus: `synthetic` (held-out actors, speech only), `real`
+    (Allison vm-* and ARCTIC slt: voices whose other prompts, or whose synthetic clone, are
+    in training) and `speakers` (real speakers never in training, scored pooled and one by
+    one)."""
     _, records = corpus_mod.load(corpus)
-    sets = {"synthetic": [], "real": []}
+    sets = {"synthetic": [], "real": [], "speakers": []}
     for r in records:
-        name = "synthetic" if r["split"] == "test" and r["actor"] >= 0 else "real" if r["split"] == "real_test" else None
+        if r["split"] == "real_test":
+            name = "speakers" if r["actor"] >= 1000 else "real"
+        else:
+            name = "synthetic" if r["split"] == "test" and r["actor"] >= 0 else None
         if name is None:
             continue
         phones = corpus_mod.load_phones(corpus, r["id"])
         if phones is None:
             raise ValueError(f"{corpus}: utterance {r['id']} has no phones; regenerate the corpus (pipeline --regenerate)")
         audio, targets = corpus_mod.load_utterance(corpus, r["id"])
-        sets[name].append({"id": r["id"], "audio": audio, "targets": targets, "phones": phones})
+        sets[name].append({"id": r["id"], "audio": audio, "targets": targets, "phones": phones, "speaker": r["voice"]})
     if max_items:
         sets = {k: v[:max_items] for k, v in sets.items()}
     return sets
+
+
+def audio_sets(folder: Path, cache: Path, progress=print) -> dict[str, list[dict]]:
+    """Anyone's recordings as a held-out set: every WAV (or FLAC) under `folder` with its
+    phone times in `NAME.phones` (lines `start end phone`, seconds and ARPAbet) or its
+    transcript in `NAME.txt` (aligned here with pocketsphinx, cached under `cache`). A
+    subfolder is a speaker (its files pooled into one row); a file at the top is its own.
+    Files with neither, or whose alignment fails, are skipped and said."""
+    from . import realspeech
+    rng = np.random.default_rng(0)
+    items = []
+    files = sorted(f for f in folder.rglob("*") if f.suffix.lower() in (".wav", ".flac"))
+    if not files:
+        raise FileNotFoundError(f"{folder}: no .wav or .flac files")
+    for f in files:
+        rel = f.relative_to(folder)
+        speaker = rel.parts[0] if len(rel.parts) > 1 else f.stem
+        x, rate = realspeech.read_audio(f)
+        seconds = len(x) / rate
+        phones_file, text_file = f.with_suffix(".phones"), f.with_suffix(".txt")
+        try:
+            if phones_file.exists():
+                phones = []
+                for k, line in enumerate(phones_file.read_text().splitlines(), 1):
+                    parts = line.split()
+                    if not parts or parts[0].startswith("#"):
+                        continue
+                    if len(parts) != 3:
+                        raise ValueError(f"{phones_file.name} line {k}: want `start end phone`, got {line!r}")
+                    phones.append((realspeech._phone_name(parts[2]), float(parts[0]), float(parts[1])))
+                phones = realspeech._checked(phones, seconds)
+            elif text_file.exists():
+                prompt = realspeech.Prompt("yours", str(rel.with_suffix("")).replace("/", "_"), f,
+                                           text_file.read_text().strip(), True, speaker)
+                doc = realspeech.align(prompt, cache)
+                if "failed" in doc:
+                    raise ValueError(doc["failed"])
+                phones = [tuple(p) for p in doc["phones"]]
+            else:
+                raise ValueError(f"neither {phones_file.name} nor {text_file.name}")
+        except ValueError as e:
+            progress(f"articulation: {rel} skipped: {e}")
+            continue
+        audio = corpus_mod.to_44k(x, rate).astype(np.float32)
+        frames = features.frame_count(len(audio), features.SAMPLE_RATE, FPS)
+        targets = corpus_mod.face_targets(phones, audio, features.SAMPLE_RATE, "neutral", FPS, frames, rng)
+        items.append({"id": str(rel), "audio": audio, "targets": targets, "phones": phones, "speaker": speaker})
+    progress(f"articulation: {len(items)} of {len(files)} recordings from {folder}")
+    if not items:
+        raise ValueError(f"{folder}: no recording could be scored")
+    return {"yours": items}
 
 
 def torch_predictor(net, look_ahead_samples: int = 0) -> Predictor:
@@ -232,11 +299,17 @@ def table(results: dict[str, dict]) -> str:
     """Markdown: one row per model and set."""
     lines = ["| model | set | closure | jaw | rounding | mouth MSE | jitter ÷ teacher's | quiet JawOpen (worst clip) |",
              "|---|---|---|---|---|---|---|---|"]
+    label = {"synthetic": "synthetic", "real": "Allison vm-* + ARCTIC slt", "speakers": "held-out speakers, pooled",
+             "yours": "your recordings, pooled"}
     for model, res in results.items():
-        for name in ("synthetic", "real"):
+        for name in label:
             if name not in res:
                 continue
             r = res[name]
-            lines.append(f"| {model} | {name} ({r['utterances']} utt.) | {r['closure_fraction']:.2f} | {r['jaw_fraction']:.2f} | "
+            lines.append(f"| {model} | {label[name]} ({r['utterances']} utt.) | {r['closure_fraction']:.2f} | {r['jaw_fraction']:.2f} | "
                          f"{r['rounding_fraction']:.2f} | {r['mouth_mse']:.4f} | {r['jitter_ratio']:.2f} | {res['quiet_jaw_open']:.3f} |")
+            if name in ("speakers", "yours"):
+                for spk, v in r.get("by_speaker", {}).items():
+                    lines.append(f"| {model} | {spk} ({v['utterances']} utt.) | {v['closure_fraction']:.2f} | {v['jaw_fraction']:.2f} | "
+                                 f"{v['rounding_fraction']:.2f} | | | |")
     return "\n".join(lines)

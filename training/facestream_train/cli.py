@@ -97,7 +97,7 @@ def pipeline(args) -> int:
     else:
         actors, per_emotion, silences, real_limit = None, args.sentences_per_emotion, 24, None
     cdir = ensure_corpus(work, args.seed, per_emotion, actors, silences, args.regenerate, args.real_copies > 0,
-                         args.real_copies, real_limit)
+                         args.real_copies, real_limit, librispeech_dir(args, work), args.librispeech_copies)
     index, records = corpus.load(cdir)
     sets = articulation.corpus_sets(cdir)
     epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
@@ -191,10 +191,24 @@ def pipeline(args) -> int:
     return 0
 
 
+def librispeech_dir(args, work: Path) -> Path | None:
+    """Resemblyzer's `audio_data` (the LibriSpeech clips), or None with --no-librispeech.
+    Missing clips are an error that says how to get them, never a silent smaller corpus."""
+    if args.no_librispeech:
+        return None
+    folder = Path(args.librispeech) if args.librispeech else work / "download" / "Resemblyzer" / "audio_data"
+    if not (folder / "librispeech_train-clean-100").is_dir():
+        raise SystemExit(f"no LibriSpeech clips at {folder}: {realspeech.LIBRISPEECH_HOW}; "
+                         "or --no-librispeech to train on Allison and synthetic speech only")
+    return folder
+
+
 def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int, regenerate: bool,
-                  real: bool, real_copies: int, real_limit: int | None = None) -> Path:
+                  real: bool, real_copies: int, real_limit: int | None = None,
+                  librispeech: Path | None = None, librispeech_copies: int = 1) -> Path:
     """The corpus under `work`: synthetic speech, then (with `real`) the aligned real
-    prompts, each made once and kept."""
+    prompts, each made once and kept. The real part is made again when it was made with
+    or without the LibriSpeech clips and is now asked for the other way."""
     cdir = work / "corpus"
     if not (cdir / "index.json").exists() or regenerate:
         t = time.time()
@@ -202,12 +216,15 @@ def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int
                                silences=silences, progress=log)
         log(f"corpus: {len(recs)} utterances, {sum(r.seconds for r in recs) / 60:.1f} min of audio in {time.time() - t:.0f} s")
     index, _ = corpus.load(cdir)
-    if real and "real" not in index:
-        prompts, skipped = realspeech.aligned(work / "align", work / "download", progress=log, limit=real_limit)
+    if real and ("real" not in index or index["real"].get("librispeech", False) != (librispeech is not None)):
+        prompts, skipped = realspeech.aligned(work / "align", work / "download", progress=log, limit=real_limit,
+                                              librispeech=librispeech)
         log(f"align: {len(prompts)} prompts aligned, skipped {sum(skipped.values())}: "
             + ", ".join(f"{v} {k}" for k, v in sorted(skipped.items())))
-        corpus.add_real_speech(cdir, prompts, copies=real_copies, seed=seed, progress=log)
+        corpus.add_real_speech(cdir, prompts, copies=real_copies, seed=seed, progress=log,
+                               copies_by_source={"librispeech": librispeech_copies})
         index, _ = corpus.load(cdir)
+        index["real"]["librispeech"] = librispeech is not None
         index["real"]["aligned_prompts"] = len(prompts)
         index["real"]["skipped"] = skipped
         (cdir / "index.json").write_text(json.dumps(index, indent=1))
@@ -217,8 +234,13 @@ def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int
 
 def articulation_cmd(args) -> int:
     torch.set_num_threads(args.threads)
-    cdir = ensure_corpus(Path(args.work), args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies)
-    sets = articulation.corpus_sets(cdir)
+    work = Path(args.work)
+    if args.audio:
+        sets = articulation.audio_sets(Path(args.audio), work / "align", progress=log)
+    else:
+        cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
+                             None, librispeech_dir(args, work), args.librispeech_copies)
+        sets = articulation.corpus_sets(cdir)
     results = {}
     for folder in args.models:
         folder = Path(folder)
@@ -245,7 +267,8 @@ def train_cmd(args) -> int:
     """One training run with the articulation of every epoch's model in its history."""
     torch.set_num_threads(args.threads)
     work = Path(args.work)
-    cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies)
+    cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
+                         None, librispeech_dir(args, work), args.librispeech_copies)
     look = features.check_look_ahead(args.look_ahead_samples)
     sets = articulation.corpus_sets(cdir)
 
@@ -326,6 +349,10 @@ def main(argv=None) -> int:
     pa.add_argument("--work", default="training/work", help="the corpus, alignments and downloads live here")
     pa.add_argument("--json", help="also write the figures here")
     pa.add_argument("--write-manifest", action="store_true", help="store the figures in each model's manifest")
+    pa.add_argument("--audio", metavar="DIR",
+                    help="score these recordings instead of the corpus's held-out sets: WAV/FLAC files, each with "
+                         "NAME.txt (its transcript, aligned here) or NAME.phones (`start end phone` lines, ARPAbet); "
+                         "a subfolder is one speaker")
     pt = sub.add_parser("train", help="one training run, scoring articulation after every epoch")
     pt.add_argument("--work", default="training/work")
     pt.add_argument("--out", required=True, help="run folder (checkpoint, history.json); a run resumes")
@@ -349,6 +376,13 @@ def main(argv=None) -> int:
     pf.add_argument("--work", default="training/work")
     pf.add_argument("--utterances", type=int, default=8)
     pf.add_argument("--steps", type=int, default=100)
+    for q in (pp, pa, pt, pf):
+        q.add_argument("--librispeech", metavar="DIR",
+                       help="Resemblyzer's audio_data folder (LibriSpeech clips of 261 speakers; "
+                            "default WORK/download/Resemblyzer/audio_data)")
+        q.add_argument("--no-librispeech", action="store_true", help="leave the LibriSpeech clips out")
+        q.add_argument("--librispeech-copies", type=int, default=1,
+                       help="augmented copies of each LibriSpeech training clip")
     for q in (pa, pt, pf):
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--threads", type=int, default=2)
@@ -361,7 +395,8 @@ def main(argv=None) -> int:
         return train_cmd(args)
     if args.cmd == "fit-probe":
         torch.set_num_threads(args.threads)
-        cdir = ensure_corpus(Path(args.work), args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies)
+        cdir = ensure_corpus(Path(args.work), args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
+                             None, librispeech_dir(args, Path(args.work)), args.librispeech_copies)
         r = fit_probe(cdir, args.utterances, args.steps, seed=args.seed, progress=log)
         print(f"fit on {r['utterances']} training utterances after {args.steps} steps: closure {r['closure_fraction']:.2f}, "
               f"jaw {r['jaw_fraction']:.2f}, rounding {r['rounding_fraction']:.2f} of the teacher's")

@@ -279,13 +279,17 @@ def _save(out: Path, uid: str, audio: np.ndarray, targets: np.ndarray, phones=No
     np.savez(out / "utt" / f"{uid}.npz", audio=pcm, targets=targets, **extra)
 
 
-def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, progress=print) -> list[Utterance]:
+def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, progress=print,
+                    copies_by_source: dict[str, int] | None = None) -> list[Utterance]:
     """Real recordings with aligned phones (realspeech.aligned) into the corpus at `out`.
 
     Training prompts go in `copies` times, each copy with its own augmentation (level,
     silence gaps, noise: the synthetic corpus's; band limits narrower than the recording
     itself), teacher targets from their aligned phones. Held-out prompts go in once,
-    clean, as the `real_test` split: no training reads them.
+    clean, as the `real_test` split: no training reads them. `copies_by_source` overrides
+    `copies` for a source (the many LibriSpeech speakers need no second copy to be varied).
+    Each real speaker is an actor of its own (100 Allison, 101 ARCTIC slt, 1000 + the
+    LibriSpeech speaker id), so figures can be given per speaker.
     """
     from . import realspeech
     rng = np.random.default_rng(seed + 1)
@@ -293,10 +297,17 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
     records = [r for r in index["utterances"] if not r["id"].startswith("real-")]
     added: list[Utterance] = []
     actor_of = {"allison": 100, "arctic": 101}
+
+    def actor(prompt) -> int:
+        if prompt.source == "librispeech":
+            return 1000 + int(prompt.speaker.rsplit("-", 1)[1])
+        return actor_of[prompt.source]
+
     for k, (prompt, phones) in enumerate(prompts):
         x, rate = realspeech.read_audio(prompt.path)
         clean = to_44k(x, rate)
-        for c in range(1 if prompt.held_out else copies):
+        n_copies = (copies_by_source or {}).get(prompt.source, copies)
+        for c in range(1 if prompt.held_out else n_copies):
             if prompt.held_out:
                 audio, lead, band = clean, 0.0, rate
                 snr = None
@@ -314,13 +325,17 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
             targets = face_targets(shifted, audio, features.SAMPLE_RATE, "neutral", FPS, frames, rng)
             uid = f"real-{prompt.source}-{prompt.name.replace('/', '_')}-{c}"
             _save(out, uid, audio.astype(np.float32), targets, shifted)
-            added.append(Utterance(uid, actor_of[prompt.source], "neutral", prompt.text,
-                                   "real_test" if prompt.held_out else "train", prompt.source, total, frames, band, snr))
+            added.append(Utterance(uid, actor(prompt), "neutral", prompt.text or "",
+                                   "real_test" if prompt.held_out else "train", prompt.speaker or prompt.source,
+                                   total, frames, band, snr))
         if (k + 1) % 100 == 0 or k + 1 == len(prompts):
             progress(f"corpus: {k + 1}/{len(prompts)} real prompts")
     index["utterances"] = records + [asdict(r) for r in added]
     train = [r for r in added if r.split == "train"]
-    index["real"] = {"copies": copies, "train_utterances": len(train),
+    speakers = sorted({r.voice for r in train})
+    held = sorted({r.voice for r in added if r.split != "train"})
+    index["real"] = {"copies": copies, "copies_by_source": copies_by_source or {}, "train_utterances": len(train),
+                     "train_speakers": len(speakers), "held_out_speakers": held,
                      "train_minutes": round(sum(r.seconds for r in train) / 60, 2),
                      "held_out_utterances": len(added) - len(train),
                      "held_out_minutes": round(sum(r.seconds for r in added if r.split != "train") / 60, 2)}

@@ -68,3 +68,76 @@ def test_a_late_teacher_loses_contrast_with_its_lag():
     late = articulation.delayed_teacher([it], lags=(1, 2, 6))
     assert 0 < late[2]["closure"] < late[1]["closure"] < 1
     assert late[6]["closure"] < 0.05  # six frames late: never on the p/b/m it belongs to
+
+
+def _fake_resemblyzer(root, clips):
+    """Resemblyzer's audio_data layout, its clips spoken by espeak-ng and stored as FLAC."""
+    import subprocess
+    train, test = root / "librispeech_train-clean-100", root / "librispeech_test-other"
+    train.mkdir(parents=True)
+    lines = [";ID  |SEX| SUBSET           |MINUTES| NAME"]
+    for spk, sex, held_out, text in clips:
+        folder = test / spk if held_out else train
+        folder.mkdir(parents=True, exist_ok=True)
+        wav = root / f"{spk}.wav"
+        subprocess.run(["espeak-ng", "-v", "en-us", "-w", str(wav), text], check=True)
+        subprocess.run(["sox", str(wav), "-r", "16000", str(folder / f"{spk}-100-0000.flac")], check=True)
+        lines.append(f"{spk:<5}| {sex} | {'test-other' if held_out else 'train-clean-100'} | 1.00 | reader")
+    (train / "SPEAKERS.TXT").write_text("\n".join(lines) + "\n")
+
+
+def test_clips_without_transcripts_are_transcribed_aligned_and_held_out_by_speaker(tmp_path):
+    root = tmp_path / "audio_data"
+    _fake_resemblyzer(root, [("19", "F", False, "the boat sailed past the big bay"),
+                             ("1688", "M", True, "my mother bought a blue balloon")])
+    prompts = realspeech.librispeech_prompts(root)
+    by = {p.speaker: p for p in prompts}
+    assert set(by) == {"libri-19", "libri-1688"}
+    assert not by["libri-19"].held_out and by["libri-1688"].held_out, "held out by speaker: test-other's readers"
+    assert (by["libri-19"].gender, by["libri-1688"].gender) == ("F", "M")
+    doc = realspeech.align(by["libri-1688"], tmp_path / "align")
+    assert "failed" not in doc, doc
+    # Whisper's words, then the aligner's phones: the bilabials of "my mother bought ... blue balloon".
+    assert {"mother", "balloon"} <= set(doc["words"].split()), doc["words"]
+    names = [p[0] for p in doc["phones"]]
+    assert names.count("b") >= 2 and "m" in names
+    assert doc["transcript_source"].startswith("Whisper tiny.en")
+    # Cached: the second time needs neither Whisper nor the aligner.
+    import json
+    assert realspeech.align(by["libri-1688"], tmp_path / "align") == json.loads(json.dumps(doc))
+
+
+def test_missing_clips_say_how_to_get_them(tmp_path):
+    import pytest
+    with pytest.raises(FileNotFoundError, match="Resemblyzer"):
+        realspeech.librispeech_prompts(tmp_path / "nothing")
+
+
+def test_anyones_recordings_get_the_table_per_speaker(tmp_path, capsys):
+    import subprocess
+    from pathlib import Path
+    from facestream_train import cli
+    rec = tmp_path / "rec"
+    for spk, voice, text in (("anna", "en-us", "my mother bought a blue balloon at the market"),
+                             ("bob", "en-us+m3", "put the boat by the pool and wave")):
+        (rec / spk).mkdir(parents=True)
+        subprocess.run(["espeak-ng", "-v", voice, "-w", str(rec / spk / "one.wav"), text], check=True)
+        (rec / spk / "one.txt").write_text(text + "\n")
+    # bob's second file comes with phone times instead of a transcript.
+    doc = realspeech.align(realspeech.Prompt("t", "b", rec / "bob" / "one.wav", "put the boat by the pool and wave", True),
+                           tmp_path / "cache")
+    subprocess.run(["cp", str(rec / "bob" / "one.wav"), str(rec / "bob" / "two.wav")], check=True)
+    (rec / "bob" / "two.phones").write_text("".join(f"{s:.3f} {e:.3f} {p.upper()}\n" for p, s, e in doc["phones"]))
+    subprocess.run(["espeak-ng", "-w", str(rec / "unlabelled.wav"), "hello"], check=True)
+    model = Path(__file__).resolve().parents[2] / "models" / "default"
+    out_json = tmp_path / "a.json"
+    assert cli.main(["articulation", str(model), "--audio", str(rec), "--work", str(tmp_path / "work"),
+                     "--json", str(out_json)]) == 0
+    printed = capsys.readouterr()
+    assert "unlabelled.wav skipped" in printed.err + printed.out
+    import json
+    res = next(iter(json.loads(out_json.read_text()).values()))
+    assert res["yours"]["utterances"] == 3
+    assert set(res["yours"]["by_speaker"]) == {"anna", "bob"}
+    assert res["yours"]["by_speaker"]["bob"]["utterances"] == 2
+    assert "| anna (1 utt.) |" in printed.out and "| bob (2 utt.) |" in printed.out

@@ -12,7 +12,7 @@ from facestream_train import cli, corpus, train
 
 def test_small_pipeline_end_to_end(tmp_path):
     rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--models-out", str(tmp_path / "models"),
-                   "--small", "--epochs", "1", "--epochs-other", "1", "--smooth-epochs", "1", "--threads", "2"])
+                   "--small", "--no-librispeech", "--epochs", "1", "--epochs-other", "1", "--smooth-epochs", "1", "--threads", "2"])
     assert rc == 0
     m = json.loads((tmp_path / "models" / "default" / "manifest.json").read_text())
     assert m["architecture"] == "gru" and m["state_size"] == 256
@@ -130,7 +130,7 @@ def test_a_run_does_not_resume_a_checkpoint_trained_with_another_loss(tmp_path):
 
 
 def test_unknown_architectures_are_refused_before_any_work(tmp_path, capsys):
-    rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--archs", "gru,cnn", "--small"])
+    rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--archs", "gru,cnn", "--small", "--no-librispeech"])
     assert rc == 2 and not (tmp_path / "work").exists()
     assert "unknown architecture(s) cnn" in capsys.readouterr().err
 

@@ -162,16 +162,18 @@ pub struct EngineConfig {
     /// wheel ships in site-packages/onnxruntime/capi/.
     #[arg(long, env = "FACESTREAM_ORT_DYLIB")]
     pub ort_dylib: Option<PathBuf>,
-    /// facestream's own AVX-512F kernel for the model's convolutions and the layers after
-    /// them: `auto` uses it where the CPU has AVX-512F, `off` leaves the whole graphs to
-    /// tract (the start-up log's `convolutions=` says which runs).
+    /// facestream's own kernel for the model's convolutions and the layers after them:
+    /// `auto` runs it on the best instruction set the CPU has (AVX-512F, else AVX2+FMA,
+    /// else portable code), `avx512`, `avx2` or `portable` name one (refused at start on a
+    /// CPU without it), `off` leaves the whole graphs to tract (the start-up log's
+    /// `convolutions=` says which runs).
     #[arg(long, env = "FACESTREAM_KERNEL", value_enum, default_value_t = Kernel::Auto)]
     pub kernel: Kernel,
     /// Frames that may wait for a worker before new ones are refused as overload.
     #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192)]
     pub queue_capacity: usize,
     /// Column counts that get a dedicated column-graph plan (comma-separated; tract
-    /// only, and only where tract runs the column graph: not on AVX-512F CPUs, where
+    /// only, and only where tract runs the column graph: with `--kernel off`, since
     /// facestream's kernel takes any count).
     #[arg(
         long,
@@ -194,6 +196,9 @@ pub struct EngineConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Kernel {
     Auto,
+    Avx512,
+    Avx2,
+    Portable,
     Off,
 }
 

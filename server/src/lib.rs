@@ -70,9 +70,18 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         column_buckets: engine.column_buckets.clone(),
         frame_buckets: engine.frame_buckets.clone(),
         force_window: config.force_window,
-        own_convolutions: engine.kernel == config::Kernel::Auto,
-        own_frame_tail: engine.kernel == config::Kernel::Auto,
+        own_convolutions: engine.kernel != config::Kernel::Off,
+        own_frame_tail: engine.kernel != config::Kernel::Off,
     };
+    let isa = match engine.kernel {
+        config::Kernel::Avx512 => Some(model::kernel::Isa::Avx512),
+        config::Kernel::Avx2 => Some(model::kernel::Isa::Avx2),
+        config::Kernel::Portable => Some(model::kernel::Isa::Portable),
+        config::Kernel::Auto | config::Kernel::Off => None,
+    };
+    if let Some(isa) = isa {
+        model::kernel::select(isa).map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
+    }
     anyhow::ensure!(
         !options.column_buckets.is_empty() && !options.column_buckets.contains(&0),
         "--column-buckets needs sizes > 0"
@@ -87,7 +96,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
             let t = Instant::now();
             let m = Model::load(&folder, &options)?;
             tracing::info!(model = %m.name, folder = %folder.display(), layout = ?m.layout, backend = ?options.backend,
-                convolutions = m.runtime.convolutions(), architecture = m.manifest.architecture.name(), ms = t.elapsed().as_millis() as u64, "model loaded");
+                convolutions = %m.runtime.convolutions(), architecture = m.manifest.architecture.name(), ms = t.elapsed().as_millis() as u64, "model loaded");
             anyhow::ensure!(
                 !models.iter().any(|o: &Arc<Model>| o.name == m.name),
                 "two model folders are both named {:?} (the second is {})",

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use clap::Parser;
 use facestream_server::engine::{BatchPolicy, Engine, EngineOptions};
+use facestream_server::model::kernel::{self, Isa};
 use facestream_server::model::{BackendChoice, Layout, Model, PlanOptions};
 
 /// Benchmark the inference engine against onnxruntime and the CPU's fp32 peak.
@@ -42,10 +43,16 @@ struct Args {
     /// `--features ort`); default: the one the baseline's onnxruntime wheel runs.
     #[arg(long, env = "FACESTREAM_ORT_DYLIB")]
     ort_dylib: Option<PathBuf>,
+    /// The kernel's paths to bench side by side (avx512, avx2, portable); default: every
+    /// one this CPU runs.
+    #[arg(long, value_delimiter = ',')]
+    kernels: Vec<String>,
 }
 
 struct Row {
     name: String,
+    /// The fp32 peak of the registers this row runs on (GFLOP/s), for its "% of peak".
+    peak_gflops: f64,
     per_frame_us: f64,
     p99_us: f64,
     frames_per_s: f64,
@@ -118,6 +125,7 @@ fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -
     };
     Row {
         name,
+        peak_gflops: kernel::fma_peak_gflops().0,
         per_frame_us: wall / frames * 1e6,
         p99_us: percentile(&mut lat, 0.99),
         frames_per_s: frames / wall,
@@ -205,6 +213,7 @@ fn baseline_row(
     let median = v["median_us"].as_f64().unwrap_or(f64::NAN);
     let dylib = v["dylib"].as_str().map(PathBuf::from);
     let row = Row {
+        peak_gflops: kernel::fma_peak_gflops().0,
         name: format!(
             "onnxruntime {} window.onnx, batch 1",
             v["onnxruntime"].as_str().unwrap_or("?")
@@ -229,6 +238,25 @@ fn main() -> anyhow::Result<()> {
         force_window: true,
         ..PlanOptions::default()
     })?;
+    let isas: Vec<Isa> = if args.kernels.is_empty() {
+        Isa::on_this_cpu()
+    } else {
+        args.kernels
+            .iter()
+            .map(|k| {
+                Isa::ALL
+                    .into_iter()
+                    .find(|i| i.name().starts_with(k.as_str()))
+                    .ok_or_else(|| {
+                        anyhow::anyhow!("--kernels: unknown path {k} (avx512, avx2, portable)")
+                    })
+            })
+            .collect::<anyhow::Result<_>>()?
+    };
+    for isa in &isas {
+        kernel::select(*isa).map_err(anyhow::Error::msg)?;
+    }
+    kernel::select(isas[0]).map_err(anyhow::Error::msg)?;
     let (peak, isa) = fma_peak();
     println!(
         "model {} ({}), one inference thread; fp32 peak of one core: {peak:.1} GFLOP/s ({isa})",
@@ -265,18 +293,31 @@ fn main() -> anyhow::Result<()> {
             args.seconds,
             "facestream window path, 1 session".into(),
         ));
-        rows.push(engine_row(
-            &tract_columns,
-            1,
-            args.seconds,
-            "facestream split path, 1 session, graphs in tract".into(),
-        ));
+        for &isa in &isas {
+            kernel::select(isa).map_err(anyhow::Error::msg)?;
+            for &n in &args.sessions {
+                rows.push(engine_row(
+                    &split,
+                    n,
+                    args.seconds,
+                    format!(
+                        "facestream split path ({}), {n} {}",
+                        isa.name(),
+                        sessions(n)
+                    ),
+                ));
+            }
+        }
+        kernel::select(isas[0]).map_err(anyhow::Error::msg)?;
         for &n in &args.sessions {
             rows.push(engine_row(
-                &split,
+                &tract_columns,
                 n,
                 args.seconds,
-                format!("facestream split path, {n} {}", sessions(n)),
+                format!(
+                    "facestream split path, {n} {}, graphs in tract",
+                    sessions(n)
+                ),
             ));
         }
         for &n in &args.sessions {
@@ -391,8 +432,9 @@ fn main() -> anyhow::Result<()> {
         let per_frame = of(&|_, rows| rows[i].per_frame_us);
         let p99 = of(&|_, rows| rows[i].p99_us);
         let fps = of(&|_, rows| rows[i].frames_per_s);
-        let pct = of(&|peak, rows| {
+        let pct = of(&|_, rows| {
             let gflops = 2.0 * rows[i].macs_per_frame * rows[i].frames_per_s / 1e9;
+            let peak = rows[i].peak_gflops;
             if peak > 0.0 {
                 100.0 * gflops / peak
             } else {

@@ -1,6 +1,6 @@
 //! The model's convolutions — the column graph's Conv1..Conv5 and the frame graph's
 //! Pool5..Conv8, with their ReLUs and pools — run by facestream's own matrix kernel
-//! instead of tract, on CPUs with AVX-512F.
+//! instead of tract, on every CPU (the kernel's AVX-512F, AVX2+FMA or portable path).
 //!
 //! Why: these convolutions are 95% of a frame's multiply-adds, and tract reaches about a
 //! quarter of this CPU's peak on them (im2col, then tiles it picks for skinny shapes).
@@ -15,8 +15,9 @@
 //! - the product runs over all sequences at once (N = sequences x positions), so batching
 //!   sessions widens it rather than multiplying small calls;
 //! - weights are packed once at load in the order the kernel streams them, 32 output
-//!   channels (two AVX-512 registers) per block; the kernel keeps a 32x12 block of
-//!   outputs in 24 registers and adds bias and ReLU as it stores them. Blocks are the
+//!   channels (two AVX-512 registers, four AVX2 ones) per block; the AVX-512 kernel keeps
+//!   a 32x12 block of outputs in 24 registers, the AVX2 one a 16x6 block in 12, and both
+//!   add bias and ReLU as they store them. Blocks are the
 //!   outer loop, so a frame graph at batch 1 (bound by reading its 2.6 MB of weights)
 //!   reads each weight once;
 //! - Conv1 (one input channel, so a product of depth 3) and its pool are one pass.
@@ -607,9 +608,15 @@ mod tests {
 
     #[test]
     fn matches_the_plain_definition_at_any_column_count() {
-        if !super::super::kernel::testable() {
-            return;
+        for isa in super::super::kernel::paths_here() {
+            super::super::kernel::with_isa(
+                isa,
+                matches_the_plain_definition_at_any_column_count_once,
+            );
         }
+    }
+
+    fn matches_the_plain_definition_at_any_column_count_once() {
         let mut rnd = rng(11);
         let mut g = pb::GraphProto::default();
         g.input.push(pb::ValueInfoProto {
@@ -689,10 +696,16 @@ mod tests {
 
     #[test]
     fn the_shipped_column_graph_gives_what_tract_gives() {
-        use tract_onnx::prelude::*;
-        if !super::super::kernel::testable() {
-            return;
+        for isa in super::super::kernel::paths_here() {
+            super::super::kernel::with_isa(
+                isa,
+                the_shipped_column_graph_gives_what_tract_gives_once,
+            );
         }
+    }
+
+    fn the_shipped_column_graph_gives_what_tract_gives_once() {
+        use tract_onnx::prelude::*;
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default/column.onnx");
         let proto = tract_onnx::onnx().proto_model_for_path(path).unwrap();
         let chain = ConvChain::from_graph(proto.graph.as_ref().unwrap(), 128, 256).unwrap();
@@ -733,13 +746,16 @@ mod tests {
 
     #[test]
     fn the_shipped_frame_graph_gives_what_tract_gives_with_its_convolutions_split_off() {
+        for isa in super::super::kernel::paths_here() {
+            super::super::kernel::with_isa(isa, split_off_once);
+        }
+    }
+
+    fn split_off_once() {
         use super::super::frame_graph_check::{
             assert_close, chain_output, random_case, tract_outputs, SHIPPED_FRAME,
         };
         use tract_onnx::prelude::Framework;
-        if !super::super::kernel::testable() {
-            return;
-        }
         let batch = 3;
         let whole = tract_onnx::onnx()
             .proto_model_for_path(SHIPPED_FRAME)

@@ -393,9 +393,15 @@ mod tests {
     /// at batches that fill no tile, one tile and more than one.
     #[test]
     fn the_shipped_frame_graph_runs_whole_on_the_kernel_as_tract_runs_it() {
-        if !super::super::kernel::testable() {
-            return;
+        for isa in super::super::kernel::paths_here() {
+            super::super::kernel::with_isa(
+                isa,
+                the_shipped_frame_graph_runs_whole_on_the_kernel_as_tract_runs_it_once,
+            );
         }
+    }
+
+    fn the_shipped_frame_graph_runs_whole_on_the_kernel_as_tract_runs_it_once() {
         let whole = shipped();
         let mut rest = whole.clone();
         let g = rest.graph.as_mut().unwrap();
@@ -425,9 +431,6 @@ mod tests {
     /// What the tail does not run leaves the whole tail to tract.
     #[test]
     fn a_tail_with_anything_else_is_refused() {
-        if !super::super::kernel::testable() {
-            return;
-        }
         let mut rest = shipped();
         let g = rest.graph.as_mut().unwrap();
         ConvChain::split_off(g, Axis::Width, 32, 256).unwrap();

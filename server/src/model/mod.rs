@@ -145,9 +145,9 @@ pub trait Runtime: Send + Sync {
     fn backend(&self) -> Result<Box<dyn Backend>, ModelError>;
 
     /// Who runs the convolutions, for the start-up log: the library, or facestream's
-    /// own kernel ([`conv_chain`]) and which graphs.
-    fn convolutions(&self) -> &'static str {
-        "library"
+    /// own kernel ([`conv_chain`]) on which instruction set, and which graphs.
+    fn convolutions(&self) -> String {
+        "library".into()
     }
 }
 

@@ -6,8 +6,8 @@
 //! discarded. Column work is laid out as all sessions' new columns side by side on the
 //! time axis, `[1, 1, 128, K]`: Conv1-5 never mix columns, so one convolution over K
 //! columns equals K separate ones, and it is one large product instead of K small ones.
-//! On CPUs with AVX-512F the convolutions do not reach tract at all: facestream's own
-//! kernel runs the column graph and the frame graph's Pool5..Conv8 (`conv_chain`), and the
+//! Unless `--kernel off`, the convolutions do not reach tract at all: facestream's own
+//! kernel (AVX-512F, AVX2+FMA or portable, the best the CPU has) runs the column graph and the frame graph's Pool5..Conv8 (`conv_chain`), and the
 //! rest of the frame graph (dense layers, GRU, heads: `frame_tail`) where it is made of
 //! what that runs; otherwise tract plans the rest.
 
@@ -305,15 +305,16 @@ impl TractRuntime {
 }
 
 impl Runtime for TractRuntime {
-    fn convolutions(&self) -> &'static str {
+    fn convolutions(&self) -> String {
         let column = matches!(self.column, Some(ColumnRunner::Chain(_)));
-        match (column, &self.frame_chain, &self.frame_tail) {
-            (true, Some(_), Some(_)) => "facestream avx512 (column and frame graphs)",
-            (true, Some(_), None) => "facestream avx512 (column graph, frame graph convolutions)",
-            (true, None, _) => "facestream avx512 (column graph)",
-            (false, Some(_), _) => "facestream avx512 (frame graph)",
-            (false, None, _) => "library",
-        }
+        let which = match (column, &self.frame_chain, &self.frame_tail) {
+            (true, Some(_), Some(_)) => "column and frame graphs",
+            (true, Some(_), None) => "column graph, frame graph convolutions",
+            (true, None, _) => "column graph",
+            (false, Some(_), _) => "frame graph",
+            (false, None, _) => return "library".into(),
+        };
+        format!("facestream {} ({which})", super::kernel::isa().name())
     }
 
     fn backend(&self) -> Result<Box<dyn Backend>, ModelError> {
@@ -533,19 +534,20 @@ mod tests {
         let folder =
             std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default"));
         let fast = Model::load(folder, &PlanOptions::default()).unwrap();
-        let want = match ConvChain::supported() {
-            true => "facestream avx512 (column and frame graphs)",
-            false => "library",
-        };
-        assert_eq!(fast.runtime.convolutions(), want);
+        let isa = super::super::kernel::isa().name();
+        assert!(
+            ConvChain::supported(),
+            "some path of the kernel runs on every CPU"
+        );
+        assert_eq!(
+            fast.runtime.convolutions(),
+            format!("facestream {isa} (column and frame graphs)")
+        );
         let tail_in_tract = PlanOptions {
             own_frame_tail: false,
             ..PlanOptions::default()
         };
-        let want = match ConvChain::supported() {
-            true => "facestream avx512 (column graph, frame graph convolutions)",
-            false => "library",
-        };
+        let want = format!("facestream {isa} (column graph, frame graph convolutions)");
         assert_eq!(
             Model::load(folder, &tail_in_tract)
                 .unwrap()

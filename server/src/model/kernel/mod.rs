@@ -1,18 +1,165 @@
 //! facestream's compute kernel: the model's convolutions, dense layers, activations and
-//! GRU gates on AVX-512F, for [`ConvChain`](super::conv_chain::ConvChain) and
-//! [`FrameTail`](super::frame_tail::FrameTail).
+//! GRU gates, for [`ConvChain`](super::conv_chain::ConvChain) and
+//! [`FrameTail`](super::frame_tail::FrameTail), on every CPU.
 //!
-//! This file holds what the kernel works on (packed weights, activation layouts) and the
-//! branch-free math it inlines; [`avx512`] holds the intrinsics, the crate's only unsafe
-//! code, behind safe functions. Each of those checks, in O(1) and in every build, that
-//! the CPU has AVX-512F and that every read and write it is about to make lies inside
-//! the slices it was given, so a wrong caller panics (a bug, contained like any other)
-//! and never reads or writes out of bounds. `--kernel off` (`PlanOptions`) leaves every
-//! graph to tract instead.
+//! One safe API, three instruction sets behind it ([`Isa`]): AVX-512F and AVX2+FMA
+//! microkernels in [`simd`] (the crate's only unsafe code), and [`portable`], safe Rust
+//! that the compiler vectorises for whatever it targets (NEON on aarch64). The best the
+//! CPU has is chosen at start ([`select`]; `--kernel` may name one, or `off` to leave
+//! every graph to tract). This file holds what the kernel works on (packed weights,
+//! activation layouts), the choice, and the branch-free math the paths inline. Every
+//! path checks, in O(1) and in every build, that every read and write it is about to make
+//! lies inside the slices it was given, so a wrong caller panics (a bug, contained like
+//! any other) and never reads or writes out of bounds.
 
-mod avx512;
+mod portable;
+mod simd;
 
-pub use avx512::{activate, available, conv, fma_peak_gflops, gru_gates, narrow_conv_pool};
+use std::sync::atomic::{AtomicU8, Ordering};
+
+/// The instruction sets the kernel runs on, best first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+impl Isa {
+    pub const ALL: [Isa; 3] = [Isa::Avx512, Isa::Avx2, Isa::Portable];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512f",
+            Isa::Avx2 => "avx2+fma",
+            Isa::Portable => "portable",
+        }
+    }
+
+    /// Whether this CPU runs it.
+    pub fn available(self) -> bool {
+        simd::has(self)
+    }
+
+    /// The best this CPU runs.
+    pub fn best() -> Isa {
+        Isa::ALL
+            .into_iter()
+            .find(|i| i.available())
+            .expect(bug!("the portable path runs anywhere"))
+    }
+
+    /// Every instruction set this CPU runs, best first.
+    pub fn on_this_cpu() -> Vec<Isa> {
+        Isa::ALL.into_iter().filter(|i| i.available()).collect()
+    }
+}
+
+/// The process's choice: 0 = not chosen yet (the best is taken at first use).
+static CHOSEN: AtomicU8 = AtomicU8::new(0);
+
+fn code(isa: Isa) -> u8 {
+    match isa {
+        Isa::Avx512 => 1,
+        Isa::Avx2 => 2,
+        Isa::Portable => 3,
+    }
+}
+
+thread_local! {
+    /// A test's own choice, so that tests of different paths can run side by side.
+    static THIS_THREAD: std::cell::Cell<Option<Isa>> = const { std::cell::Cell::new(None) };
+}
+
+/// Chooses the instruction set every later kernel call of this process runs on; an error
+/// when this CPU lacks it.
+pub fn select(isa: Isa) -> Result<(), String> {
+    if !isa.available() {
+        return Err(format!(
+            "this CPU cannot run the kernel's {} path (it runs: {})",
+            isa.name(),
+            Isa::on_this_cpu()
+                .iter()
+                .map(|i| i.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
+    CHOSEN.store(code(isa), Ordering::Relaxed);
+    Ok(())
+}
+
+/// The instruction set kernel calls run on now.
+pub fn isa() -> Isa {
+    if let Some(isa) = THIS_THREAD.with(|t| t.get()) {
+        return isa;
+    }
+    match CHOSEN.load(Ordering::Relaxed) {
+        1 => Isa::Avx512,
+        2 => Isa::Avx2,
+        3 => Isa::Portable,
+        _ => Isa::best(),
+    }
+}
+
+/// Runs `f` with this thread's kernel calls on `isa` (tests and the bench compare paths
+/// in one process this way).
+pub fn with_isa<R>(isa: Isa, f: impl FnOnce() -> R) -> R {
+    assert!(
+        isa.available(),
+        "{} is not available on this CPU",
+        isa.name()
+    );
+    let before = THIS_THREAD.with(|t| t.replace(Some(isa)));
+    let out = f();
+    THIS_THREAD.with(|t| t.set(before));
+    out
+}
+
+/// True: some path of the kernel runs on every CPU (the portable one at least).
+pub fn available() -> bool {
+    true
+}
+
+/// One convolution over `count` sequences laid out as `from` into `dst` laid out as
+/// `to`: output position `p` of a sequence reads the `kernel * inputs` floats from its
+/// stored position `p * stride`; bias and (when `c.relu`) ReLU are applied as it is
+/// stored. Only the `to.positions` positions are written, not the padding.
+pub fn conv(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
+    simd::conv(isa(), c, src, from, dst, to, count)
+}
+
+/// A convolution with one input channel and the 2-wide max-pool after it, in one pass:
+/// pooled position `q` is the max of convolution positions `2q` and `2q + 1`.
+pub fn narrow_conv_pool(
+    c: &Conv,
+    src: &[f32],
+    from: Shape,
+    dst: &mut [f32],
+    to: Shape,
+    count: usize,
+) {
+    simd::narrow_conv_pool(isa(), c, src, from, dst, to, count)
+}
+
+/// `f` on every element of `xs` (absolute error under 1e-6).
+pub fn activate(f: Activation, xs: &mut [f32]) {
+    simd::activate(isa(), f, xs)
+}
+
+/// One step of an ONNX GRU (`linear_before_reset`, gates `[z, r, h]`) for one frame:
+/// `gx = W x + Wb` and `gh = R h + Rb` (3 x hidden each), `prev` the state, `next` the
+/// new one: `z = σ(gx_z + gh_z)`, `r = σ(gx_r + gh_r)`, `n = tanh(gx_h + r ⊙ gh_h)`,
+/// `h' = (1 - z) ⊙ n + z ⊙ h`.
+pub fn gru_gates(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
+    simd::gru_gates(isa(), gx, gh, prev, next)
+}
+
+/// This core's fp32 FMA throughput in GFLOP/s with the registers of the path in use.
+pub fn fma_peak_gflops() -> (f64, &'static str) {
+    let isa = isa();
+    (simd::fma_peak_gflops(isa), isa.name())
+}
 
 /// Output channels per weight block: two 16-float registers.
 pub const BLOCK: usize = 32;
@@ -147,50 +294,73 @@ fn check_conv(
     );
 }
 
-/// For the kernel's tests: whether it can run here. On a CPU without AVX-512F a test that
-/// needs it fails, unless `FACESTREAM_TEST_NO_AVX512=1` says the machine has none; then
-/// it is skipped, and says so.
+/// For the kernel's tests: every path this CPU runs, each said as it is tested, so a run
+/// shows which were (a CPU without AVX-512F tests AVX2 and the portable path; one without
+/// AVX2 the portable path alone).
 #[cfg(test)]
-pub fn testable() -> bool {
-    if available() {
-        return true;
-    }
-    if std::env::var_os("FACESTREAM_TEST_NO_AVX512").is_some_and(|v| v == "1") {
-        eprintln!("SKIPPED: this CPU has no AVX-512F (FACESTREAM_TEST_NO_AVX512=1)");
-        return false;
-    }
-    panic!(
-        "this test runs facestream's AVX-512F kernel, which this CPU lacks; set \
-         FACESTREAM_TEST_NO_AVX512=1 to skip the kernel's tests on such a machine"
+pub fn paths_here() -> Vec<Isa> {
+    let paths = Isa::on_this_cpu();
+    eprintln!(
+        "kernel paths tested on this CPU: {}",
+        paths
+            .iter()
+            .map(|i| i.name())
+            .collect::<Vec<_>>()
+            .join(", ")
     );
+    paths
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// Runs `f` on every path this CPU has and returns the panic message of each (None
+    /// when it did not panic).
+    fn panics_on_each(f: impl Fn() + std::panic::RefUnwindSafe) -> Vec<(Isa, Option<String>)> {
+        paths_here()
+            .into_iter()
+            .map(|isa| {
+                let r = std::panic::catch_unwind(|| with_isa(isa, &f));
+                let msg = r.err().map(|e| {
+                    e.downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_default()
+                });
+                (isa, msg)
+            })
+            .collect()
+    }
+
+    fn lcg(seed: &mut u64) -> f32 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
     #[test]
     fn the_activations_stay_within_a_millionth_of_libm() {
-        if !testable() {
-            return;
-        }
         let xs: Vec<f32> = (-40_000..=40_000)
             .map(|i| i as f32 * 5e-4)
             .chain([-1e30, -100.0, -88.5, 88.5, 100.0, 1e30, 0.0, -0.0])
             .collect();
-        for (f, exact) in [
-            (Activation::Tanh, (|x: f32| x.tanh()) as fn(f32) -> f32),
-            (Activation::Sigmoid, |x: f32| 1.0 / (1.0 + (-x).exp())),
-            (Activation::Relu, |x: f32| x.max(0.0)),
-        ] {
-            let mut got = xs.clone();
-            activate(f, &mut got);
-            let worst = got
-                .iter()
-                .zip(&xs)
-                .map(|(g, &x)| (g - exact(x)).abs())
-                .fold(0.0f32, f32::max);
-            assert!(worst < 1e-6, "{f:?}: off by {worst}");
+        for isa in paths_here() {
+            for (f, exact) in [
+                (Activation::Tanh, (|x: f32| x.tanh()) as fn(f32) -> f32),
+                (Activation::Sigmoid, |x: f32| 1.0 / (1.0 + (-x).exp())),
+                (Activation::Relu, |x: f32| x.max(0.0)),
+            ] {
+                let mut got = xs.clone();
+                with_isa(isa, || activate(f, &mut got));
+                let worst = got
+                    .iter()
+                    .zip(&xs)
+                    .map(|(g, &x)| (g - exact(x)).abs())
+                    .fold(0.0f32, f32::max);
+                assert!(worst < 1e-6, "{}: {f:?}: off by {worst}", isa.name());
+            }
         }
         for x in [
             -87.0f32, -20.0, -1.0, -1e-3, 0.0, 0.3, 1.0, 10.0, 50.0, 88.0,
@@ -201,11 +371,97 @@ mod tests {
     }
 
     #[test]
-    #[should_panic(expected = "would read past its input")]
-    fn a_call_that_would_read_out_of_bounds_panics_instead() {
-        if !testable() {
-            panic!("would read past its input (skipped: no AVX-512F)");
+    fn every_path_computes_the_same_convolutions_and_gates() {
+        let mut seed = 7u64;
+        // Output counts that exercise every tile width (12/8/4 on AVX-512, 6/4/2 on AVX2,
+        // 4 on the portable path) and their remainders.
+        for (inputs, outputs, kernel, stride, positions, count) in [
+            (5, 64, 3, 1, 13, 3),
+            (96, 32, 3, 2, 7, 1),
+            (256, 64, 1, 1, 1, 5),
+            (7, 32, 4, 4, 2, 11),
+        ] {
+            let c = Conv {
+                inputs,
+                outputs,
+                kernel,
+                stride,
+                pad: 0,
+                relu: inputs % 2 == 1,
+                packed: (0..outputs * kernel * inputs)
+                    .map(|_| lcg(&mut seed))
+                    .collect(),
+                bias: (0..outputs).map(|_| lcg(&mut seed)).collect(),
+            };
+            let from = Shape {
+                positions: (positions - 1) * stride + kernel,
+                channels: inputs,
+                lead: 0,
+                trail: 0,
+            };
+            let to = Shape {
+                positions,
+                channels: outputs,
+                lead: 1,
+                trail: 1,
+            };
+            let src: Vec<f32> = (0..count * from.column()).map(|_| lcg(&mut seed)).collect();
+            let outs: Vec<(Isa, Vec<f32>)> = paths_here()
+                .into_iter()
+                .map(|isa| {
+                    let mut dst = vec![0.0; count * to.column()];
+                    with_isa(isa, || conv(&c, &src, from, &mut dst, to, count));
+                    (isa, dst)
+                })
+                .collect();
+            // The reference: the definition, in f64.
+            for k in 0..count {
+                for p in 0..positions {
+                    for o in 0..outputs {
+                        let mut v = c.bias[o] as f64;
+                        for j in 0..kernel {
+                            for i in 0..inputs {
+                                let w = c.packed[(o / BLOCK) * kernel * inputs * BLOCK
+                                    + (j * inputs + i) * BLOCK
+                                    + o % BLOCK];
+                                v += w as f64
+                                    * src[k * from.column() + (p * stride + j) * inputs + i] as f64;
+                            }
+                        }
+                        if c.relu {
+                            v = v.max(0.0);
+                        }
+                        for (isa, dst) in &outs {
+                            let got = dst[k * to.column() + (to.lead + p) * outputs + o] as f64;
+                            assert!(
+                                (got - v).abs() < 1e-4,
+                                "{}: output {o} at {p} of {k}: {got} vs {v}",
+                                isa.name()
+                            );
+                        }
+                    }
+                }
+            }
         }
+        let h = 48;
+        let gx: Vec<f32> = (0..3 * h).map(|_| 3.0 * lcg(&mut seed)).collect();
+        let gh: Vec<f32> = (0..3 * h).map(|_| 3.0 * lcg(&mut seed)).collect();
+        let prev: Vec<f32> = (0..h).map(|_| lcg(&mut seed)).collect();
+        let states: Vec<Vec<f32>> = paths_here()
+            .into_iter()
+            .map(|isa| {
+                let mut next = vec![0.0; h];
+                with_isa(isa, || gru_gates(&gx, &gh, &prev, &mut next));
+                next
+            })
+            .collect();
+        for s in &states[1..] {
+            assert!(s.iter().zip(&states[0]).all(|(a, b)| (a - b).abs() < 1e-6));
+        }
+    }
+
+    #[test]
+    fn a_call_that_would_read_out_of_bounds_panics_instead() {
         let c = Conv {
             inputs: 4,
             outputs: 32,
@@ -230,16 +486,21 @@ mod tests {
         };
         // One float short of two sequences' input.
         let src = vec![0.0; 2 * from.column() - 1];
-        let mut dst = vec![0.0; 2 * to.column()];
-        conv(&c, &src, from, &mut dst, to, 2);
+        for (isa, msg) in panics_on_each(|| {
+            let mut dst = vec![0.0; 2 * to.column()];
+            conv(&c, &src, from, &mut dst, to, 2);
+        }) {
+            let msg = msg.unwrap_or_default();
+            assert!(
+                msg.contains("would read past its input"),
+                "{}: {msg:?}",
+                isa.name()
+            );
+        }
     }
 
     #[test]
-    #[should_panic(expected = "would write past its output")]
     fn a_call_that_would_write_out_of_bounds_panics_instead() {
-        if !testable() {
-            panic!("would write past its output (skipped: no AVX-512F)");
-        }
         let c = Conv {
             inputs: 1,
             outputs: 32,
@@ -263,7 +524,16 @@ mod tests {
             trail: 0,
         };
         let src = vec![0.0; 3 * from.column()];
-        let mut dst = vec![0.0; 3 * to.column() - 16];
-        narrow_conv_pool(&c, &src, from, &mut dst, to, 3);
+        for (isa, msg) in panics_on_each(|| {
+            let mut dst = vec![0.0; 3 * to.column() - 16];
+            narrow_conv_pool(&c, &src, from, &mut dst, to, 3);
+        }) {
+            let msg = msg.unwrap_or_default();
+            assert!(
+                msg.contains("would write past its output"),
+                "{}: {msg:?}",
+                isa.name()
+            );
+        }
     }
 }

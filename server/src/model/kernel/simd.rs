@@ -1,14 +1,15 @@
-//! The AVX-512F kernel: the only unsafe code in facestream.
+//! The SIMD kernels, AVX-512F and AVX2+FMA: the only unsafe code in facestream.
 //!
-//! The safety argument, once: every `unsafe` operation here is either a call of an
-//! `avx512f` function (or, for the bench's peak loop, an `avx2,fma` one), or a load,
-//! store or offset of a raw pointer into a slice.
-//! - The calls: each public function asserts [`available`] before it calls into this
-//!   module's `#[target_feature(enable = "avx512f")]` functions, and those call only each
-//!   other and the intrinsics.
+//! The safety argument, once: every `unsafe` operation here is either a call of a
+//! `#[target_feature]` function (`avx512f`, or `avx2,fma`), or a load, store or offset of
+//! a raw pointer into a slice.
+//! - The calls: each public function asserts [`has`] for its instruction set before it
+//!   calls into this module's functions of that target feature, and those call only each
+//!   other, the intrinsics of that set and the portable module's `#[inline(always)]` loops
+//!   (safe code, compiled here for the wider registers).
 //! - The pointers: each public function asserts, in O(1) and in every build, that the
 //!   furthest read and the furthest write its inner function makes are inside the slices
-//!   it was given (`check_conv`, and the length checks of [`gru_gates`]). The inner
+//!   it was given (`check_conv`, and the length checks of the GRU gates). The inner
 //!   functions' accesses are monotonic in their loop indices, so the furthest one bounds
 //!   them all; each `# Safety` section says which extents it relies on.
 //!
@@ -18,53 +19,60 @@
 #![allow(unsafe_code)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
-use super::{check_conv, span, Activation, Conv, Shape, NARROW_TAPS};
+use super::{check_conv, portable, span, Activation, Conv, Isa, Shape, NARROW_TAPS};
 #[cfg(target_arch = "x86_64")]
-use super::{sigmoid_approx, tanh_approx, BLOCK, WIDE};
+use super::{BLOCK, WIDE};
 
-/// Whether this CPU runs the kernel (std caches the answer).
-pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+/// Whether this CPU has `isa` (std caches the answer). The portable path runs anywhere.
+pub fn has(isa: Isa) -> bool {
+    match isa {
+        Isa::Portable => true,
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Isa::Avx512 | Isa::Avx2 => false,
     }
 }
 
-fn require() {
+fn require(isa: Isa) {
     assert!(
-        available(),
-        bug!("the AVX-512F kernel called on a CPU without it")
+        has(isa),
+        bug!("a SIMD kernel called on a CPU without its instructions")
     );
 }
 
-/// One convolution over `count` sequences laid out as `from` into `dst` laid out as
-/// `to`: output position `p` of a sequence reads the `kernel * inputs` floats from its
-/// stored position `p * stride`; bias and (when `c.relu`) ReLU are applied as it is
-/// stored. Only the `to.positions` positions are written, not the padding.
-pub fn conv(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
-    require();
+/// The furthest read of a convolution's last output past its sequence's start.
+fn conv_reach(c: &Conv, to: Shape) -> usize {
     let depth = span(c.kernel, c.inputs, 0);
-    let reach = span(
+    span(
         to.positions.saturating_sub(1),
         span(c.stride, c.inputs, 0),
         depth,
-    );
-    check_conv(c, src, from, dst, to, count, reach);
-    // SAFETY: AVX-512F is present (`require`), and `check_conv` bounds every read of
-    // `src` and write of `dst` that `conv_impl` makes, as its `# Safety` asks.
-    #[cfg(target_arch = "x86_64")]
-    unsafe {
-        conv_impl(c, src, from, dst, to, count)
-    }
+    )
 }
 
-/// A convolution with one input channel and the 2-wide max-pool after it, in one pass:
-/// pooled position `q` is the max of convolution positions `2q` and `2q + 1`.
-pub fn narrow_conv_pool(
+/// The furthest read of a narrow convolution-and-pool's last output.
+fn narrow_reach(c: &Conv, to: Shape) -> usize {
+    assert!(
+        c.inputs == 1 && c.kernel <= NARROW_TAPS,
+        bug!("a narrow convolution with more than one input or too many taps")
+    );
+    span(
+        span(to.positions, 2, 0).saturating_sub(1),
+        c.stride,
+        c.kernel,
+    )
+}
+
+/// One convolution over `count` sequences laid out as `from` into `dst` laid out as
+/// `to`, on `isa` (AVX-512F or AVX2+FMA; see [`super::conv`]).
+pub fn conv(
+    isa: Isa,
     c: &Conv,
     src: &[f32],
     from: Shape,
@@ -72,50 +80,254 @@ pub fn narrow_conv_pool(
     to: Shape,
     count: usize,
 ) {
-    require();
-    assert!(
-        c.inputs == 1 && c.kernel <= NARROW_TAPS,
-        bug!("a narrow convolution with more than one input or too many taps")
-    );
-    let reach = span(
-        span(to.positions, 2, 0).saturating_sub(1),
-        c.stride,
-        c.kernel,
-    );
-    check_conv(c, src, from, dst, to, count, reach);
-    // SAFETY: AVX-512F is present, and `check_conv` bounds every read and write of
-    // `narrow_conv_pool_impl`, as its `# Safety` asks.
-    #[cfg(target_arch = "x86_64")]
-    unsafe {
-        narrow_conv_pool_impl(c, src, from, dst, to, count)
+    require(isa);
+    check_conv(c, src, from, dst, to, count, conv_reach(c, to));
+    match isa {
+        Isa::Portable => portable::conv(c, src, from, dst, to, count),
+        // SAFETY: the CPU has AVX-512F (`require`), and `check_conv` bounds every read of
+        // `src` and write of `dst` that `conv_avx512` makes, as its `# Safety` asks.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { conv_avx512(c, src, from, dst, to, count) },
+        // SAFETY: the CPU has AVX2 and FMA, and the same bounds hold for `conv_avx2`.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { conv_avx2(c, src, from, dst, to, count) },
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => unreachable!("require() refused it"),
     }
 }
 
-/// `f` on every element of `xs`, 16 at a time (absolute error under 1e-6).
-pub fn activate(f: Activation, xs: &mut [f32]) {
-    require();
-    // SAFETY: AVX-512F is present; the function indexes `xs` with bounds checks.
-    #[cfg(target_arch = "x86_64")]
-    unsafe {
-        activate_impl(f, xs)
+/// A convolution with one input channel and the 2-wide max-pool after it, in one pass
+/// (see [`super::narrow_conv_pool`]).
+pub fn narrow_conv_pool(
+    isa: Isa,
+    c: &Conv,
+    src: &[f32],
+    from: Shape,
+    dst: &mut [f32],
+    to: Shape,
+    count: usize,
+) {
+    require(isa);
+    check_conv(c, src, from, dst, to, count, narrow_reach(c, to));
+    match isa {
+        Isa::Portable => portable::narrow_conv_pool(c, src, from, dst, to, count),
+        // SAFETY: AVX-512F is present, and `check_conv` bounds every read and write of
+        // `narrow_conv_pool_avx512`, as its `# Safety` asks.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { narrow_conv_pool_avx512(c, src, from, dst, to, count) },
+        // SAFETY: AVX2 and FMA are present; the function is the portable loop (indexed
+        // with bounds checks) compiled for them.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { narrow_conv_pool_avx2(c, src, from, dst, to, count) },
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => unreachable!("require() refused it"),
     }
 }
 
-/// One step of an ONNX GRU (`linear_before_reset`, gates `[z, r, h]`) for one frame:
-/// `gx = W x + Wb` and `gh = R h + Rb` (3 x hidden each), `prev` the state, `next` the
-/// new one: `z = σ(gx_z + gh_z)`, `r = σ(gx_r + gh_r)`, `n = tanh(gx_h + r ⊙ gh_h)`,
-/// `h' = (1 - z) ⊙ n + z ⊙ h`.
-pub fn gru_gates(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
+/// `f` on every element of `xs` (absolute error under 1e-6).
+pub fn activate(isa: Isa, f: Activation, xs: &mut [f32]) {
+    require(isa);
+    match isa {
+        Isa::Portable => portable::activate(f, xs),
+        // SAFETY: AVX-512F is present; the function indexes `xs` with bounds checks.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { activate_impl(f, xs) },
+        // SAFETY: AVX2 and FMA are present; the same bounds-checked loop.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { activate_avx2(f, xs) },
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => unreachable!("require() refused it"),
+    }
+}
+
+/// One step of an ONNX GRU for one frame (see [`super::gru_gates`]).
+pub fn gru_gates(isa: Isa, gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
     let hidden = prev.len();
     assert!(
         gx.len() == 3 * hidden && gh.len() == 3 * hidden && next.len() == hidden,
         bug!("GRU gates")
     );
-    require();
-    // SAFETY: AVX-512F is present; the function indexes its slices with bounds checks.
-    #[cfg(target_arch = "x86_64")]
+    require(isa);
+    match isa {
+        Isa::Portable => portable::gru_gates(gx, gh, prev, next),
+        // SAFETY: AVX-512F is present; the function indexes its slices with bounds checks.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => unsafe { gru_impl(gx, gh, prev, next) },
+        // SAFETY: AVX2 and FMA are present; the same bounds-checked loop.
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => unsafe { gru_avx2(gx, gh, prev, next) },
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => unreachable!("require() refused it"),
+    }
+}
+
+/// # Safety
+///
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn activate_avx2(f: Activation, xs: &mut [f32]) {
+    portable::activate(f, xs)
+}
+
+/// # Safety
+///
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gru_avx2(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
+    portable::gru_gates(gx, gh, prev, next)
+}
+
+/// # Safety
+///
+/// The CPU has AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn narrow_conv_pool_avx2(
+    c: &Conv,
+    src: &[f32],
+    from: Shape,
+    dst: &mut [f32],
+    to: Shape,
+    count: usize,
+) {
+    portable::narrow_conv_pool(c, src, from, dst, to, count)
+}
+
+/// Outputs per AVX2 tile: 6 outputs of 16 channels are 12 of the 16 vector registers,
+/// beside the two of the weight row and one broadcast.
+#[cfg(target_arch = "x86_64")]
+const WIDE2: usize = 6;
+
+/// # Safety
+///
+/// As [`conv_avx512`], with AVX2 and FMA instead of AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn conv_avx2(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
+    let depth = c.kernel * c.inputs;
+    let total = count * to.positions;
+    let source = |n: usize| -> usize {
+        let (k, p) = (n / to.positions, n % to.positions);
+        k * from.column() + p * c.stride * c.inputs
+    };
+    let target = |n: usize| -> usize {
+        let (k, p) = (n / to.positions, n % to.positions);
+        k * to.column() + (to.lead + p) * c.outputs
+    };
+    // As on AVX-512: weight blocks outside, outputs inside; each 32-channel block is
+    // walked as two halves of 16, so the weights keep their one packing.
+    for block in 0..c.outputs / BLOCK {
+        for half in 0..2 {
+            // SAFETY: block < outputs/32 and half·16 + 16 ≤ 32, so these offsets are
+            // inside `packed` (block of depth·32 floats), `bias` and the first output row.
+            let (a, bias, out) = unsafe {
+                (
+                    c.packed.as_ptr().add(block * depth * BLOCK + half * 16),
+                    c.bias.as_ptr().add(block * BLOCK + half * 16),
+                    dst.as_mut_ptr().add(block * BLOCK + half * 16),
+                )
+            };
+            let mut n = 0;
+            while n < total {
+                let left = total - n;
+                let width = match left {
+                    l if l > 4 => WIDE2,
+                    l if l > 2 => 4,
+                    _ => 2,
+                };
+                let valid = left.min(width);
+                let mut b = [src.as_ptr(); WIDE2];
+                let mut d = [0usize; WIDE2];
+                for i in 0..width {
+                    let m = n + i.min(valid - 1);
+                    // SAFETY: m < total, and `source(m) + depth` is at most the last
+                    // output's read end, which the caller bounds by `src.len()`.
+                    b[i] = unsafe { src.as_ptr().add(source(m)) };
+                    d[i] = target(m);
+                }
+                let d = &d[..valid];
+                // SAFETY: each `b` has `depth` floats after it in `src`; `a` has
+                // depth rows of 32 floats (this half reads 16 of each) in `packed`,
+                // `bias` 16; each `out + d[i]` has 16 floats inside `dst`.
+                unsafe {
+                    match width {
+                        WIDE2 => tile_avx2::<WIDE2>(depth, a, &b, bias, c.relu, out, d),
+                        4 => tile_avx2::<4>(depth, a, first2(&b), bias, c.relu, out, d),
+                        _ => tile_avx2::<2>(depth, a, first2(&b), bias, c.relu, out, d),
+                    }
+                }
+                n += valid;
+            }
+        }
+    }
+}
+
+/// The first `N` of an AVX2 tile's pointers.
+#[cfg(target_arch = "x86_64")]
+fn first2<const N: usize>(b: &[*const f32; WIDE2]) -> &[*const f32; N] {
+    b[..N]
+        .try_into()
+        .expect(bug!("a tile is at most WIDE2 wide"))
+}
+
+/// A 16xT block of outputs on AVX2: `a` points at the first of `depth` weight rows of 32
+/// floats, of which the first 16 are this half's; `b` the T right-hand columns; output
+/// `i` goes to `out + d[i]` (16 channels).
+///
+/// # Safety
+///
+/// The CPU has AVX2 and FMA; `a` points at `(depth-1)·32 + 16` readable floats, each
+/// `b[i]` at `depth`, `bias` at 16, and each `out + d[i]` at 16 writable ones; `d.len() ≤ T`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn tile_avx2<const T: usize>(
+    depth: usize,
+    a: *const f32,
+    b: &[*const f32; T],
+    bias: *const f32,
+    relu: bool,
+    out: *mut f32,
+    d: &[usize],
+) {
+    use std::arch::x86_64::*;
+    let mut lo = [_mm256_setzero_ps(); T];
+    let mut hi = [_mm256_setzero_ps(); T];
+    let mut a = a;
+    let mut b = *b;
+    for _ in 0..depth {
+        // SAFETY: `a` advances one row (32 floats) and each `b[i]` one float per step,
+        // `depth` times, within the extents the caller guarantees.
+        unsafe {
+            let a0 = _mm256_loadu_ps(a);
+            let a1 = _mm256_loadu_ps(a.add(8));
+            _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK) as *const i8);
+            a = a.add(BLOCK);
+            for i in 0..T {
+                let x = _mm256_broadcast_ss(&*b[i]);
+                b[i] = b[i].add(1);
+                lo[i] = _mm256_fmadd_ps(a0, x, lo[i]);
+                hi[i] = _mm256_fmadd_ps(a1, x, hi[i]);
+            }
+        }
+    }
+    // SAFETY: `bias` has 16 floats; each `out + d[i]` 16 writable ones.
     unsafe {
-        gru_impl(gx, gh, prev, next)
+        let (b0, b1) = (_mm256_loadu_ps(bias), _mm256_loadu_ps(bias.add(8)));
+        let floor = if relu {
+            _mm256_setzero_ps()
+        } else {
+            _mm256_set1_ps(f32::NEG_INFINITY)
+        };
+        for (i, &at) in d.iter().enumerate() {
+            _mm256_storeu_ps(out.add(at), _mm256_max_ps(_mm256_add_ps(lo[i], b0), floor));
+            _mm256_storeu_ps(
+                out.add(at + 8),
+                _mm256_max_ps(_mm256_add_ps(hi[i], b1), floor),
+            );
+        }
     }
 }
 
@@ -125,11 +337,7 @@ pub fn gru_gates(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn activate_impl(f: Activation, xs: &mut [f32]) {
-    match f {
-        Activation::Tanh => xs.iter_mut().for_each(|x| *x = tanh_approx(*x)),
-        Activation::Sigmoid => xs.iter_mut().for_each(|x| *x = sigmoid_approx(*x)),
-        Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
-    }
+    portable::activate(f, xs)
 }
 
 /// # Safety
@@ -138,15 +346,7 @@ unsafe fn activate_impl(f: Activation, xs: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn gru_impl(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
-    let h = prev.len();
-    let (xz, xr, xn) = (&gx[..h], &gx[h..2 * h], &gx[2 * h..3 * h]);
-    let (hz, hr, hn) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
-    for j in 0..h {
-        let z = sigmoid_approx(xz[j] + hz[j]);
-        let r = sigmoid_approx(xr[j] + hr[j]);
-        let n = tanh_approx(xn[j] + r * hn[j]);
-        next[j] = (1.0 - z) * n + z * prev[j];
-    }
+    portable::gru_gates(gx, gh, prev, next)
 }
 
 /// # Safety
@@ -158,7 +358,14 @@ unsafe fn gru_impl(gx: &[f32], gh: &[f32], prev: &[f32], next: &mut [f32]) {
 /// `(count-1)·to.column() + (to.lead + to.positions)·outputs` (the last output's writes).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn conv_impl(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
+unsafe fn conv_avx512(
+    c: &Conv,
+    src: &[f32],
+    from: Shape,
+    dst: &mut [f32],
+    to: Shape,
+    count: usize,
+) {
     let depth = c.kernel * c.inputs;
     let total = count * to.positions;
     let source = |n: usize| -> usize {
@@ -228,7 +435,7 @@ unsafe fn conv_impl(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Sha
 /// least `(count-1)·to.column() + (to.lead + to.positions)·outputs`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn narrow_conv_pool_impl(
+unsafe fn narrow_conv_pool_avx512(
     c: &Conv,
     src: &[f32],
     from: Shape,
@@ -358,23 +565,24 @@ unsafe fn tile<const T: usize>(
     }
 }
 
-/// This core's fp32 FMA throughput in GFLOP/s (2 flops per FMA), and the instruction set
-/// measured: the bench's reference for "% of peak". FMA loops with 12 independent
+/// This core's fp32 FMA throughput in GFLOP/s (2 flops per FMA) with the registers of
+/// `isa` (the portable path's are measured as AVX2's where the CPU has it, else not at
+/// all): the bench's reference for "% of peak". FMA loops with 12 independent
 /// accumulators, enough to hide the FMA latency.
-pub fn fma_peak_gflops() -> (f64, &'static str) {
+pub fn fma_peak_gflops(isa: Isa) -> f64 {
     #[cfg(target_arch = "x86_64")]
     {
-        if available() {
+        if isa == Isa::Avx512 && has(Isa::Avx512) {
             // SAFETY: the CPU has AVX-512F.
-            return (unsafe { peak_avx512() }, "avx512f");
+            return unsafe { peak_avx512() };
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if has(Isa::Avx2) {
             // SAFETY: the CPU has AVX2 and FMA.
-            return (unsafe { peak_avx2() }, "avx2+fma");
+            return unsafe { peak_avx2() };
         }
     }
-    (0.0, "unknown")
+    let _ = isa;
+    0.0
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -430,6 +430,9 @@ impl Server {
         let limits = self.gate.limits().clone();
         let grpc_builder = || {
             tonic::transport::Server::builder()
+                .layer(tower::util::MapRequestLayer::new(
+                    api::grpc::watch_request_body,
+                ))
                 .http2_keepalive_interval(Some(limits.keepalive_interval))
                 .http2_keepalive_timeout(Some(limits.keepalive_timeout))
                 .max_concurrent_streams(Some(limits.max_streams))

@@ -250,14 +250,32 @@ impl<'a> Reader<'a> {
     }
 }
 
-/// Sessions whose connection dropped, by resume token, each until its window ends.
+/// Sessions whose connection dropped, by resume token, each until its window ends, with
+/// the tenant each belongs to: a tenant's parked sessions are bounded by its own share, and
+/// making room only ever drops the parking tenant's own oldest, never another's.
 pub struct Parked<T> {
-    entries: Mutex<HashMap<String, (Instant, T)>>,
+    entries: Mutex<HashMap<String, ParkedEntry<T>>>,
     /// How long a dropped session waits for its client.
     window: Duration,
-    /// Most sessions kept: past it the oldest goes, so dropped connections cannot hold
-    /// more memory than live sessions could.
+    /// Most sessions kept in all: dropped connections cannot hold more memory than live
+    /// sessions could.
     capacity: usize,
+}
+
+struct ParkedEntry<T> {
+    until: Instant,
+    tenant: String,
+    value: T,
+}
+
+/// What [`Parked::park`] did with a session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Parking {
+    Parked,
+    /// Parked, after dropping the tenant's own oldest to stay within its share.
+    ParkedDroppingOwnOldest,
+    /// Not parked: the table is full of other tenants' sessions (or parking is off).
+    Refused,
 }
 
 impl<T> Parked<T> {
@@ -273,38 +291,73 @@ impl<T> Parked<T> {
         self.window
     }
 
-    /// Keeps `value` under `token` for the window (nothing when the window is 0).
-    pub fn park(&self, token: String, value: T) {
-        if self.window.is_zero() || self.capacity == 0 {
-            return;
+    /// Keeps `value` of `tenant` under `token` for the window. `share` bounds what the
+    /// tenant may hold parked (its cap of live sessions, where it has one): past it, or
+    /// when the table is full, the tenant's own oldest goes. A full table with none of the
+    /// tenant's own is not emptied for it.
+    pub fn park(&self, token: String, tenant: &str, share: usize, value: T) -> Parking {
+        if self.window.is_zero() || self.capacity == 0 || share == 0 {
+            return Parking::Refused;
         }
         let mut entries = self.entries.lock().unwrap_or_else(|p| p.into_inner());
         let now = Instant::now();
-        entries.retain(|_, (until, _)| *until > now);
-        while entries.len() >= self.capacity {
+        entries.retain(|_, e| e.until > now);
+        let mut dropped = false;
+        loop {
+            let own = entries.values().filter(|e| e.tenant == tenant).count();
+            if own < share.min(self.capacity) && entries.len() < self.capacity {
+                break;
+            }
             let oldest = entries
                 .iter()
-                .min_by_key(|(_, (until, _))| *until)
-                .map(|(k, _)| k.clone())
-                .expect("a full table has an entry");
-            entries.remove(&oldest);
+                .filter(|(_, e)| e.tenant == tenant)
+                .min_by_key(|(_, e)| e.until)
+                .map(|(k, _)| k.clone());
+            match oldest {
+                Some(k) => {
+                    entries.remove(&k);
+                    dropped = true;
+                }
+                None => return Parking::Refused,
+            }
         }
-        entries.insert(token, (now + self.window, value));
+        entries.insert(
+            token,
+            ParkedEntry {
+                until: now + self.window,
+                tenant: tenant.to_owned(),
+                value,
+            },
+        );
+        if dropped {
+            Parking::ParkedDroppingOwnOldest
+        } else {
+            Parking::Parked
+        }
     }
 
-    /// Takes back what `token` holds, if its window has not ended.
-    pub fn take(&self, token: &str) -> Option<T> {
+    /// Takes back what `token` holds, if its window has not ended and `check` accepts it;
+    /// a refused check leaves it parked as it was. `Ok(None)`: nothing is parked there.
+    pub fn take_if<E>(
+        &self,
+        token: &str,
+        check: impl FnOnce(&str, &T) -> Result<(), E>,
+    ) -> Result<Option<T>, E> {
         let mut entries = self.entries.lock().unwrap_or_else(|p| p.into_inner());
         let now = Instant::now();
-        entries.retain(|_, (until, _)| *until > now);
-        entries.remove(token).map(|(_, v)| v)
+        entries.retain(|_, e| e.until > now);
+        let Some(entry) = entries.get(token) else {
+            return Ok(None);
+        };
+        check(&entry.tenant, &entry.value)?;
+        Ok(entries.remove(token).map(|e| e.value))
     }
 
     /// Drops what has expired; returns how many are kept.
     pub fn purge(&self) -> usize {
         let mut entries = self.entries.lock().unwrap_or_else(|p| p.into_inner());
         let now = Instant::now();
-        entries.retain(|_, (until, _)| *until > now);
+        entries.retain(|_, e| e.until > now);
         entries.len()
     }
 }
@@ -409,22 +462,76 @@ mod tests {
         );
     }
 
+    fn take(p: &Parked<i32>, token: &str) -> Option<i32> {
+        p.take_if(token, |_, _| Ok::<(), ()>(())).unwrap()
+    }
+
     #[test]
     fn parked_sessions_expire_and_are_taken_once() {
         let p = Parked::new(Duration::from_millis(50), 2);
-        p.park("a".into(), 1);
-        assert_eq!(p.take("a"), Some(1));
-        assert_eq!(p.take("a"), None);
-        p.park("b".into(), 2);
-        p.park("c".into(), 3);
-        p.park("d".into(), 4);
+        assert_eq!(p.park("a".into(), "t", 9, 1), Parking::Parked);
+        assert_eq!(take(&p, "a"), Some(1));
+        assert_eq!(take(&p, "a"), None);
+        p.park("b".into(), "t", 9, 2);
+        p.park("c".into(), "t", 9, 3);
+        assert_eq!(
+            p.park("d".into(), "t", 9, 4),
+            Parking::ParkedDroppingOwnOldest
+        );
         assert_eq!(p.purge(), 2, "the oldest gave way");
-        assert_eq!(p.take("b"), None);
-        std::thread::sleep(Duration::from_millis(80));
-        assert_eq!(p.take("c"), None);
+        assert_eq!(take(&p, "b"), None);
+        // The window ends (the event waited for is the clock passing it).
+        let until = Instant::now() + Duration::from_millis(60);
+        while Instant::now() < until {
+            std::hint::spin_loop();
+        }
+        assert_eq!(take(&p, "c"), None);
         let off = Parked::new(Duration::ZERO, 2);
-        off.park("e".into(), 5);
-        assert_eq!(off.take("e"), None);
+        assert_eq!(off.park("e".into(), "t", 9, 5), Parking::Refused);
+        assert_eq!(take(&off, "e"), None);
+    }
+
+    #[test]
+    fn a_refused_take_leaves_the_session_parked() {
+        let p = Parked::new(Duration::from_secs(30), 4);
+        p.park("a".into(), "acme", 9, 7);
+        assert_eq!(p.take_if("a", |_, _| Err("no")), Err("no"));
+        assert_eq!(
+            p.take_if("a", |t, v| if t == "acme" && *v == 7 {
+                Ok(())
+            } else {
+                Err("no")
+            }),
+            Ok(Some(7))
+        );
+        assert_eq!(p.take_if("a", |_, _| Ok::<(), ()>(())), Ok(None));
+    }
+
+    #[test]
+    fn a_tenant_makes_room_from_its_own_sessions_only() {
+        let p = Parked::new(Duration::from_secs(30), 4);
+        p.park("victim".into(), "quiet", 9, 0);
+        // A churning tenant capped at 3 keeps at most 3 parked, dropping its own oldest.
+        for k in 1..=45 {
+            p.park(format!("churn{k}"), "noisy", 3, k);
+        }
+        assert_eq!(p.purge(), 4);
+        assert_eq!(
+            take(&p, "victim"),
+            Some(0),
+            "another tenant's session stays"
+        );
+        assert_eq!(take(&p, "churn42"), None);
+        assert_eq!(take(&p, "churn45"), Some(45));
+        // A full table of others' sessions is not emptied for a newcomer without a share in it.
+        let q = Parked::new(Duration::from_secs(30), 2);
+        q.park("x".into(), "a", 9, 1);
+        q.park("y".into(), "b", 9, 2);
+        assert_eq!(q.park("z".into(), "c", 9, 3), Parking::Refused);
+        assert_eq!(
+            (take(&q, "x"), take(&q, "y"), take(&q, "z")),
+            (Some(1), Some(2), None)
+        );
     }
 
     #[test]

@@ -189,6 +189,15 @@ impl Service {
             .ok_or_else(|| Error::unauthenticated("the API key is not valid"))
     }
 
+    /// `tenant`'s cap of open sessions, where the key file gives one.
+    pub fn tenant_cap(&self, tenant: &str) -> Option<usize> {
+        self.keys
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .as_ref()
+            .and_then(|k| k.cap(tenant))
+    }
+
     /// A place for one more session of `tenant` under its cap, if the key file gives one.
     pub fn admit_tenant(&self, tenant: Option<&str>) -> Result<Option<TenantSlot>, Error> {
         let Some(tenant) = tenant else {

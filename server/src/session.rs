@@ -1130,14 +1130,16 @@ where
                             "connection lost; the session waits to be resumed"
                         )
                     });
-                    service.parked().park(
-                        token,
-                        ParkedSession {
-                            session,
-                            id,
-                            tenant,
-                        },
-                    );
+                    let share = service.tenant_cap(&tenant).unwrap_or(usize::MAX);
+                    let parking =
+                        service
+                            .parked()
+                            .park(token, &tenant, share, ParkedSession { session, id });
+                    if parking == crate::resume::Parking::Refused {
+                        span.in_scope(|| {
+                            tracing::warn!("the table of parked sessions is full of other tenants' sessions; this one is not kept")
+                        });
+                    }
                     ::metrics::gauge!(m::PARKED_SESSIONS).set(service.parked().purge() as f64);
                 }
             }
@@ -1247,7 +1249,6 @@ fn snapshot_every(
 pub struct ParkedSession {
     session: Session,
     id: String,
-    tenant: String,
 }
 
 /// The session a resume asks for, with its id and the first frame to send, or why it
@@ -1258,26 +1259,49 @@ fn take_back(
     config: &SessionConfig,
     resume: Resume,
 ) -> Result<(Session, String, u64), Error> {
-    let (session, id, owner) = match resume.from {
+    // Every check runs before a parked session leaves the table, so a refused resume (a
+    // mistaken retry, another tenant's replayed token) leaves it there for the right one.
+    let check =
+        |owner: &str, session: &Session| resumable_by(tenant, config, &resume, owner, session);
+    let (session, id) = match &resume.from {
         ResumeFrom::Token(token) => {
-            let parked = service.parked().take(&token).ok_or_else(|| {
-                Error::invalid(format!(
-                    "config.resume_token is not known here: a token continues a session whose connection failed, on the replica that issued it, for {} s",
-                    service.limits.resume_window.as_secs_f64()
-                ))
-            })?;
+            let parked = service
+                .parked()
+                .take_if(token, |owner, parked| check(owner, &parked.session))?
+                .ok_or_else(|| {
+                    Error::invalid(format!(
+                        "config.resume_token is not known here: a token continues a session whose connection failed, on the replica that issued it, for {} s",
+                        service.limits.resume_window.as_secs_f64()
+                    ))
+                })?;
             ::metrics::gauge!(m::PARKED_SESSIONS).set(service.parked().purge() as f64);
-            (parked.session, parked.id, parked.tenant)
+            (parked.session, parked.id)
         }
         ResumeFrom::Snapshot(data) => {
             let key = service.resume_key().ok_or_else(|| {
                 Error::invalid("config.resume_snapshot: this server takes no snapshots (it runs without --resume-key)")
             })?;
-            key.open(&data)
+            let (session, id, owner) = key
+                .open(data)
                 .and_then(|body| Session::from_snapshot(service, body))
-                .map_err(|e| Error::invalid(e.to_string()))?
+                .map_err(|e| Error::invalid(e.to_string()))?;
+            check(&owner, &session)?;
+            (session, id)
         }
     };
+    Ok((session, id, resume.from_frame))
+}
+
+/// Why `session` (of tenant `owner`) cannot be resumed by this config, if it cannot: it
+/// belongs to another tenant, a field the config sets differs from it, or the frame to go
+/// on from is out of its reach.
+fn resumable_by(
+    tenant: &str,
+    config: &SessionConfig,
+    resume: &Resume,
+    owner: &str,
+    session: &Session,
+) -> Result<(), Error> {
     if owner != tenant {
         return Err(Error::invalid(
             "the session to resume belongs to another API key's tenant",
@@ -1314,7 +1338,7 @@ fn take_back(
             resume.from_frame
         )));
     }
-    Ok((session, id, resume.from_frame))
+    Ok(())
 }
 
 fn metrics_for(session: &mut Session, transport: Transport) {

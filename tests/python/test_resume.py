@@ -198,3 +198,156 @@ def test_websockets_goes_on_from_its_last_snapshot_after_its_server_is_killed(sp
         if i in frames:
             assert max(abs(x - y) for x, y in zip(w, frames[i])) <= 1e-5, i
     assert ended["reason"] == "completed" and ended["frames"] == owed(samples)
+
+
+def test_grpcio_cancel_parks_the_session_and_refused_resumes_leave_it_parked(pb, speech16k):
+    """A request stream that ends in RST_STREAM(CANCEL) (grpcio's `cancel()`, a deadline,
+    a proxy whose client went away) is a lost connection, not the end of the audio: the
+    session is parked under its token. Resumes that are refused (a frame out of reach, a
+    config that differs) leave it parked, and the right one then takes it back."""
+    fs, fs_grpc = pb
+    pcm, samples = speech16k
+    proc, found = spawn_server([])
+    try:
+        requests = queue.Queue()
+        requests.put(fs.AnimateRequest(config=fs.SessionConfig(
+            sample_rate=16000, encoding=fs.AUDIO_ENCODING_PCM_S16LE)))
+        half = len(pcm) // 2 // CHUNK * CHUNK
+        for i in range(0, half, CHUNK):
+            requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK])))
+
+        def stream():
+            while True:
+                r = requests.get()
+                if r is None:
+                    return
+                yield r
+
+        indices, token = [], None
+        with grpc.insecure_channel(found["grpc"]) as channel:
+            stub = fs_grpc.FaceAnimationStub(channel)
+            call = stub.Animate(stream(), timeout=30)
+            try:
+                for r in call:
+                    kind = r.WhichOneof("kind")
+                    if kind == "started":
+                        token = r.started.resume_token
+                    elif kind == "frame":
+                        indices.append(r.frame.index)
+                        if len(indices) == 10:
+                            call.cancel()
+            except grpc.RpcError as e:
+                assert e.code() == grpc.StatusCode.CANCELLED, e
+            finally:
+                requests.put(None)
+            assert token and indices == list(range(10))
+
+            def resume(**config):
+                return list(stub.Animate(iter([fs.AnimateRequest(config=fs.SessionConfig(
+                    resume_token=token, **config))]), timeout=30))
+
+            # The server parks the session once it has read the cancel: wait for that.
+            for _ in range(50):
+                try:
+                    resume(resume_from_frame=10**6)
+                except grpc.RpcError as e:
+                    assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
+                    if "not known here" in e.details():
+                        continue
+                    assert "out of reach" in e.details(), e.details()
+                    break
+            else:
+                raise AssertionError("the cancelled session was never parked")
+            for wrong, needle in (({"resume_from_frame": 10**6}, "out of reach"),
+                                  ({"resume_from_frame": 10, "sample_rate": 8000}, "sample_rate differs"),
+                                  ({"resume_from_frame": 10, "model": "lookahead"}, "model differs")):
+                try:
+                    resume(**wrong)
+                    raise AssertionError(f"{wrong} was not refused")
+                except grpc.RpcError as e:
+                    assert e.code() == grpc.StatusCode.INVALID_ARGUMENT and needle in e.details(), e.details()
+            # The right resume, with the rest of the audio: every frame, once, in order.
+            first = fs.AnimateRequest(config=fs.SessionConfig(resume_token=token, resume_from_frame=10))
+            audio_from = queue.Queue()
+
+            def tail():
+                yield first
+                at = audio_from.get(timeout=30)
+                for i in range(at, len(pcm), CHUNK):
+                    yield fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK]))
+                yield fs.AnimateRequest(end=fs.EndOfAudio())
+
+            ended = None
+            for r in stub.Animate(tail(), timeout=30):
+                kind = r.WhichOneof("kind")
+                if kind == "started":
+                    assert r.started.resumed and r.started.next_frame == 10
+                    assert 0 < r.started.audio_samples * 2 <= half
+                    audio_from.put(r.started.audio_samples * 2)
+                elif kind == "frame":
+                    indices.append(r.frame.index)
+                elif kind == "ended":
+                    ended = r.ended
+            assert ended is not None and ended.reason == fs.END_REASON_COMPLETED
+            assert indices == list(range(owed(samples))), indices
+    finally:
+        stop_server(proc)
+
+
+def test_a_churning_tenant_never_evicts_another_tenants_parked_session(speech16k, tmp_path):
+    """A tenant capped at 3 live sessions that drops 45 connections keeps at most 3 of
+    them parked, its own oldest giving way; another tenant's parked session stays and
+    resumes. The parked table is the size of --max-sessions (8 here), so before the fix
+    the churn filled it and evicted the other tenant's session."""
+    import websockets
+    pcm, samples = speech16k
+    keys = tmp_path / "keys.txt"
+    keys.write_text("quiet:quiet-key-0123456789abcdef\nnoisy:noisy-key-0123456789abcdef:3\n")
+    proc, found = spawn_server(["--api-keys-file", str(keys), "--max-sessions", "8"])
+    url = f"ws://{found['http']}/v1/animate"
+    config = {"type": "config", "sample_rate": 16000, "encoding": "pcm_s16le"}
+
+    async def drop_one(key):
+        """A session that gets its first frame, then loses its connection (no close frame)."""
+        ws = await websockets.connect(url, open_timeout=10, additional_headers={"Authorization": f"Bearer {key}"})
+        await ws.send(json.dumps(config))
+        started = json.loads(await ws.recv())
+        assert started["type"] == "started", started
+        for i in range(0, 16000 * 2, CHUNK):
+            await ws.send(pcm[i:i + CHUNK])
+        while json.loads(await ws.recv())["type"] != "frame":
+            pass
+        ws.transport.abort()
+        return started["resume_token"]
+
+    async def resume(key, token):
+        """The resume's first answer: `started`, or the error's message."""
+        for _ in range(50):
+            ws = await websockets.connect(url, open_timeout=10, additional_headers={"Authorization": f"Bearer {key}"})
+            await ws.send(json.dumps({"type": "config", "resume_token": token, "resume_from_frame": 0}))
+            m = json.loads(await ws.recv())
+            await ws.close()
+            if m["type"] == "started" or "not known here" not in m["message"]:
+                return m
+            await asyncio.sleep(0.1)
+        return m
+
+    async def scenario():
+        quiet = await drop_one("quiet-key-0123456789abcdef")
+        noisy = []
+        for _ in range(45):
+            noisy.append(await drop_one("noisy-key-0123456789abcdef"))
+        # The churning tenant's newest is parked; its oldest gave way to its own.
+        assert (await resume("noisy-key-0123456789abcdef", noisy[-1]))["type"] == "started"
+        old = await resume("noisy-key-0123456789abcdef", noisy[0])
+        assert old["type"] == "error" and "not known here" in old["message"], old
+        # Another tenant's key cannot take the quiet tenant's session, and trying leaves it.
+        other = await resume("noisy-key-0123456789abcdef", quiet)
+        assert other["type"] == "error" and "another API key's tenant" in other["message"], other
+        return await resume("quiet-key-0123456789abcdef", quiet)
+
+    try:
+        got = asyncio.run(scenario())
+    finally:
+        stop_server(proc)
+    assert got["type"] == "started" and got["resumed"], got

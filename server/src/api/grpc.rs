@@ -2,6 +2,7 @@
 //! messages, runs the shared driver on a tracked task, and maps its output back.
 
 use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use facestream_proto::v1 as pb;
@@ -49,6 +50,81 @@ pub(super) fn inbound_error(status: &Status) -> Error {
     }
 }
 
+/// Set when a call's request body failed under tonic. tonic's decoder reads a request
+/// stream that ends with RST_STREAM(CANCEL) (a client's `cancel()`, a deadline, a proxy
+/// whose downstream went away) as its clean end, so the handler would take a lost client
+/// for a half-close and end the session; this flag, set by [`watch_request_body`] below
+/// tonic, tells the two apart.
+#[derive(Clone, Default)]
+pub(crate) struct RequestBodyFailed(Arc<AtomicBool>);
+
+impl RequestBodyFailed {
+    fn get(&self) -> bool {
+        self.0.load(Ordering::Acquire)
+    }
+}
+
+/// The gRPC servers' request hook (`tower::util::MapRequestLayer`): every request body
+/// reports its failure to a [`RequestBodyFailed`] in the request's extensions.
+pub(crate) fn watch_request_body(
+    mut request: http::Request<tonic::body::Body>,
+) -> http::Request<tonic::body::Body> {
+    let failed = RequestBodyFailed::default();
+    request.extensions_mut().insert(failed.clone());
+    request.map(|inner| tonic::body::Body::new(WatchedBody { inner, failed }))
+}
+
+struct WatchedBody {
+    inner: tonic::body::Body,
+    failed: RequestBodyFailed,
+}
+
+impl http_body::Body for WatchedBody {
+    type Data = bytes::Bytes;
+    type Error = Status;
+
+    fn poll_frame(
+        self: Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        let this = self.get_mut();
+        let polled = Pin::new(&mut this.inner).poll_frame(cx);
+        if let std::task::Poll::Ready(Some(Err(_))) = &polled {
+            this.failed.0.store(true, Ordering::Release);
+        }
+        polled
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// A request stream whose end is checked: it ends as the client's half-close only when
+/// its body did not fail; a body that failed (the cancel tonic hides) ends it with a
+/// transport failure instead, so the session is parked for a resume, not ended.
+fn checked_end<S>(
+    inbound: S,
+    failed: Option<RequestBodyFailed>,
+) -> impl Stream<Item = Result<session::ClientMessage, Error>>
+where
+    S: Stream<Item = Result<session::ClientMessage, Error>>,
+{
+    let tail = futures::stream::once(async move {
+        failed.filter(RequestBodyFailed::get).map(|_| {
+            Err(Error::cancelled(
+                "the client's request stream was cancelled or reset",
+            ))
+        })
+    })
+    .filter_map(futures::future::ready);
+    inbound.chain(tail)
+}
+
 /// The API key of a call's `authorization: Bearer KEY` metadata. A value that is not
 /// valid text or not a bearer token is no key at all.
 pub(super) fn bearer_key(metadata: &tonic::metadata::MetadataMap) -> Option<String> {
@@ -67,10 +143,12 @@ impl FaceAnimation for GrpcApi {
         request: Request<Streaming<pb::AnimateRequest>>,
     ) -> Result<Response<ResponseStream>, Status> {
         let key = bearer_key(request.metadata());
+        let failed = request.extensions().get::<RequestBodyFailed>().cloned();
         let inbound = request.into_inner().map(|r| match r {
             Ok(req) => convert::client_message(req),
             Err(status) => Err(inbound_error(&status)),
         });
+        let inbound = checked_end(inbound, failed);
         let (tx, rx) = mpsc::channel(64);
         self.tracker.spawn(session::drive(
             Arc::clone(&self.service),

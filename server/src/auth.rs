@@ -1,9 +1,13 @@
 //! API keys: who may open a session, under which tenant name, and how many at once.
 //!
-//! The key file (`--api-keys-file`) holds one entry per line; `#` starts a comment:
+//! The key file (`--api-keys-file`) holds one entry per line; a line whose first
+//! non-blank character is `#` is a comment (a `#` anywhere else is part of the entry, so
+//! it cannot cut a key):
 //!
 //! ```text
-//! KEY                      a key; its tenant is named after its line ("line-3")
+//! KEY                      a key; its tenant is named after the key itself: "key-" and
+//!                          the first 12 hex digits of its SHA-256, so removing,
+//!                          reordering or renaming other lines moves nothing
 //! NAME:KEY                 a key and the tenant name logs and metrics use
 //! NAME:KEY:MAX_SESSIONS    the same, with a cap on that tenant's open sessions
 //! NAME:sha256:HEX          the key's SHA-256 (64 hex digits) instead of the key
@@ -55,19 +59,30 @@ fn hex32(s: &str) -> Option<[u8; 32]> {
     Some(out)
 }
 
+/// The tenant name of a key given without one: derived from the key (a prefix of its
+/// SHA-256), never from where it sits in the file, so a tenant's sessions, caps and
+/// metrics stay its own when other lines change.
+fn unnamed_tenant(digest: &[u8; 32]) -> String {
+    let hex: String = digest[..6].iter().map(|b| format!("{b:02x}")).collect();
+    format!("key-{hex}")
+}
+
 impl KeyRing {
     /// Parses a key file; `origin` names it in errors, which give the line (never the key).
     pub fn parse(text: &str, origin: &str) -> Result<Self, String> {
         let mut ring = KeyRing::default();
         for (n, raw) in text.lines().enumerate() {
-            let line = raw.split('#').next().unwrap_or("").trim();
-            if line.is_empty() {
+            let line = raw.trim();
+            if line.is_empty() || line.starts_with('#') {
                 continue;
             }
             let at = |msg: &str| format!("{origin}:{}: {msg}", n + 1);
             let fields: Vec<&str> = line.split(':').collect();
             let (tenant, digest, cap) = match fields.as_slice() {
-                [key] => (format!("line-{}", n + 1), sha256(key.as_bytes()), None),
+                [key] => {
+                    let digest = sha256(key.as_bytes());
+                    (unnamed_tenant(&digest), digest, None)
+                }
                 [name, "sha256", hex] => (
                     name.to_string(),
                     hex32(hex).ok_or_else(|| at("sha256: needs 64 hex digits"))?,
@@ -169,7 +184,22 @@ mod tests {
         );
         let ring = KeyRing::parse(&text, "keys.txt").unwrap();
         assert_eq!(ring.len(), 4);
-        assert_eq!(ring.tenant("plainkey"), Some("line-2"));
+        let plain = unnamed_tenant(&sha256(b"plainkey"));
+        assert!(plain.starts_with("key-") && plain.len() == 16, "{plain}");
+        assert_eq!(ring.tenant("plainkey"), Some(plain.as_str()));
+        // Another line before it, or none, changes nothing: the name comes from the key.
+        let moved = KeyRing::parse("other-key\n# a comment\n\nplainkey\n", "k").unwrap();
+        assert_eq!(moved.tenant("plainkey"), Some(plain.as_str()));
+        assert_ne!(moved.tenant("other-key"), moved.tenant("plainkey"));
+        // A '#' inside an entry is part of it; only a line that starts with one is a comment.
+        let hashy =
+            KeyRing::parse("acme:abc#defghijklmnopqrstuvwxyz0123\n  # note\n", "k").unwrap();
+        assert_eq!(hashy.len(), 1);
+        assert_eq!(
+            hashy.tenant("abc#defghijklmnopqrstuvwxyz0123"),
+            Some("acme")
+        );
+        assert_eq!(hashy.tenant("abc"), None);
         assert_eq!(ring.tenant("acme-secret"), Some("acme"));
         assert_eq!(ring.tenant("acme-second"), Some("acme"));
         assert_eq!(ring.tenant("beta-secret"), Some("beta"));

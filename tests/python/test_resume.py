@@ -351,3 +351,71 @@ def test_a_churning_tenant_never_evicts_another_tenants_parked_session(speech16k
     finally:
         stop_server(proc)
     assert got["type"] == "started" and got["resumed"], got
+
+
+def test_key_tenants_come_from_the_keys_not_their_lines(speech16k, tmp_path):
+    """An unnamed key's tenant is derived from the key, so removing the line above it and
+    reloading (SIGHUP) does not hand it the parked session of the key that was there; and
+    a '#' inside a key is part of the key, not the start of a comment."""
+    import signal
+    import websockets
+    pcm, samples = speech16k
+    keys = tmp_path / "keys.txt"
+    first, second, hashy = "first-key-0123456789abcdef", "second-key-0123456789abcdef", "abc#defghijklmnopqrstuvwxyz0123"
+    keys.write_text(f"{first}\n{second}\nacme:{hashy}\n")
+    proc, found = spawn_server(["--api-keys-file", str(keys)])
+    url = f"ws://{found['http']}/v1/animate"
+    config = {"type": "config", "sample_rate": 16000, "encoding": "pcm_s16le"}
+
+    def auth(key):
+        return {"Authorization": f"Bearer {key}"}
+
+    async def first_message(key, message):
+        """The server's first answer: its message, or the close it sent (a refused key is
+        answered at once, maybe before the config is read)."""
+        ws = await websockets.connect(url, open_timeout=10, additional_headers=auth(key))
+        try:
+            await ws.send(json.dumps(message))
+            m = json.loads(await ws.recv())
+        except websockets.exceptions.ConnectionClosed as e:
+            return {"type": "error", "code": e.rcvd.code, "message": e.rcvd.reason}
+        await ws.close()
+        if m["type"] == "error":
+            m["code"] = ws.close_code
+        return m
+
+    async def scenario():
+        # The whole key with a '#' in it works; what a comment rule would cut it to does not.
+        assert (await first_message(hashy, config))["type"] == "started"
+        cut = await first_message("abc", config)
+        assert cut["type"] == "error" and cut["code"] == 4401, cut
+        ws = await websockets.connect(url, open_timeout=10, additional_headers=auth(first))
+        await ws.send(json.dumps(config))
+        token = json.loads(await ws.recv())["resume_token"]
+        for i in range(0, 16000 * 2, CHUNK):
+            await ws.send(pcm[i:i + CHUNK])
+        while json.loads(await ws.recv())["type"] != "frame":
+            pass
+        ws.transport.abort()
+        keys.write_text(f"{second}\nacme:{hashy}\n")
+        proc.send_signal(signal.SIGHUP)
+        # The reload has happened once the removed key is refused.
+        for _ in range(100):
+            m = await first_message(first, config)
+            if m["type"] == "error" and m["code"] == 4401:
+                break
+            await asyncio.sleep(0.1)
+        else:
+            raise AssertionError("the reload never took the first key away")
+        for _ in range(50):
+            m = await first_message(second, {"type": "config", "resume_token": token, "resume_from_frame": 0})
+            if m["type"] != "error" or "not known here" not in m["message"]:
+                return m
+            await asyncio.sleep(0.1)
+        return m
+
+    try:
+        got = asyncio.run(scenario())
+    finally:
+        stop_server(proc)
+    assert got["type"] == "error" and "another API key's tenant" in got["message"], got

@@ -25,7 +25,7 @@ use ring::rand::{SecureRandom, SystemRandom};
 /// The envelope's first four bytes.
 pub const MAGIC: [u8; 4] = *b"FSRS";
 /// The body layout written here; a snapshot of any other is refused.
-pub const VERSION: u16 = 1;
+pub const VERSION: u16 = 2;
 /// Largest snapshot accepted or made. A session's state is tens of KiB (its column ring
 /// holds most of it); a bound keeps a forged length from costing memory before the MAC
 /// is checked.
@@ -406,13 +406,13 @@ mod tests {
         // A sealed envelope of another version: the MAC holds, the version does not.
         let mut other = Vec::new();
         other.extend_from_slice(&MAGIC);
-        other.extend_from_slice(&2u16.to_le_bytes());
+        other.extend_from_slice(&(VERSION + 1).to_le_bytes());
         other.extend_from_slice(&0u16.to_le_bytes());
         other.extend_from_slice(&1u32.to_le_bytes());
         other.push(b'x');
         let tag = hmac::sign(&k.0, &other);
         other.extend_from_slice(tag.as_ref());
-        assert_eq!(k.open(&other), Err(SnapshotError::Version(2)));
+        assert_eq!(k.open(&other), Err(SnapshotError::Version(VERSION + 1)));
     }
 
     #[test]

@@ -407,6 +407,10 @@ pub struct Session {
     /// Audio already counted in `facestream_audio_seconds_total` (a resumed session
     /// counts each second once).
     audio_reported: f64,
+    /// When the session began (Unix ms), on whatever connection and replica: it travels
+    /// with a parked session and in its snapshot, so `--max-session-secs` bounds the
+    /// session's whole life, not each connection's.
+    born_unix_ms: u64,
 }
 
 impl std::fmt::Debug for Session {
@@ -450,7 +454,13 @@ impl Session {
             recent: VecDeque::new(),
             replay: 0,
             audio_reported: 0.0,
+            born_unix_ms: resume::unix_ms(),
         })
+    }
+
+    /// How long the session has lived, over all its connections.
+    fn age(&self) -> std::time::Duration {
+        std::time::Duration::from_millis(resume::unix_ms().saturating_sub(self.born_unix_ms))
     }
 
     /// Keeps the last `frames` frames for a resume by token to send again.
@@ -475,6 +485,7 @@ impl Session {
         let s = &self.settings;
         let mut w = Writer::default();
         w.u64(resume::unix_ms());
+        w.u64(self.born_unix_ms);
         w.str(id);
         w.str(tenant);
         w.str(&self.model.name);
@@ -534,6 +545,7 @@ impl Session {
         let bad = |m: String| SnapshotError::Mismatch(m);
         let mut r = Reader::new(body);
         resume::check_age(r.u64()?, service.parked().window())?;
+        let born_unix_ms = r.u64()?;
         let id = r.str()?;
         let tenant = r.str()?;
         let model_name = r.str()?;
@@ -594,6 +606,7 @@ impl Session {
         };
         let mut session = Session::new(settings, Arc::clone(&model), service.resamplers())
             .map_err(|e| bad(e.message))?;
+        session.born_unix_ms = born_unix_ms;
         session.next_frame = r.u64()?;
         session.resampled = r.u64()?;
         let state = dsp::resample::ResamplerState {
@@ -1375,13 +1388,18 @@ where
 {
     let frames_counter = ::metrics::counter!(m::FRAMES_TOTAL, "transport" => transport.label(), "model" => session.model.name.clone());
     let started = tokio::time::Instant::now();
+    // What the session lived on earlier connections counts against --max-session-secs.
+    let lived_before = session.age();
     let mut last_audio = started;
     // Set when the session is ended for a reason other than the client's end of audio.
     let mut ending: Option<Ending> = None;
     loop {
         // Only audio keeps a session: updates and empty chunks do not.
         let idle_end = last_audio + service.limits.idle_timeout;
-        let session_end = service.limits.max_session.map(|m| started + m);
+        let session_end = service
+            .limits
+            .max_session
+            .map(|m| started + m.saturating_sub(lived_before));
         let deadline = session_end.map_or(idle_end, |e| e.min(idle_end));
         // `None`: the input is over. The frames still owed are made and sent, then `ended`.
         let msg = tokio::select! {

@@ -419,3 +419,74 @@ def test_key_tenants_come_from_the_keys_not_their_lines(speech16k, tmp_path):
     finally:
         stop_server(proc)
     assert got["type"] == "error" and "another API key's tenant" in got["message"], got
+
+
+def test_max_session_secs_counts_a_resumed_sessions_whole_life(speech16k):
+    """--max-session-secs 3: a session that streams in real time for about 2 s, loses its
+    connection and resumes by token ends with max_duration about 3 s after it began, not
+    3 s after the resume (before the fix each connection got a fresh cap)."""
+    import time
+    import websockets
+    pcm, samples = speech16k
+    proc, found = spawn_server(["--max-session-secs", "3"])
+    url = f"ws://{found['http']}/v1/animate"
+
+    async def send_paced(ws, start, stop_at):
+        """Audio from byte `start` at the real-time rate until `stop_at` (monotonic) or the
+        end of the clip (then from the start again); returns the byte offset reached."""
+        at, t0, sent = start, time.monotonic(), 0
+        while time.monotonic() < stop_at:
+            chunk = pcm[at % len(pcm):at % len(pcm) + CHUNK]
+            if len(chunk) < CHUNK:
+                chunk = pcm[:CHUNK]
+            await ws.send(chunk)
+            at += CHUNK
+            sent += CHUNK
+            ahead = t0 + sent / 2 / 16000 - time.monotonic()
+            if ahead > 0:
+                await asyncio.sleep(ahead)
+        return at
+
+    async def scenario():
+        begun = time.monotonic()
+        ws = await websockets.connect(url, open_timeout=10)
+        await ws.send(json.dumps({"type": "config", "sample_rate": 16000, "encoding": "pcm_s16le"}))
+        token = json.loads(await ws.recv())["resume_token"]
+        await send_paced(ws, 0, begun + 2.0)
+        last = -1
+        while True:  # the frames made so far, up to the audio sent
+            try:
+                m = json.loads(await asyncio.wait_for(ws.recv(), timeout=0.5))
+            except asyncio.TimeoutError:
+                break
+            if m["type"] == "frame":
+                last = m["index"]
+        ws.transport.abort()
+        for _ in range(50):
+            ws = await websockets.connect(url, open_timeout=10)
+            await ws.send(json.dumps({"type": "config", "resume_token": token, "resume_from_frame": last + 1}))
+            started = json.loads(await ws.recv())
+            if started["type"] == "started":
+                break
+            await ws.close()
+            await asyncio.sleep(0.1)
+        assert started["type"] == "started" and started["resumed"], started
+        sender = asyncio.ensure_future(send_paced(ws, started["audio_samples"] * 2, begun + 30))
+        ended = None
+        try:
+            async for m in ws:
+                m = json.loads(m)
+                if m["type"] == "ended":
+                    ended = m
+        except websockets.exceptions.ConnectionClosed:
+            pass
+        sender.cancel()
+        return ended, time.monotonic() - begun
+
+    try:
+        ended, lived = asyncio.run(scenario())
+    finally:
+        stop_server(proc)
+    assert ended is not None and ended["reason"] == "max_duration", ended
+    # Its audio ends near 3 s of the session's life; a fresh cap would have given about 5.
+    assert ended["audio_seconds"] < 4.0, (ended, lived)

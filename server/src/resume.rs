@@ -26,10 +26,20 @@ use ring::rand::{SecureRandom, SystemRandom};
 pub const MAGIC: [u8; 4] = *b"FSRS";
 /// The body layout written here; a snapshot of any other is refused.
 pub const VERSION: u16 = 2;
-/// Largest snapshot accepted or made. A session's state is tens of KiB (its column ring
-/// holds most of it); a bound keeps a forged length from costing memory before the MAC
-/// is checked.
-pub const MAX_SNAPSHOT_BYTES: usize = 256 * 1024;
+/// Largest snapshot accepted or made: the largest state a valid config can hold. Decoded
+/// input waits at its own rate (mono f32) until a frame takes it, so a session at the
+/// lowest frame rate (1 fps) and the highest input rate holds up to a frame period plus
+/// the longest look-ahead of it, and a resampler chunk; the rest of a state (column ring,
+/// STFT, resampler overlap, smoothing, the recent frames) stays under 128 KiB. The bound
+/// still keeps a forged length from costing memory before the MAC is checked.
+pub const MAX_SNAPSHOT_BYTES: usize = WAITING_INPUT_BYTES + 128 * 1024;
+/// The lowest frame rate a config may ask for (`session::FPS_RANGE`'s start).
+pub const MIN_FPS: u32 = 1;
+const WAITING_INPUT_BYTES: usize = {
+    let rate = crate::dsp::resample::MAX_RATE as usize;
+    let look_ahead = crate::dsp::MAX_LOOK_AHEAD_SAMPLES as usize * rate / 44_100;
+    (rate / MIN_FPS as usize + look_ahead + 2048) * 4
+};
 /// Magic, version, reserved, body length.
 const HEADER_BYTES: usize = 12;
 /// HMAC-SHA256.

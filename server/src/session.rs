@@ -37,7 +37,7 @@ use crate::service::Service;
 /// Highest smoothing factor: above it the face lags the voice visibly.
 pub const MAX_SMOOTHING: f32 = 0.95;
 /// Frame rates a session may ask for.
-pub const FPS_RANGE: std::ops::RangeInclusive<f64> = 1.0..=120.0;
+pub const FPS_RANGE: std::ops::RangeInclusive<f64> = resume::MIN_FPS as f64..=120.0;
 /// Shortest `snapshot_interval_ms` taken: each snapshot costs a seal and its bytes.
 pub const MIN_SNAPSHOT_INTERVAL_MS: u32 = 500;
 /// Most interleaved channels accepted.

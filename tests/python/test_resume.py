@@ -490,3 +490,86 @@ def test_max_session_secs_counts_a_resumed_sessions_whole_life(speech16k):
     assert ended is not None and ended["reason"] == "max_duration", ended
     # Its audio ends near 3 s of the session's life; a fresh cap would have given about 5.
     assert ended["audio_seconds"] < 4.0, (ended, lived)
+
+
+def test_every_snapshot_the_largest_config_makes_resumes(pb):
+    """The largest valid config for a session's state (96 kHz f32, 8 channels, 1 fps: a
+    second of input audio waits at its own rate for the next frame): its interval snapshots
+    and its drain's snapshot are accepted back by another replica, which goes on to the
+    frame count one unbroken session gives."""
+    import numpy as np
+    fs, fs_grpc = pb
+    rate, channels, fps = 96000, 8, 1.0
+    rng = np.random.default_rng(3)
+    seconds = 4.5
+    audio = (rng.standard_normal((int(rate * seconds), channels)) * 0.1).astype("<f4").tobytes()
+    chunk = rate // 10 * channels * 4  # 100 ms
+    flags = ["--resume-key", KEY, "--shutdown-timeout-secs", "0.5"]
+    a, found_a = spawn_server(flags)
+    b, found_b = spawn_server(flags)
+    owed_frames = math.ceil(seconds * fps - 1e-9)
+    config = dict(sample_rate=rate, encoding=fs.AUDIO_ENCODING_PCM_F32LE, channels=channels, fps=fps)
+    try:
+        # Interval snapshots, every 1000 ms, as the session goes.
+        # Chunks of 300 ms, near the 1 MiB chunk limit at this rate: the most input a
+        # message leaves waiting past the frame it completes.
+        big = rate * 3 // 10 * channels * 4
+        reqs = [fs.AnimateRequest(config=fs.SessionConfig(snapshot_interval_ms=1000, **config))]
+        reqs += [fs.AnimateRequest(audio=fs.AudioChunk(pcm=audio[i:i + big])) for i in range(0, len(audio), big)]
+        reqs.append(fs.AnimateRequest(end=fs.EndOfAudio()))
+        with grpc.insecure_channel(found_a["grpc"]) as channel:
+            got = list(fs_grpc.FaceAnimationStub(channel).Animate(iter(reqs), timeout=60))
+        snapshots = [r.snapshot for r in got if r.WhichOneof("kind") == "snapshot"]
+        assert len(snapshots) >= 3, [r.WhichOneof("kind") for r in got]
+        biggest = max(len(s.data) for s in snapshots)
+        print(f"interval snapshots at 96 kHz f32 x8, 1 fps: {len(snapshots)}, largest {biggest} bytes")
+        with grpc.insecure_channel(found_b["grpc"]) as channel:
+            stub = fs_grpc.FaceAnimationStub(channel)
+            for s in snapshots:
+                rest = [fs.AnimateRequest(config=fs.SessionConfig(resume_snapshot=s.data, resume_from_frame=s.next_frame))]
+                at = s.audio_samples * channels * 4
+                rest += [fs.AnimateRequest(audio=fs.AudioChunk(pcm=audio[i:i + chunk])) for i in range(at, len(audio), chunk)]
+                rest.append(fs.AnimateRequest(end=fs.EndOfAudio()))
+                back = list(stub.Animate(iter(rest), timeout=60))
+                assert back[0].started.resumed and back[0].started.next_frame == s.next_frame
+                assert back[-1].ended.frames == owed_frames, back[-1]
+        # A drain's snapshot, taken with as much audio waiting as a frame allows.
+        requests = queue.Queue()
+        requests.put(fs.AnimateRequest(config=fs.SessionConfig(**config)))
+        part = int(rate * 2.9) * channels * 4 // chunk * chunk
+        for i in range(0, part, chunk):
+            requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=audio[i:i + chunk])))
+
+        def stream():
+            while True:
+                r = requests.get()
+                if r is None:
+                    return
+                yield r
+
+        drained = None
+        with grpc.insecure_channel(found_a["grpc"]) as channel:
+            responses = fs_grpc.FaceAnimationStub(channel).Animate(stream(), timeout=60)
+            try:
+                for r in responses:
+                    kind = r.WhichOneof("kind")
+                    if kind == "frame" and r.frame.index == 1:
+                        a.terminate()  # frames 0 and 1 are out: all of the audio is in
+                    elif kind == "snapshot":
+                        drained = r.snapshot
+            except grpc.RpcError as e:
+                assert e.code() == grpc.StatusCode.UNAVAILABLE, e
+            finally:
+                requests.put(None)
+        assert drained is not None, "the drain sent no snapshot"
+        print(f"drain snapshot: {len(drained.data)} bytes")
+        rest = [fs.AnimateRequest(config=fs.SessionConfig(resume_snapshot=drained.data, resume_from_frame=drained.next_frame))]
+        at = drained.audio_samples * channels * 4
+        rest += [fs.AnimateRequest(audio=fs.AudioChunk(pcm=audio[i:i + chunk])) for i in range(at, len(audio), chunk)]
+        rest.append(fs.AnimateRequest(end=fs.EndOfAudio()))
+        with grpc.insecure_channel(found_b["grpc"]) as channel:
+            back = list(fs_grpc.FaceAnimationStub(channel).Animate(iter(rest), timeout=60))
+        assert back[0].started.resumed and back[-1].ended.frames == owed_frames, back[-1]
+    finally:
+        stop_server(a)
+        stop_server(b)

@@ -95,6 +95,16 @@ pub struct ConnectionConfig {
     /// are accepted.
     #[arg(long, env = "FACESTREAM_MAX_CONNECTIONS", default_value_t = 4096)]
     pub max_connections: usize,
+    /// Kernel send buffer of each HTTP/WebSocket connection, bytes (0: the kernel's own,
+    /// which autotunes to megabytes). A WebSocket client that stops reading is found by
+    /// `--send-timeout-secs` only once the bytes ahead of it are queued; a small buffer
+    /// keeps that to seconds of frames, where the autotuned one held about 90 s of them.
+    #[arg(
+        long,
+        env = "FACESTREAM_HTTP_SEND_BUFFER_BYTES",
+        default_value_t = 65536
+    )]
+    pub http_send_buffer_bytes: usize,
     /// Seconds a new connection has to finish its TLS handshake (without TLS: to send a
     /// first byte), and an HTTP/1 request to send its headers.
     #[arg(

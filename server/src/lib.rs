@@ -197,6 +197,7 @@ pub fn connection_limits(c: &ConnectionConfig) -> anyhow::Result<ConnectionLimit
         keepalive_interval: seconds("keepalive-interval-secs", c.keepalive_interval_secs)?,
         keepalive_timeout: seconds("keepalive-timeout-secs", c.keepalive_timeout_secs)?,
         max_streams: c.max_streams_per_connection,
+        http_send_buffer: (c.http_send_buffer_bytes > 0).then_some(c.http_send_buffer_bytes),
     })
 }
 

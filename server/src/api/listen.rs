@@ -48,6 +48,9 @@ pub struct ConnectionLimits {
     pub keepalive_timeout: Duration,
     /// HTTP/2 streams (gRPC calls) open at once on one connection.
     pub max_streams: u32,
+    /// Kernel send buffer of HTTP/WebSocket connections (None: the kernel's autotuning):
+    /// what a client that stopped reading can have queued before the session sees it.
+    pub http_send_buffer: Option<usize>,
 }
 
 /// The files a TLS configuration is read from, again on each reload.
@@ -374,8 +377,14 @@ async fn accept_loop(
             listener: name,
         };
         let (tls, tx, timeout) = (tls.clone(), tx.clone(), gate.limits.handshake_timeout);
+        // One session per WebSocket connection, so a small buffer costs it nothing; gRPC
+        // connections carry many sessions and keep the kernel's.
+        let send_buffer = gate.limits.http_send_buffer.filter(|_| name == "http");
         tokio::spawn(async move {
             let _ = tcp.set_nodelay(true);
+            if let Some(bytes) = send_buffer {
+                let _ = socket2::SockRef::from(&tcp).set_send_buffer_size(bytes);
+            }
             let local = tcp.local_addr().ok();
             let stream = match tokio::time::timeout(timeout, open(tcp, tls.as_deref())).await {
                 Ok(Ok(s)) => s,

@@ -179,7 +179,8 @@ def pipeline(args) -> int:
         manifest["evaluation"]["parity"] = parity
         predict, _ = articulation.onnx_predictor(out)
         label = f"{name} ({['CNN-static', 'CNN+GRU', 'CNN+LSTM'][['static', 'gru', 'lstm'].index(arch)]}, look-ahead {1000 * la / features.SAMPLE_RATE:.0f} ms)"
-        arts[label] = manifest["evaluation"]["articulation"] = articulation.evaluate(predict, sets)
+        arts[label] = manifest["evaluation"]["articulation"] = articulation.evaluate(
+            predict, {**sets, **articulation.noisy_sets(sets)})
         export.write_manifest(out, manifest)
         log(f"exported {key} to {out}: parity {parity}")
         if arch == "gru":
@@ -248,7 +249,7 @@ def articulation_cmd(args) -> int:
         look = manifest.get("look_ahead_samples", 0)
         label = f"{manifest['name']} (look-ahead {1000 * look / features.SAMPLE_RATE:.0f} ms)"
         log(f"articulation: {label}")
-        results[label] = articulation.evaluate(predict, sets)
+        results[label] = articulation.evaluate(predict, {**sets, **articulation.noisy_sets(sets)})
         if args.write_manifest:
             manifest.setdefault("evaluation", {})["articulation"] = results[label]
             export.write_manifest(folder, manifest)

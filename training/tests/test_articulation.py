@@ -141,3 +141,19 @@ def test_anyones_recordings_get_the_table_per_speaker(tmp_path, capsys):
     assert set(res["yours"]["by_speaker"]) == {"anna", "bob"}
     assert res["yours"]["by_speaker"]["bob"]["utterances"] == 2
     assert "| anna (1 utt.) |" in printed.out and "| bob (2 utt.) |" in printed.out
+    # The same recordings as a call hears them: pink noise and babble at 10 dB SNR.
+    assert res["pink 10 dB"]["utterances"] == 3 and res["babble 10 dB"]["utterances"] == 3
+    assert "your recordings + babble 10 dB (3 utt.)" in printed.out
+
+
+def test_noise_is_mixed_at_the_snr_asked():
+    rng = np.random.default_rng(1)
+    speech = np.concatenate([np.zeros(44100), np.sin(np.arange(44100) * 0.05)]).astype(np.float32)
+    other = (rng.standard_normal(88200) * 0.3).astype(np.float32)
+    sets = {"speakers": [{"audio": speech, "speaker": "a"}, {"audio": other, "speaker": "b"}]}
+    noisy = articulation.noisy_sets(sets, snr_db=10)
+    for name in ("pink 10 dB", "babble 10 dB"):
+        added = noisy[name][0]["audio"].astype(np.float64) - speech
+        # Against the speech's active level (its tone), not its silent half.
+        snr = 20 * np.log10(articulation._active_rms(speech) / np.sqrt(np.mean(added**2)))
+        assert abs(snr - 10) < 0.5, (name, snr)

@@ -286,3 +286,170 @@ proptest! {
         }
     }
 }
+
+/// What goes wrong on the way back of one reconnect, before the right resume.
+#[derive(Debug, Clone, Copy)]
+enum Wrong {
+    /// Another tenant's key with the right token.
+    OtherTenant,
+    /// A first frame out of the session's reach.
+    FrameOutOfReach,
+    /// A config field that differs from the session's.
+    OtherRate,
+}
+
+fn wrong() -> impl Strategy<Value = Wrong> {
+    prop_oneof![
+        Just(Wrong::OtherTenant),
+        Just(Wrong::FrameOutOfReach),
+        Just(Wrong::OtherRate)
+    ]
+}
+
+fn keyed_server(dir: &std::path::Path) -> facestream_server::Server {
+    let keys = dir.join("keys.txt");
+    std::fs::write(
+        &keys,
+        "acme:acme-key-0123456789:4\nbeta:beta-key-0123456789:4\n",
+    )
+    .unwrap();
+    let models = default_model_dir().display().to_string();
+    let cli = facestream_server::config::Cli::try_parse_from([
+        "facestream-server",
+        "--models",
+        &models,
+        "--workers",
+        "1",
+        "--max-sessions",
+        "8",
+        "--api-keys-file",
+        keys.to_str().unwrap(),
+    ])
+    .unwrap();
+    facestream_server::Server::build(&cli.serve).unwrap()
+}
+
+/// One connection: its messages, then (when `drop`) a transport failure instead of an end.
+async fn connection(
+    service: &Arc<facestream_server::service::Service>,
+    key: &str,
+    messages: Vec<ClientMessage>,
+    drop: bool,
+) -> Vec<Result<ServerMessage, facestream_server::error::Error>> {
+    let (tx, mut rx) = tokio::sync::mpsc::channel(1 << 16);
+    let mut inbound: Vec<Result<ClientMessage, facestream_server::error::Error>> =
+        messages.into_iter().map(Ok).collect();
+    if drop {
+        inbound.push(Err(facestream_server::error::Error::cancelled(
+            "the connection dropped",
+        )));
+    }
+    session::drive(
+        Arc::clone(service),
+        Transport::Grpc,
+        Some(key.to_owned()),
+        Box::pin(futures::stream::iter(inbound)),
+        tx,
+    )
+    .await;
+    let mut out = Vec::new();
+    while let Some(r) = rx.recv().await {
+        out.push(r);
+    }
+    out
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    /// Random drops, wrong retries (another tenant's key, a frame out of reach, a differing
+    /// rate) before each right resume: every frame of the audio comes once, in order, the
+    /// refused retries leave the session parked, and no tenant takes another's session.
+    #[test]
+    fn resumes_lose_no_frame_and_cross_no_tenant(
+        chunks in 4usize..14,
+        drops in proptest::collection::btree_set(1usize..13, 0..4),
+        wrongs in proptest::collection::vec(proptest::collection::vec(wrong(), 0..3), 4),
+    ) {
+        static SERVER: std::sync::OnceLock<(tokio::runtime::Runtime, facestream_server::Server, std::path::PathBuf)> = std::sync::OnceLock::new();
+        let (rt, server, _) = SERVER.get_or_init(|| {
+            let dir = std::env::temp_dir().join(format!("facestream-prop-resume-{}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+            let server = rt.block_on(async { keyed_server(&dir) });
+            (rt, server, dir)
+        });
+        let service = Arc::clone(server.service());
+        let rate = 16_000u32;
+        // 100 ms chunks of a tone that changes each chunk.
+        let chunk_samples = 1600usize;
+        let pcm: Vec<u8> = (0..chunks * chunk_samples)
+            .flat_map(|i| {
+                let f = 200.0 + 40.0 * (i / chunk_samples) as f32;
+                let v = (0.3 * (i as f32 * f * std::f32::consts::TAU / rate as f32).sin() * 32767.0) as i16;
+                v.to_le_bytes()
+            })
+            .collect();
+        let drops: Vec<usize> = drops.into_iter().filter(|d| *d < chunks).collect();
+        let config = SessionConfig { sample_rate: rate, encoding: Some(Encoding::S16le), ..Default::default() };
+        let (indices, ended) = rt.block_on(async move {
+            let mut indices: Vec<u64> = Vec::new();
+            let mut token = String::new();
+            let mut sent_to = 0usize; // bytes of audio the server holds
+            let mut ended = None;
+            for (k, segment_end) in drops.iter().copied().chain([chunks]).enumerate() {
+                let last = segment_end == chunks;
+                let mut first = config.clone();
+                if k > 0 {
+                    // Wrong retries first: each is refused and must leave the session parked.
+                    for w in &wrongs[k.min(wrongs.len() - 1)] {
+                        let mut c = SessionConfig::default();
+                        let mut key = "acme-key-0123456789";
+                        let mut from = indices.len() as u64;
+                        match w {
+                            Wrong::OtherTenant => key = "beta-key-0123456789",
+                            Wrong::FrameOutOfReach => from += 1000,
+                            Wrong::OtherRate => c.sample_rate = 8000,
+                        }
+                        c.resume = Some(session::Resume { from: session::ResumeFrom::Token(token.clone()), from_frame: from });
+                        let replies = connection(&service, key, vec![ClientMessage::Config(c)], false).await;
+                        let refused = matches!(replies.as_slice(), [Err(e)] if e.kind == ErrorKind::InvalidArgument);
+                        assert!(refused, "{w:?} was not refused: {replies:?}");
+                    }
+                    first = SessionConfig::default();
+                    first.resume = Some(session::Resume { from: session::ResumeFrom::Token(token.clone()), from_frame: indices.len() as u64 });
+                }
+                let mut messages = vec![ClientMessage::Config(first)];
+                // The audio from where the server has it, to this segment's end.
+                let from = sent_to;
+                let to = segment_end * chunk_samples * 2;
+                messages.extend(pcm[from.min(to)..to].chunks(chunk_samples * 2).map(|c| ClientMessage::Audio(c.to_vec().into())));
+                if last {
+                    messages.push(ClientMessage::End);
+                }
+                let replies = connection(&service, "acme-key-0123456789", messages, !last).await;
+                for r in replies {
+                    match r {
+                        Ok(ServerMessage::Started(s)) => {
+                            assert_eq!(s.next_frame, indices.len() as u64, "a resume goes on where the client is");
+                            // In process nothing is lost in flight: the server holds all it was sent.
+                            assert_eq!(s.audio_samples as usize * 2, from, "segment {k}");
+                            token = s.resume_token.clone();
+                        }
+                        Ok(ServerMessage::Frame(f)) => indices.push(f.index),
+                        Ok(ServerMessage::Ended(e)) => ended = Some(e),
+                        Ok(_) => {}
+                        Err(e) => panic!("segment {k}: {e:?}"),
+                    }
+                }
+                sent_to = to;
+            }
+            (indices, ended)
+        });
+        let owed = facestream_server::dsp::clock::frame_count((chunks * chunk_samples) as u64, rate, 30.0);
+        prop_assert_eq!(indices, (0..owed).collect::<Vec<_>>());
+        let ended = ended.expect("the last connection ends the session");
+        prop_assert_eq!(ended.reason, session::EndReason::Completed);
+        prop_assert_eq!(ended.frames, owed);
+    }
+}

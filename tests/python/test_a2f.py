@@ -127,3 +127,55 @@ def test_nvidia_stubs_drive_a_whole_clip_on_the_a2f_port(server, speech16k):
     # What NVIDIA's client writes to out.wav: the audio echoed back, whole.
     echoed = b"".join(a.audio.audio_buffer for a in anim if a.HasField("audio"))
     assert echoed == pcm
+
+
+TONGUE = ["TongueTipUp", "TongueTipDown", "TongueTipLeft", "TongueTipRight", "TongueRollUp", "TongueRollDown",
+          "TongueRollLeft", "TongueRollRight", "TongueUp", "TongueDown", "TongueLeft", "TongueRight", "TongueIn",
+          "TongueStretch", "TongueWide", "TongueNarrow"]
+
+
+def test_a_header_as_nvidias_shipped_configs_send_it_is_taken(server, speech16k):
+    """What `config_claire.yml` makes `a2f_3d.py` send: multipliers and offsets for the 52
+    ARKit names in PascalCase and A2F's 16 tongue shapes, face parameters, post-processing
+    parameters, unclamped weights. The tongue controls have no effect and are said once;
+    the header lists the 52 that are sent."""
+    pcm, n = speech16k
+    done = threading.Event()
+    with grpc.insecure_channel(server["a2f"]) as ch:
+        stub = audio2face_pb2_grpc.A2FControllerServiceStub(ch)
+        first = list(stub.ProcessAudioStream(iter([messages_pb2.AudioWithEmotionStream(
+            audio_stream_header=messages_pb2.AudioWithEmotionStreamHeader(
+                audio_header=audio_pb2.AudioHeader(channel_count=1, samples_per_second=16000, bits_per_sample=16)))]),
+            timeout=30))
+        names = list(first[0].animation_data_stream_header.skel_animation_header.blend_shapes)
+        assert len(names) == 52
+
+        def requests():
+            yield messages_pb2.AudioWithEmotionStream(audio_stream_header=messages_pb2.AudioWithEmotionStreamHeader(
+                audio_header=audio_pb2.AudioHeader(channel_count=1, samples_per_second=16000, bits_per_sample=16),
+                face_params=messages_pb2.FaceParameters(float_params={"upperFaceStrength": 1.0, "lipOpenOffset": 0.0}),
+                blendshape_params=messages_pb2.BlendShapeParameters(
+                    bs_weight_multipliers={name: 1.0 for name in names + TONGUE},
+                    bs_weight_offsets={name: 0.0 for name in names + TONGUE},
+                    enable_clamping_bs_weight=False),
+                emotion_post_processing_params=messages_pb2.EmotionPostProcessingParameters(emotion_contrast=1.0)))
+            for i in range(0, len(pcm), 3200):
+                yield messages_pb2.AudioWithEmotionStream(audio_with_emotion=messages_pb2.AudioWithEmotion(
+                    audio_buffer=pcm[i:i + 3200]))
+            yield messages_pb2.AudioWithEmotionStream(end_of_audio=messages_pb2.AudioWithEmotionStream.EndOfAudio())
+            done.wait(timeout=60)
+
+        try:
+            parts = list(stub.ProcessAudioStream(requests(), timeout=30))
+        finally:
+            done.set()
+    statuses = [p.status for p in parts if p.WhichOneof("stream_part") == "status"]
+    assert [s.code for s in statuses] == [status_pb2.Status.INFO, status_pb2.Status.SUCCESS], statuses
+    info = statuses[0].message
+    assert all(t in info for t in TONGUE) and "face_params" in info, info
+    assert list(parts[0].animation_data_stream_header.skel_animation_header.blend_shapes) == names
+    frames = [p.animation_data.skel_animation for p in parts
+              if p.WhichOneof("stream_part") == "animation_data" and p.animation_data.HasField("skel_animation")]
+    assert len(frames) == -(-n * 30 // 16000)
+    jaw = [f.blend_shape_weights[0].values[17] for f in frames]
+    assert max(jaw) > 0.1 and min(jaw) < 0.05, "JawOpen moves with the speech"

@@ -248,7 +248,7 @@ async fn a2f_bad_headers_get_an_error_status_and_emotions_an_info() {
                     ..Default::default()
                 }),
             )],
-            "\"Jaw\" is not one of the 52 names",
+            "\"Jaw\" is neither one of the 52 names",
         ),
         (
             vec![header(4_000, 16, None)],
@@ -280,7 +280,7 @@ async fn a2f_bad_headers_get_an_error_status_and_emotions_an_info() {
     let (parts, status) = process(server.grpc, vec![h, chunk(&pcm.bytes, true), end()]).await;
     assert!(status.is_none(), "{status:?}");
     assert!(
-        matches!(&parts[1], Out::Status(s) if s.code == 1 && s.message.contains("emotion_params accepted and ignored")),
+        matches!(&parts[1], Out::Status(s) if s.code == 1 && s.message.contains("accepted and ignored") && s.message.contains("emotion_params")),
         "{:?}",
         parts[1]
     );

@@ -10,8 +10,8 @@
 //! with the input audio that frame covers echoed back at its own time code), any audio
 //! left at the end, the `END_OF_A2F_AUDIO_PROCESSING` event and a SUCCESS status; then
 //! the call ends, without waiting for the client to half-close (A2F clients do not).
-//! Emotion inputs and face parameters are accepted and ignored, and an INFO status after
-//! the header says so. A failure is an ERROR status with the reason, then the gRPC status.
+//! Emotion inputs, face parameters and controls of A2F's tongue shapes are accepted and
+//! ignored, and an INFO status after the header says so. A failure is an ERROR status with the reason, then the gRPC status.
 //!
 //! The session itself is the one both other transports run ([`session::drive`]).
 
@@ -63,12 +63,35 @@ pub fn pascal(name: &str) -> String {
         .unwrap_or_default()
 }
 
+/// The blend shapes Audio2Face-3D outputs beyond ARKit's 52 (its tongue; `TongueOut` is
+/// ARKit's own). NVIDIA's shipped configs set multipliers and offsets for them; facestream
+/// outputs none, so they are accepted, change nothing, and the client is told once.
+pub const A2F_TONGUE: [&str; 16] = [
+    "TongueTipUp",
+    "TongueTipDown",
+    "TongueTipLeft",
+    "TongueTipRight",
+    "TongueRollUp",
+    "TongueRollDown",
+    "TongueRollLeft",
+    "TongueRollRight",
+    "TongueUp",
+    "TongueDown",
+    "TongueLeft",
+    "TongueRight",
+    "TongueIn",
+    "TongueStretch",
+    "TongueWide",
+    "TongueNarrow",
+];
+
 /// What the session needs from the header, and what the response header echoes.
 struct Header {
     config: SessionConfig,
     audio: audio::AudioHeader,
-    /// Emotion or face parameters were sent: they are ignored, and the client is told.
-    ignored: Vec<&'static str>,
+    /// What was sent that has no effect here (emotion or face parameters, controls of
+    /// A2F's tongue shapes): accepted, and the client is told in one INFO status.
+    ignored: Vec<String>,
 }
 
 fn header(h: messages::AudioWithEmotionStreamHeader) -> Result<Header, Error> {
@@ -89,20 +112,28 @@ fn header(h: messages::AudioWithEmotionStreamHeader) -> Result<Header, Error> {
     }
     let names: HashMap<String, &str> = ARKIT_52.iter().map(|n| (pascal(n), *n)).collect();
     let mut output = ControlRequest::default();
+    let mut tongue: Vec<String> = vec![];
     if let Some(b) = h.blendshape_params {
-        let rename = |map: HashMap<String, f32>,
-                      field: &str|
+        let mut rename = |map: HashMap<String, f32>,
+                          field: &str|
          -> Result<Vec<(String, f32)>, Error> {
-            let mut v = map
-                .into_iter()
-                .map(|(k, x)| match names.get(&k) {
-                    Some(n) => Ok(((*n).to_owned(), x)),
-                    None => Err(Error::invalid(format!(
-                        "blendshape_params.{field}: {:?} is not one of the 52 names in the stream header",
-                        k.chars().take(64).collect::<String>()
-                    ))),
-                })
-                .collect::<Result<Vec<_>, _>>()?;
+            let mut v = vec![];
+            for (k, x) in map {
+                match names.get(&k) {
+                    Some(n) => v.push(((*n).to_owned(), x)),
+                    None if A2F_TONGUE.contains(&k.as_str()) => {
+                        if !tongue.contains(&k) {
+                            tongue.push(k);
+                        }
+                    }
+                    None => {
+                        return Err(Error::invalid(format!(
+                            "blendshape_params.{field}: {:?} is neither one of the 52 names in the stream header nor one of Audio2Face-3D's tongue shapes",
+                            k.chars().take(64).collect::<String>()
+                        )))
+                    }
+                }
+            }
             v.sort_by(|a, b| a.0.cmp(&b.0));
             Ok(v)
         };
@@ -110,15 +141,22 @@ fn header(h: messages::AudioWithEmotionStreamHeader) -> Result<Header, Error> {
         output.offsets = rename(b.bs_weight_offsets, "bs_weight_offsets")?;
         output.clamp = b.enable_clamping_bs_weight;
     }
-    let mut ignored = vec![];
+    let mut ignored: Vec<String> = vec![];
     if h.emotion_params.is_some() {
-        ignored.push("emotion_params");
+        ignored.push("emotion_params".into());
     }
     if h.emotion_post_processing_params.is_some() {
-        ignored.push("emotion_post_processing_params");
+        ignored.push("emotion_post_processing_params".into());
     }
     if h.face_params.is_some() {
-        ignored.push("face_params");
+        ignored.push("face_params".into());
+    }
+    if !tongue.is_empty() {
+        tongue.sort();
+        ignored.push(format!(
+            "blendshape_params for {} (Audio2Face-3D's tongue shapes, which facestream does not output)",
+            tongue.join(", ")
+        ));
     }
     Ok(Header {
         config: SessionConfig {
@@ -154,7 +192,7 @@ struct Echo {
 #[derive(Default)]
 struct Call {
     echo: Echo,
-    header: Option<(audio::AudioHeader, Vec<&'static str>)>,
+    header: Option<(audio::AudioHeader, Vec<String>)>,
 }
 
 fn status_message(
@@ -225,8 +263,8 @@ fn encode(msg: &ServerMessage, call: &Mutex<Call>) -> Vec<messages::A2f3dAnimati
                 out.push(status_message(
                     status::status::Code::Info,
                     format!(
-                        "{} accepted and ignored: facestream's model takes no emotion or face parameters",
-                        ignored.join(", ")
+                        "accepted and ignored, since facestream's model takes no emotion or face parameters and outputs no tongue: {}",
+                        ignored.join("; ")
                     ),
                 ));
             }
@@ -430,6 +468,33 @@ mod tests {
             ..Default::default()
         });
         let e = header(h).err().unwrap().message;
-        assert!(e.contains("\"jawOpen\" is not one of the 52 names"), "{e}");
+        assert!(
+            e.contains("\"jawOpen\" is neither one of the 52 names"),
+            "{e}"
+        );
+        // NVIDIA's shipped configs: the 52 and A2F's tongue shapes, all accepted.
+        let mut h = audio_header(16, 1);
+        h.blendshape_params = Some(messages::BlendShapeParameters {
+            bs_weight_multipliers: [
+                ("JawOpen".to_owned(), 1.0),
+                ("TongueStretch".to_owned(), 1.0),
+            ]
+            .into(),
+            bs_weight_offsets: [
+                ("TongueTipUp".to_owned(), 0.0),
+                ("TongueOut".to_owned(), 0.0),
+            ]
+            .into(),
+            enable_clamping_bs_weight: Some(false),
+        });
+        let got = header(h).unwrap();
+        assert_eq!(got.config.output.multipliers, [("jawOpen".to_owned(), 1.0)]);
+        assert_eq!(got.config.output.offsets, [("tongueOut".to_owned(), 0.0)]);
+        assert_eq!(got.ignored.len(), 1);
+        assert!(
+            got.ignored[0].contains("TongueStretch, TongueTipUp"),
+            "{:?}",
+            got.ignored
+        );
     }
 }

@@ -234,8 +234,15 @@ fn cases() -> Vec<(
         ),
         (
             "message beyond the transport limit",
-            vec![cfg(|_| {}), audio_request(vec![0; 600_000])],
-            vec![ws_cfg(""), Message::binary(vec![0u8; 600_000])],
+            // Past what a transport reads (room for a config carrying the largest snapshot).
+            vec![
+                cfg(|_| {}),
+                audio_request(vec![0; 2 * facestream_server::resume::MAX_SNAPSHOT_BYTES]),
+            ],
+            vec![
+                ws_cfg(""),
+                Message::binary(vec![0u8; 2 * facestream_server::resume::MAX_SNAPSHOT_BYTES]),
+            ],
             "message",
         ),
     ]

@@ -166,7 +166,16 @@ async fn resumes_that_cannot_be_are_refused() {
         "not a facestream snapshot",
     )
     .await;
-    refused(a.grpc, resume("", vec![0; 300 << 10], 0), "more than the").await;
+    refused(
+        a.grpc,
+        resume(
+            "",
+            vec![0; facestream_server::resume::MAX_SNAPSHOT_BYTES + 1],
+            0,
+        ),
+        "more than the",
+    )
+    .await;
     refused(a.grpc, resume("t", vec![1], 0), "send one").await;
 
     // A real snapshot: a drained session's.

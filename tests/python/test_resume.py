@@ -18,6 +18,15 @@ KEY = "python-replicas-share-this-key"
 CHUNK = 640  # 20 ms at 16 kHz s16
 
 
+def queued(q):
+    """The requests put on `q`, as a request iterator for grpcio, until a None."""
+    while True:
+        r = q.get()
+        if r is None:
+            return
+        yield r
+
+
 def owed(samples):
     return math.ceil(samples * 30 / 16000 - 1e-9)
 
@@ -97,16 +106,9 @@ def test_grpcio_resumes_a_drained_session_on_another_server(pb, speech16k):
         for i in range(0, half, CHUNK):
             requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK])))
 
-        def stream():
-            while True:
-                r = requests.get()
-                if r is None:
-                    return
-                yield r
-
         indices, snapshot = [], None
         with grpc.insecure_channel(found_a["grpc"]) as channel:
-            responses = fs_grpc.FaceAnimationStub(channel).Animate(stream(), timeout=30)
+            responses = fs_grpc.FaceAnimationStub(channel).Animate(queued(requests), timeout=30)
             threading.Timer(0.5, a.terminate).start()
             try:
                 for r in responses:
@@ -216,17 +218,10 @@ def test_grpcio_cancel_parks_the_session_and_refused_resumes_leave_it_parked(pb,
         for i in range(0, half, CHUNK):
             requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK])))
 
-        def stream():
-            while True:
-                r = requests.get()
-                if r is None:
-                    return
-                yield r
-
         indices, token = [], None
         with grpc.insecure_channel(found["grpc"]) as channel:
             stub = fs_grpc.FaceAnimationStub(channel)
-            call = stub.Animate(stream(), timeout=30)
+            call = stub.Animate(queued(requests), timeout=30)
             try:
                 for r in call:
                     kind = r.WhichOneof("kind")
@@ -540,16 +535,9 @@ def test_every_snapshot_the_largest_config_makes_resumes(pb):
         for i in range(0, part, chunk):
             requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=audio[i:i + chunk])))
 
-        def stream():
-            while True:
-                r = requests.get()
-                if r is None:
-                    return
-                yield r
-
         drained = None
         with grpc.insecure_channel(found_a["grpc"]) as channel:
-            responses = fs_grpc.FaceAnimationStub(channel).Animate(stream(), timeout=60)
+            responses = fs_grpc.FaceAnimationStub(channel).Animate(queued(requests), timeout=60)
             try:
                 for r in responses:
                     kind = r.WhichOneof("kind")

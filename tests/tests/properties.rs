@@ -17,19 +17,17 @@ use facestream_server::session::{
 use facestream_tests::default_model_dir;
 use proptest::prelude::*;
 
-fn server() -> facestream_server::Server {
+/// A server in this process on the default model, one worker, with `extra` flags.
+fn server_with(extra: &[&str]) -> facestream_server::Server {
     let models = default_model_dir().display().to_string();
-    let cli = facestream_server::config::Cli::try_parse_from([
-        "facestream-server",
-        "--models",
-        &models,
-        "--workers",
-        "1",
-        "--max-sessions",
-        "4",
-    ])
-    .unwrap();
+    let mut args = vec!["facestream-server", "--models", &models, "--workers", "1"];
+    args.extend_from_slice(extra);
+    let cli = facestream_server::config::Cli::try_parse_from(args).unwrap();
     facestream_server::Server::build(&cli.serve).unwrap()
+}
+
+fn server() -> facestream_server::Server {
+    server_with(&["--max-sessions", "4"])
 }
 
 fn text() -> impl Strategy<Value = String> {
@@ -313,20 +311,12 @@ fn keyed_server(dir: &std::path::Path) -> facestream_server::Server {
         "acme:acme-key-0123456789:4\nbeta:beta-key-0123456789:4\n",
     )
     .unwrap();
-    let models = default_model_dir().display().to_string();
-    let cli = facestream_server::config::Cli::try_parse_from([
-        "facestream-server",
-        "--models",
-        &models,
-        "--workers",
-        "1",
+    server_with(&[
         "--max-sessions",
         "8",
         "--api-keys-file",
         keys.to_str().unwrap(),
     ])
-    .unwrap();
-    facestream_server::Server::build(&cli.serve).unwrap()
 }
 
 /// One connection: its messages, then (when `drop`) a transport failure instead of an end.

@@ -27,6 +27,18 @@ def queued(q):
         yield r
 
 
+def first_half(fs, pcm):
+    """A queue holding a 16 kHz s16 session's config and the first half of `pcm` in
+    chunks (the rest is for the resume), and where that half ends, in bytes."""
+    requests = queue.Queue()
+    requests.put(fs.AnimateRequest(config=fs.SessionConfig(
+        sample_rate=16000, encoding=fs.AUDIO_ENCODING_PCM_S16LE)))
+    half = len(pcm) // 2 // CHUNK * CHUNK
+    for i in range(0, half, CHUNK):
+        requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK])))
+    return requests, half
+
+
 def owed(samples):
     return math.ceil(samples * 30 / 16000 - 1e-9)
 
@@ -99,12 +111,7 @@ def test_grpcio_resumes_a_drained_session_on_another_server(pb, speech16k):
     a, found_a = spawn_server(flags)
     b, found_b = spawn_server(flags)
     try:
-        requests = queue.Queue()
-        requests.put(fs.AnimateRequest(config=fs.SessionConfig(
-            sample_rate=16000, encoding=fs.AUDIO_ENCODING_PCM_S16LE)))
-        half = len(pcm) // 2 // CHUNK * CHUNK
-        for i in range(0, half, CHUNK):
-            requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK])))
+        requests, half = first_half(fs, pcm)
 
         indices, snapshot = [], None
         with grpc.insecure_channel(found_a["grpc"]) as channel:
@@ -211,12 +218,7 @@ def test_grpcio_cancel_parks_the_session_and_refused_resumes_leave_it_parked(pb,
     pcm, samples = speech16k
     proc, found = spawn_server([])
     try:
-        requests = queue.Queue()
-        requests.put(fs.AnimateRequest(config=fs.SessionConfig(
-            sample_rate=16000, encoding=fs.AUDIO_ENCODING_PCM_S16LE)))
-        half = len(pcm) // 2 // CHUNK * CHUNK
-        for i in range(0, half, CHUNK):
-            requests.put(fs.AnimateRequest(audio=fs.AudioChunk(pcm=pcm[i:i + CHUNK])))
+        requests, half = first_half(fs, pcm)
 
         indices, token = [], None
         with grpc.insecure_channel(found["grpc"]) as channel:

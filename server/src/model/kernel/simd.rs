@@ -200,6 +200,80 @@ unsafe fn narrow_conv_pool_avx2(
 #[cfg(target_arch = "x86_64")]
 const WIDE2: usize = 6;
 
+/// One tile of a convolution's outputs, as offsets: `width` outputs (the last
+/// `width - valid` repeat the last valid one and are not stored) of `lanes` channels of
+/// one 32-channel weight block.
+#[cfg(target_arch = "x86_64")]
+struct TilePlan {
+    /// Into `packed`: the block's first row, at this tile's first lane.
+    weights: usize,
+    /// Into `bias` and into each output's 32-channel run: the tile's first lane.
+    lane: usize,
+    width: usize,
+    valid: usize,
+    /// Into the input: each output's first read.
+    src: [usize; WIDE],
+    /// Into the output: each output's first write (its first lane's).
+    dst: [usize; WIDE],
+}
+
+/// Every tile of one convolution, weight blocks outside and outputs inside, so each block
+/// is read from memory once per call and then from cache (what bounds a frame graph at
+/// batch 1, where every weight serves one output or a few). Tiles are `widths[0]` wide;
+/// the rest (a frame graph at batch 1 has few outputs per layer) go in `widths[1]` or
+/// `widths[2]`, so little is computed only to be discarded. Both SIMD paths walk the
+/// outputs this way; only their tiles differ.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn for_each_tile(
+    c: &Conv,
+    from: Shape,
+    to: Shape,
+    count: usize,
+    lanes: usize,
+    widths: [usize; 3],
+    mut f: impl FnMut(&TilePlan),
+) {
+    let depth = c.kernel * c.inputs;
+    let total = count * to.positions;
+    let source =
+        |n: usize| (n / to.positions) * from.column() + (n % to.positions) * c.stride * c.inputs;
+    let target =
+        |n: usize| (n / to.positions) * to.column() + (to.lead + n % to.positions) * c.outputs;
+    for block in 0..c.outputs / BLOCK {
+        for part in 0..BLOCK / lanes {
+            let lane = block * BLOCK + part * lanes;
+            let mut n = 0;
+            while n < total {
+                let left = total - n;
+                let width = if left > widths[1] {
+                    widths[0]
+                } else if left > widths[2] {
+                    widths[1]
+                } else {
+                    widths[2]
+                };
+                let valid = left.min(width);
+                let mut t = TilePlan {
+                    weights: block * depth * BLOCK + part * lanes,
+                    lane,
+                    width,
+                    valid,
+                    src: [0; WIDE],
+                    dst: [0; WIDE],
+                };
+                for i in 0..width {
+                    let m = n + i.min(valid - 1);
+                    t.src[i] = source(m);
+                    t.dst[i] = target(m) + lane;
+                }
+                f(&t);
+                n += valid;
+            }
+        }
+    }
+}
+
 /// # Safety
 ///
 /// As [`conv_avx512`], with AVX2 and FMA instead of AVX-512F.
@@ -207,69 +281,29 @@ const WIDE2: usize = 6;
 #[target_feature(enable = "avx2,fma")]
 unsafe fn conv_avx2(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
     let depth = c.kernel * c.inputs;
-    let total = count * to.positions;
-    let source = |n: usize| -> usize {
-        let (k, p) = (n / to.positions, n % to.positions);
-        k * from.column() + p * c.stride * c.inputs
-    };
-    let target = |n: usize| -> usize {
-        let (k, p) = (n / to.positions, n % to.positions);
-        k * to.column() + (to.lead + p) * c.outputs
-    };
-    // As on AVX-512: weight blocks outside, outputs inside; each 32-channel block is
-    // walked as two halves of 16, so the weights keep their one packing.
-    for block in 0..c.outputs / BLOCK {
-        for half in 0..2 {
-            // SAFETY: block < outputs/32 and half·16 + 16 ≤ 32, so these offsets are
-            // inside `packed` (block of depth·32 floats), `bias` and the first output row.
-            let (a, bias, out) = unsafe {
-                (
-                    c.packed.as_ptr().add(block * depth * BLOCK + half * 16),
-                    c.bias.as_ptr().add(block * BLOCK + half * 16),
-                    dst.as_mut_ptr().add(block * BLOCK + half * 16),
-                )
-            };
-            let mut n = 0;
-            while n < total {
-                let left = total - n;
-                let width = match left {
-                    l if l > 4 => WIDE2,
-                    l if l > 2 => 4,
-                    _ => 2,
-                };
-                let valid = left.min(width);
-                let mut b = [src.as_ptr(); WIDE2];
-                let mut d = [0usize; WIDE2];
-                for i in 0..width {
-                    let m = n + i.min(valid - 1);
-                    // SAFETY: m < total, and `source(m) + depth` is at most the last
-                    // output's read end, which the caller bounds by `src.len()`.
-                    b[i] = unsafe { src.as_ptr().add(source(m)) };
-                    d[i] = target(m);
-                }
-                let d = &d[..valid];
-                // SAFETY: each `b` has `depth` floats after it in `src`; `a` has
-                // depth rows of 32 floats (this half reads 16 of each) in `packed`,
-                // `bias` 16; each `out + d[i]` has 16 floats inside `dst`.
-                unsafe {
-                    match width {
-                        WIDE2 => tile_avx2::<WIDE2>(depth, a, &b, bias, c.relu, out, d),
-                        4 => tile_avx2::<4>(depth, a, first2(&b), bias, c.relu, out, d),
-                        _ => tile_avx2::<2>(depth, a, first2(&b), bias, c.relu, out, d),
-                    }
-                }
-                n += valid;
+    let out = dst.as_mut_ptr();
+    // Each 32-channel block is walked as two halves of 16, so the weights keep their
+    // one packing.
+    for_each_tile(c, from, to, count, 16, [WIDE2, 4, 2], |t| {
+        // SAFETY: every `t.src[i]` is an output's first read, `depth` floats of which lie
+        // within `src` (the caller bounds the last output's); `t.weights` is a block's
+        // row at this half (depth rows of 32 floats, 16 read each, inside `packed`);
+        // `t.lane + 16 <= outputs = bias.len()`; each `t.dst[i] + 16` is within an
+        // output's write, which the caller bounds.
+        unsafe {
+            let b: [*const f32; WIDE] = std::array::from_fn(|i| src.as_ptr().add(t.src[i]));
+            let (a, bias, d) = (
+                c.packed.as_ptr().add(t.weights),
+                c.bias.as_ptr().add(t.lane),
+                &t.dst[..t.valid],
+            );
+            match t.width {
+                WIDE2 => tile_avx2::<WIDE2>(depth, a, first(&b), bias, c.relu, out, d),
+                4 => tile_avx2::<4>(depth, a, first(&b), bias, c.relu, out, d),
+                _ => tile_avx2::<2>(depth, a, first(&b), bias, c.relu, out, d),
             }
         }
-    }
-}
-
-/// The first `N` of an AVX2 tile's pointers.
-#[cfg(target_arch = "x86_64")]
-fn first2<const N: usize>(b: &[*const f32; WIDE2]) -> &[*const f32; N] {
-    b[..N]
-        .try_into()
-        .expect(bug!("a tile is at most WIDE2 wide"))
+    });
 }
 
 /// A 16xT block of outputs on AVX2: `a` points at the first of `depth` weight rows of 32
@@ -367,63 +401,27 @@ unsafe fn conv_avx512(
     count: usize,
 ) {
     let depth = c.kernel * c.inputs;
-    let total = count * to.positions;
-    let source = |n: usize| -> usize {
-        let (k, p) = (n / to.positions, n % to.positions);
-        k * from.column() + p * c.stride * c.inputs
-    };
-    let target = |n: usize| -> usize {
-        let (k, p) = (n / to.positions, n % to.positions);
-        k * to.column() + (to.lead + p) * c.outputs
-    };
-    // Weight blocks outside, outputs inside: each block (up to 128 KiB) is read from
-    // memory once per call and then from cache, which is what bounds a frame graph at
-    // batch 1, where every weight serves one output or a few.
-    for block in 0..c.outputs / BLOCK {
-        // SAFETY: block < outputs/32, so these offsets are inside `packed` (whose block
-        // is depth·32 floats), `bias` and the first output row of `dst`.
-        let (a, bias, out) = unsafe {
-            (
-                c.packed.as_ptr().add(block * depth * BLOCK),
-                c.bias.as_ptr().add(block * BLOCK),
-                dst.as_mut_ptr().add(block * BLOCK),
-            )
-        };
-        let mut n = 0;
-        while n < total {
-            // Tiles of 12; the rest (a frame graph at batch 1 has 8, 4 and 1 outputs in
-            // its layers) in tiles of 8 or 4, so little is computed only to be discarded.
-            let left = total - n;
-            let width = match left {
-                l if l > 8 => WIDE,
-                l if l > 4 => 8,
-                _ => 4,
-            };
-            let valid = left.min(width);
-            let mut b = [src.as_ptr(); WIDE];
-            let mut d = [0usize; WIDE];
-            for i in 0..width {
-                // A short tile repeats its last output; only `valid` are stored.
-                let m = n + i.min(valid - 1);
-                // SAFETY: m < total, and `source(m) + depth` is at most the last
-                // output's read end, which the caller bounds by `src.len()`.
-                b[i] = unsafe { src.as_ptr().add(source(m)) };
-                d[i] = target(m);
+    let out = dst.as_mut_ptr();
+    for_each_tile(c, from, to, count, BLOCK, [WIDE, 8, 4], |t| {
+        // SAFETY: every `t.src[i]` is an output's first read, `depth` floats of which lie
+        // within `src` (the caller bounds the last output's); `t.weights` is a block's
+        // first row (depth rows of 32 floats inside `packed`); `t.lane + 32 <= outputs =
+        // bias.len()`; each `t.dst[i] + 32` is within an output's write, which the caller
+        // bounds.
+        unsafe {
+            let b: [*const f32; WIDE] = std::array::from_fn(|i| src.as_ptr().add(t.src[i]));
+            let (a, bias, d) = (
+                c.packed.as_ptr().add(t.weights),
+                c.bias.as_ptr().add(t.lane),
+                &t.dst[..t.valid],
+            );
+            match t.width {
+                WIDE => tile::<WIDE>(depth, a, &b, bias, c.relu, out, d),
+                8 => tile::<8>(depth, a, first(&b), bias, c.relu, out, d),
+                _ => tile::<4>(depth, a, first(&b), bias, c.relu, out, d),
             }
-            let d = &d[..valid];
-            // SAFETY: each `b` has `depth` floats after it in `src` (above); `a` has
-            // depth·32 in `packed`, `bias` 32; each `out + d[i]` has 32 floats inside
-            // `dst` (target(m) + block·32 + 32 ≤ the last output's write end).
-            unsafe {
-                match width {
-                    WIDE => tile::<WIDE>(depth, a, &b, bias, c.relu, out, d),
-                    8 => tile::<8>(depth, a, first(&b), bias, c.relu, out, d),
-                    _ => tile::<4>(depth, a, first(&b), bias, c.relu, out, d),
-                }
-            }
-            n += valid;
         }
-    }
+    });
 }
 
 /// # Safety

@@ -97,7 +97,8 @@ def pipeline(args) -> int:
     else:
         actors, per_emotion, silences, real_limit = None, args.sentences_per_emotion, 24, None
     cdir = ensure_corpus(work, args.seed, per_emotion, actors, silences, args.regenerate, args.real_copies > 0,
-                         args.real_copies, real_limit, librispeech_dir(args, work), args.librispeech_copies)
+                         args.real_copies, real_limit, librispeech_dir(args, work), args.librispeech_copies,
+                         args.voice_augment)
     index, records = corpus.load(cdir)
     sets = articulation.corpus_sets(cdir)
     epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
@@ -206,10 +207,12 @@ def librispeech_dir(args, work: Path) -> Path | None:
 
 def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int, regenerate: bool,
                   real: bool, real_copies: int, real_limit: int | None = None,
-                  librispeech: Path | None = None, librispeech_copies: int = 1) -> Path:
+                  librispeech: Path | None = None, librispeech_copies: int = 1,
+                  voice_augment: bool = False) -> Path:
     """The corpus under `work`: synthetic speech, then (with `real`) the aligned real
     prompts, each made once and kept. The real part is made again when it was made with
-    or without the LibriSpeech clips and is now asked for the other way."""
+    or without the LibriSpeech clips, or with or without voice augmentation, and is now
+    asked for the other way."""
     cdir = work / "corpus"
     if not (cdir / "index.json").exists() or regenerate:
         t = time.time()
@@ -217,13 +220,15 @@ def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int
                                silences=silences, progress=log)
         log(f"corpus: {len(recs)} utterances, {sum(r.seconds for r in recs) / 60:.1f} min of audio in {time.time() - t:.0f} s")
     index, _ = corpus.load(cdir)
-    if real and ("real" not in index or index["real"].get("librispeech", False) != (librispeech is not None)):
+    if real and ("real" not in index or index["real"].get("librispeech", False) != (librispeech is not None)
+                 or index["real"].get("voice_augment", False) != voice_augment
+                 or index["real"].get("copies_by_source", {}).get("librispeech", 1) != librispeech_copies):
         prompts, skipped = realspeech.aligned(work / "align", work / "download", progress=log, limit=real_limit,
                                               librispeech=librispeech)
         log(f"align: {len(prompts)} prompts aligned, skipped {sum(skipped.values())}: "
             + ", ".join(f"{v} {k}" for k, v in sorted(skipped.items())))
         corpus.add_real_speech(cdir, prompts, copies=real_copies, seed=seed, progress=log,
-                               copies_by_source={"librispeech": librispeech_copies})
+                               copies_by_source={"librispeech": librispeech_copies}, voice_augment=voice_augment)
         index, _ = corpus.load(cdir)
         index["real"]["librispeech"] = librispeech is not None
         index["real"]["aligned_prompts"] = len(prompts)
@@ -240,7 +245,7 @@ def articulation_cmd(args) -> int:
         sets = articulation.audio_sets(Path(args.audio), work / "align", progress=log)
     else:
         cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
-                             None, librispeech_dir(args, work), args.librispeech_copies)
+                             None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment)
         sets = articulation.corpus_sets(cdir)
     results = {}
     for folder in args.models:
@@ -269,7 +274,7 @@ def train_cmd(args) -> int:
     torch.set_num_threads(args.threads)
     work = Path(args.work)
     cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
-                         None, librispeech_dir(args, work), args.librispeech_copies)
+                         None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment)
     look = features.check_look_ahead(args.look_ahead_samples)
     sets = articulation.corpus_sets(cdir)
 
@@ -384,6 +389,9 @@ def main(argv=None) -> int:
         q.add_argument("--no-librispeech", action="store_true", help="leave the LibriSpeech clips out")
         q.add_argument("--librispeech-copies", type=int, default=1,
                        help="augmented copies of each LibriSpeech training clip")
+        q.add_argument("--voice-augment", action="store_true",
+                       help="also perturb each real training copy: speed 0.9-1.1x (tempo, pitch and vocal-tract "
+                            "length), reverberation, babble of other training speakers, a mu-law telephone codec")
     for q in (pa, pt, pf):
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--threads", type=int, default=2)
@@ -397,7 +405,8 @@ def main(argv=None) -> int:
     if args.cmd == "fit-probe":
         torch.set_num_threads(args.threads)
         cdir = ensure_corpus(Path(args.work), args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
-                             None, librispeech_dir(args, Path(args.work)), args.librispeech_copies)
+                             None, librispeech_dir(args, Path(args.work)), args.librispeech_copies,
+                             args.voice_augment)
         r = fit_probe(cdir, args.utterances, args.steps, seed=args.seed, progress=log)
         print(f"fit on {r['utterances']} training utterances after {args.steps} steps: closure {r['closure_fraction']:.2f}, "
               f"jaw {r['jaw_fraction']:.2f}, rounding {r['rounding_fraction']:.2f} of the teacher's")

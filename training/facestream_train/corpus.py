@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.io import wavfile
-from scipy.signal import resample_poly
+from scipy.signal import fftconvolve, resample_poly
 
 from . import features
 from .teacher import EMOTIONS, face_targets
@@ -215,6 +215,66 @@ def augment(audio: np.ndarray, emotion: str, rng: np.random.Generator, band: int
     return audio, lead, band, snr
 
 
+SPEEDS = ((9, 10), (19, 20), (1, 1), (21, 20), (11, 10))
+"""Speed perturbation as Kaldi's recipes do it, as resampling ratios (new length over
+old): 0.9x to 1.1x tempo, and with it pitch and formants shifted by the same ratio, which
+is a vocal-tract-length change of up to 10 %."""
+
+
+def room_response(rng: np.random.Generator, rt60: float, sr: int = features.SAMPLE_RATE) -> np.ndarray:
+    """A synthetic room impulse response: the direct path, then exponentially decaying
+    noise reaching -60 dB at `rt60` seconds (no measured rooms are available here)."""
+    n = int(rt60 * sr)
+    t = np.arange(n) / sr
+    tail = rng.standard_normal(n) * np.exp(-6.9 * t / rt60)
+    tail[: int(0.003 * sr)] = 0.0  # the first reflections come a few ms after the direct sound
+    h = tail * 10 ** (rng.uniform(-12, -4) / 20) / (np.sqrt(np.sum(tail**2)) + 1e-12)
+    h[0] = 1.0
+    return h
+
+
+def mu_law(audio: np.ndarray, mu: float = 255.0) -> np.ndarray:
+    """G.711-style 8-bit mu-law companding and back: a telephone codec's quantisation."""
+    peak = np.abs(audio).max() + 1e-12
+    x = audio / peak
+    y = np.sign(x) * np.log1p(mu * np.abs(x)) / np.log1p(mu)
+    y = np.round(y * 127) / 127
+    return np.sign(y) * ((1 + mu) ** np.abs(y) - 1) / mu * peak
+
+
+def perturb_voice(clean: np.ndarray, rng: np.random.Generator, babble: list[np.ndarray]):
+    """What a new voice and a real call change, on a real training recording before the
+    corpus's usual augmentation: speed (tempo, pitch and vocal-tract length together),
+    reverberation, a telephone codec, babble of other speakers. Returns (audio, time
+    scale of the phone times, what was done)."""
+    sr = features.SAMPLE_RATE
+    done = []
+    up, down = SPEEDS[int(rng.integers(len(SPEEDS)))]
+    audio = clean if up == down else resample_poly(clean, up, down)
+    scale = up / down
+    if up != down:
+        done.append(f"speed {down / up:.2f}")
+    if rng.random() < 0.3:
+        rt60 = float(rng.uniform(0.15, 0.7))
+        audio = fftconvolve(audio, room_response(rng, rt60))[: len(audio)]
+        done.append(f"reverb {rt60:.2f} s")
+    if babble and rng.random() < 0.25:
+        snr = float(rng.uniform(5, 20))
+        mix = np.zeros(len(audio))
+        for k in rng.choice(len(babble), size=min(3, len(babble)), replace=False):
+            other = babble[int(k)]
+            start = int(rng.integers(0, max(1, len(other) - len(audio))))
+            piece = other[start:start + len(audio)]
+            mix[: len(piece)] += piece / (np.sqrt(np.mean(piece**2)) + 1e-12)
+        rms = np.sqrt(np.mean(audio**2)) + 1e-12
+        audio = audio + mix * rms * 10 ** (-snr / 20) / (np.sqrt(np.mean(mix**2)) + 1e-12)
+        done.append(f"babble {snr:.0f} dB")
+    if rng.random() < 0.15:
+        audio = mu_law(band_limit(audio, 8000))
+        done.append("mu-law 8 kHz")
+    return audio, scale, done
+
+
 def make_utterance(actor: int, emotion: str, text: str, rng: np.random.Generator, band: int | None = None):
     audio, rate, phones = synthesize(actor, emotion, text)
     audio = to_44k(audio, rate)
@@ -280,7 +340,8 @@ def _save(out: Path, uid: str, audio: np.ndarray, targets: np.ndarray, phones=No
 
 
 def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, progress=print,
-                    copies_by_source: dict[str, int] | None = None) -> list[Utterance]:
+                    copies_by_source: dict[str, int] | None = None,
+                    voice_augment: bool = False) -> list[Utterance]:
     """Real recordings with aligned phones (realspeech.aligned) into the corpus at `out`.
 
     Training prompts go in `copies` times, each copy with its own augmentation (level,
@@ -289,7 +350,9 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
     clean, as the `real_test` split: no training reads them. `copies_by_source` overrides
     `copies` for a source (the many LibriSpeech speakers need no second copy to be varied).
     Each real speaker is an actor of its own (100 Allison, 101 ARCTIC slt, 1000 + the
-    LibriSpeech speaker id), so figures can be given per speaker.
+    LibriSpeech speaker id), so figures can be given per speaker. With `voice_augment`
+    every training copy also goes through `perturb_voice` first (speed, reverberation,
+    codec, babble of other training speakers), its phone times scaled with its speed.
     """
     from . import realspeech
     rng = np.random.default_rng(seed + 1)
@@ -303,20 +366,32 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
             return 1000 + int(prompt.speaker.rsplit("-", 1)[1])
         return actor_of[prompt.source]
 
+    babble: list[np.ndarray] = []
+    if voice_augment:  # other training speakers, the babble of a call's background
+        pool = [p for p, _ in prompts if not p.held_out and p.source == "librispeech"]
+        for k in rng.choice(len(pool), size=min(24, len(pool)), replace=False) if pool else []:
+            x, rate = realspeech.read_audio(pool[int(k)].path)
+            babble.append(to_44k(x, rate))
+    perturbed = 0
     for k, (prompt, phones) in enumerate(prompts):
         x, rate = realspeech.read_audio(prompt.path)
         clean = to_44k(x, rate)
         n_copies = (copies_by_source or {}).get(prompt.source, copies)
         for c in range(1 if prompt.held_out else n_copies):
+            scale = 1.0
             if prompt.held_out:
                 audio, lead, band = clean, 0.0, rate
                 snr = None
             else:
+                source = clean
+                if voice_augment:
+                    source, scale, done = perturb_voice(clean, rng, babble)
+                    perturbed += bool(done)
                 bands = [b for b in (16000, 11025, 8000) if b < rate] + [features.SAMPLE_RATE]
-                audio, lead, band, snr = augment(clean, "neutral", rng, band=int(rng.choice(bands)))
+                audio, lead, band, snr = augment(source, "neutral", rng, band=int(rng.choice(bands)))
                 band = min(band, rate)
             total = len(audio) / features.SAMPLE_RATE
-            shifted = [(p, s + lead, e + lead) for p, s, e in phones]
+            shifted = [(p, s * scale + lead, e * scale + lead) for p, s, e in phones]
             if lead > 0:
                 shifted = [("pau", 0.0, lead)] + shifted
             if shifted[-1][2] < total:
@@ -334,7 +409,8 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
     train = [r for r in added if r.split == "train"]
     speakers = sorted({r.voice for r in train})
     held = sorted({r.voice for r in added if r.split != "train"})
-    index["real"] = {"copies": copies, "copies_by_source": copies_by_source or {}, "train_utterances": len(train),
+    index["real"] = {"copies": copies, "copies_by_source": copies_by_source or {}, "voice_augment": voice_augment,
+                     "perturbed_copies": perturbed, "train_utterances": len(train),
                      "train_speakers": len(speakers), "held_out_speakers": held,
                      "train_minutes": round(sum(r.seconds for r in train) / 60, 2),
                      "held_out_utterances": len(added) - len(train),

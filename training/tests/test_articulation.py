@@ -157,3 +157,31 @@ def test_noise_is_mixed_at_the_snr_asked():
         # Against the speech's active level (its tone), not its silent half.
         snr = 20 * np.log10(articulation._active_rms(speech) / np.sqrt(np.mean(added**2)))
         assert abs(snr - 10) < 0.5, (name, snr)
+
+
+def test_voice_perturbation_moves_the_phones_with_the_speed_and_keeps_the_level():
+    from facestream_train import corpus
+    sr = 44100
+    # A burst from 1.0 s to 1.5 s: where it lands after the perturbation is where the
+    # scaled phone times must say it is.
+    x = np.zeros(3 * sr)
+    x[sr: sr + sr // 2] = np.sin(np.arange(sr // 2) * 0.2)
+    seen = set()
+    for seed in range(40):
+        audio, scale, done = corpus.perturb_voice(x, np.random.default_rng(seed), [x[::-1].copy()])
+        assert abs(len(audio) / len(x) - scale) < 1e-3, (seed, done)
+        envelope = np.abs(audio) > 0.5
+        onset = np.argmax(envelope) / sr
+        assert abs(onset - 1.0 * scale) < 0.01, (seed, done, onset, scale)
+        rms = lambda a: np.sqrt(np.mean(a**2))  # noqa: E731
+        assert 0.5 < rms(audio) / rms(x) < 2.5, (seed, done)
+        seen.update(d.split()[0] for d in done)
+    assert {"speed", "reverb", "babble", "mu-law"} <= seen, seen
+
+
+def test_mu_law_keeps_speech_within_its_quantisation():
+    from facestream_train import corpus
+    x = np.sin(np.arange(4410) * 0.05) * 0.3
+    y = corpus.mu_law(x)
+    assert np.max(np.abs(y - x)) < 0.3 * 0.04
+    assert not np.allclose(y, x, atol=1e-6)

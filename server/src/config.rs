@@ -1,5 +1,6 @@
-//! The server's one configuration struct. Every flag is also an environment variable
-//! (`FACESTREAM_…`), and its doc comment is its `--help` text.
+//! The server's one configuration struct. Every flag of `serve` is also an environment
+//! variable (`FACESTREAM_…`; `animate`'s are flags only), and its doc comment is its
+//! `--help` text.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -91,10 +92,16 @@ pub struct ConnectionConfig {
     /// Mutual TLS: clients must present a certificate signed by one of these CAs (PEM).
     #[arg(long, env = "FACESTREAM_TLS_CLIENT_CA", requires = "tls_cert")]
     pub tls_client_ca: Option<PathBuf>,
-    /// TCP connections open at once over all listeners; more are closed as soon as they
-    /// are accepted.
+    /// TCP connections open at once over all listeners. One more takes the place of the
+    /// connection that has had no open stream for longest; when every one has a stream
+    /// open, it is closed as soon as it is accepted.
     #[arg(long, env = "FACESTREAM_MAX_CONNECTIONS", default_value_t = 4096)]
     pub max_connections: usize,
+    /// Seconds a connection may stay open with no stream (no gRPC call, HTTP request or
+    /// WebSocket) before the server closes it, pings answered or not (0: never). Clients
+    /// reconnect when they next call.
+    #[arg(long, env = "FACESTREAM_IDLE_CONNECTION_SECS", default_value_t = 30.0)]
+    pub idle_connection_secs: f64,
     /// Kernel send buffer of each HTTP/WebSocket connection, bytes (0: the kernel's own,
     /// which autotunes to megabytes). A WebSocket client that stops reading is found by
     /// `--send-timeout-secs` only once the bytes ahead of it are queued; a small buffer
@@ -192,7 +199,9 @@ pub struct EngineConfig {
         default_value = "12,24,48,96,192,384"
     )]
     pub column_buckets: Vec<usize>,
-    /// Batch sizes that get a dedicated frame-graph plan (comma-separated; tract only).
+    /// Batch sizes that get a dedicated frame-graph plan (comma-separated). Used only where
+    /// tract runs the frame graph: with `--kernel off`, or for a model without the split
+    /// layout (window.onnx); the kernel's own frame tail needs no plans.
     #[arg(
         long,
         env = "FACESTREAM_FRAME_BUCKETS",

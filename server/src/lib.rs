@@ -193,6 +193,11 @@ pub fn connection_limits(c: &ConnectionConfig) -> anyhow::Result<ConnectionLimit
     );
     Ok(ConnectionLimits {
         max_connections: c.max_connections,
+        idle_after: Some(non_negative_seconds(
+            "idle-connection-secs",
+            c.idle_connection_secs,
+        )?)
+        .filter(|d| !d.is_zero()),
         handshake_timeout: seconds("handshake-timeout-secs", c.handshake_timeout_secs)?,
         keepalive_interval: seconds("keepalive-interval-secs", c.keepalive_interval_secs)?,
         keepalive_timeout: seconds("keepalive-timeout-secs", c.keepalive_timeout_secs)?,
@@ -431,6 +436,7 @@ impl Server {
         let limits = self.gate.limits().clone();
         let grpc_builder = || {
             tonic::transport::Server::builder()
+                .layer(api::conns::CountStreamsLayer)
                 .layer(tower::util::MapRequestLayer::new(
                     api::grpc::watch_request_body,
                 ))

@@ -23,6 +23,7 @@ pub const AUDIO_SECONDS_TOTAL: &str = "facestream_audio_seconds_total";
 pub const ERRORS_TOTAL: &str = "facestream_errors_total";
 pub const CONNECTIONS: &str = "facestream_connections";
 pub const CONNECTIONS_REFUSED_TOTAL: &str = "facestream_connections_refused_total";
+pub const CONNECTIONS_CLOSED_TOTAL: &str = "facestream_connections_closed_total";
 pub const ACCEPT_ERRORS_TOTAL: &str = "facestream_accept_errors_total";
 pub const RESUMES_TOTAL: &str = "facestream_resumes_total";
 pub const PARKED_SESSIONS: &str = "facestream_parked_sessions";
@@ -97,6 +98,10 @@ fn describe() {
     describe_counter!(
         CONNECTIONS_REFUSED_TOTAL,
         "Connections closed before any request, by listener and reason (limit, handshake_timeout, handshake)"
+    );
+    describe_counter!(
+        CONNECTIONS_CLOSED_TOTAL,
+        "Connections the server closed for carrying nothing, by listener and reason (idle: no open stream for --idle-connection-secs; evicted: the longest idle, to make room at --max-connections)"
     );
     describe_counter!(
         ACCEPT_ERRORS_TOTAL,

@@ -1,6 +1,7 @@
 //! Connections that cannot be used to starve the server: sockets that send nothing, HTTP/1
-//! headers sent a byte at a time, a bare HTTP/2 preface, more connections than the cap,
-//! and a flood past the process's file-descriptor limit. Each is closed or bounded, and a
+//! headers sent a byte at a time, a bare HTTP/2 preface, connections that carry no stream
+//! (closed when idle, evicted when the cap is reached), more busy connections than the
+//! cap, and a flood past the process's file-descriptor limit. Each is closed or bounded, and a
 //! real client is served afterwards.
 
 use std::net::SocketAddr;
@@ -115,25 +116,176 @@ async fn silent_sockets_slowloris_headers_and_bare_http2_prefaces_are_closed() {
     server.stop().await.unwrap();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn connections_over_the_cap_are_closed_at_once_and_places_come_back() {
-    let server = TestServer::start(&["--max-connections", "4", "--handshake-timeout-secs", "30"])
+/// A bare HTTP/2 client: the preface and an empty SETTINGS frame, then nothing of its
+/// own (it opens no stream), held until the server's SETTINGS come back, so it is past
+/// every gate when this returns.
+async fn bare_http2(addr: SocketAddr) -> TcpStream {
+    let mut s = TcpStream::connect(addr).await.unwrap();
+    s.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00")
         .await
         .unwrap();
+    let mut header = [0u8; 9];
+    tokio::time::timeout(Duration::from_secs(10), s.read_exact(&mut header))
+        .await
+        .expect("the server's SETTINGS within 10 s")
+        .expect("the server answers the preface");
+    assert_eq!(header[3], 4, "the server's first frame is SETTINGS");
+    s
+}
+
+/// The sum over the lines of `metrics` that start with `name` and have every label.
+fn metric(metrics: &str, name: &str, labels: &[&str]) -> f64 {
+    metrics
+        .lines()
+        .filter(|l| l.starts_with(name) && labels.iter().all(|x| l.contains(x)))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_that_carry_nothing_never_shut_out_those_that_work() {
+    let dir = tempdir("idle-flood");
+    let keys = dir.join("keys");
+    std::fs::write(&keys, "acme:key-of-acme-0123456789abcdef\n").unwrap();
+    let server = TestServer::start(&[
+        "--max-connections",
+        "6",
+        "--api-keys-file",
+        keys.to_str().unwrap(),
+        "--metrics-addr",
+        "127.0.0.1:0",
+        // No pings during the test: the flood would answer them anyway.
+        "--keepalive-interval-secs",
+        "600",
+        "--idle-connection-secs",
+        "600",
+    ])
+    .await
+    .unwrap();
+    let metrics_addr = server.metrics.unwrap();
+    // Keyless bare HTTP/2 connections take every place, on the gRPC and HTTP listeners.
+    let mut flood = Vec::new();
+    for k in 0..6 {
+        flood.push(bare_http2(if k % 2 == 0 { server.grpc } else { server.http }).await);
+    }
+    // Each of these needs a place; each takes one from the flood.
+    let (status, _) = http_get(server.http, "/healthz").await.unwrap();
+    assert_eq!(status, 200, "/healthz under the flood");
+    let (status, body) = http_get(metrics_addr, "/metrics").await.unwrap();
+    assert_eq!(status, 200, "/metrics under the flood");
+    assert!(
+        metric(
+            &body,
+            "facestream_connections_closed_total",
+            &["reason=\"evicted\""]
+        ) >= 1.0,
+        "the eviction is counted"
+    );
     let mut held = Vec::new();
     for _ in 0..4 {
-        let mut s = TcpStream::connect(server.http).await.unwrap();
-        // One byte of a request: past the first-byte check, so it holds its place.
-        s.write_all(b"G").await.unwrap();
-        held.push(s);
+        held.push(held_session(server.grpc, Some("key-of-acme-0123456789abcdef")).await);
     }
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    // Six places: four sessions and at most two idle connections, so four or more of the
+    // flood were closed to make room, oldest first.
+    let mut closed = 0;
+    for s in &mut flood {
+        if closed_within(s, Duration::from_secs(2)).await.is_some() {
+            closed += 1;
+        }
+    }
+    assert!(closed >= 4, "only {closed} of the flood were closed");
+
+    // With every place carrying a session, the next connection is refused at once.
+    held.push(held_session(server.grpc, Some("key-of-acme-0123456789abcdef")).await);
+    held.push(held_session(server.grpc, Some("key-of-acme-0123456789abcdef")).await);
     let mut over = TcpStream::connect(server.grpc).await.unwrap();
-    let took = closed_within(&mut over, Duration::from_secs(2)).await;
-    assert!(took.is_some(), "the fifth connection was not closed");
+    assert!(
+        closed_within(&mut over, Duration::from_secs(2))
+            .await
+            .is_some(),
+        "a seventh connection got in beside six busy ones"
+    );
+    // A place comes back when a session ends.
+    held.pop();
+    let (status, body) = loop {
+        // The ended session's connection closes a moment after its stream: retry until then.
+        if let Ok(r) = http_get(metrics_addr, "/metrics").await {
+            break r;
+        }
+        tokio::task::yield_now().await;
+    };
+    assert_eq!(status, 200);
+    assert!(
+        metric(
+            &body,
+            "facestream_connections_refused_total",
+            &["reason=\"limit\""]
+        ) >= 1.0
+    );
     drop(held);
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    a_session_works(server.grpc).await;
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_with_no_open_stream_are_closed_after_the_idle_time() {
+    let server = TestServer::start(&[
+        "--idle-connection-secs",
+        "1",
+        "--keepalive-interval-secs",
+        "600",
+    ])
+    .await
+    .unwrap();
+    // A session opened first, and kept open past the idle time without a byte.
+    let (tx, mut session) = held_session(server.grpc, None).await;
+    let t = Instant::now();
+    let mut bare = bare_http2(server.grpc).await;
+    let took = closed_within(&mut bare, Duration::from_secs(8)).await;
+    eprintln!("bare HTTP/2 connection closed after {took:?}");
+    let took = took.expect("an HTTP/2 connection with no stream was kept over 8 s");
+    assert!(
+        took >= Duration::from_millis(900),
+        "closed before its idle time: {took:?}"
+    );
+    // HTTP/1: one request, then keep-alive with nothing more.
+    let mut keep_alive = TcpStream::connect(server.http).await.unwrap();
+    keep_alive
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let took = closed_within(&mut keep_alive, Duration::from_secs(8)).await;
+    assert!(
+        took.is_some(),
+        "an idle HTTP/1 keep-alive connection was kept over 8 s"
+    );
+    // The session's connection had a stream open all along: it still works.
+    assert!(t.elapsed() >= Duration::from_secs(1));
+    tx.send(audio_request(s16_bytes(&vec![0.1; 16_000])))
+        .await
+        .unwrap();
+    tx.send(end_request()).await.unwrap();
+    let mut frames = 0;
+    while let Some(m) = session
+        .message()
+        .await
+        .expect("the held session is still served")
+    {
+        if matches!(m.kind, Some(pb::animate_response::Kind::Frame(_))) {
+            frames += 1;
+        }
+    }
+    assert_eq!(
+        frames, 30,
+        "a second of audio at 30 fps after the idle time"
+    );
+    let (_, metrics) = http_get(server.http, "/metrics").await.unwrap();
+    assert!(
+        metric(
+            &metrics,
+            "facestream_connections_closed_total",
+            &["reason=\"idle\""]
+        ) >= 2.0
+    );
     server.stop().await.unwrap();
 }
 

@@ -2,13 +2,16 @@
 //! connection must meet before it reaches tonic or hyper, and TLS.
 //!
 //! An accepted TCP connection first takes a place under `--max-connections` (shared by
-//! all listeners; over the cap it is closed at once and counted), then has
+//! all listeners; over the cap it takes the place of the connection that has had no
+//! open stream for longest, or, when every one has a stream open, it is closed at once
+//! and counted: [`super::conns`]), then has
 //! `--handshake-timeout-secs` to complete its TLS handshake, or, without TLS, to send its
 //! first byte. Only then is it handed on, so idle sockets never reach a protocol stack.
 //! HTTP/1 headers have the same time to arrive (hyper's header timeout), and HTTP/2
 //! connections (gRPC, and HTTP/2 on the HTTP port) are pinged every
 //! `--keepalive-interval-secs` and closed when a ping goes unanswered, which ends bare
-//! prefaces and dead peers. When accept fails for want of resources (file descriptors
+//! dead peers. A connection with no open stream for `--idle-connection-secs` is
+//! closed, however it answers pings. When accept fails for want of resources (file descriptors
 //! above all) the loop backs off, up to a second, and logs once per episode instead of
 //! spinning on the error.
 //!
@@ -27,17 +30,22 @@ use std::time::Duration;
 use anyhow::Context as _;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
-use crate::metrics::{ACCEPT_ERRORS_TOTAL, CONNECTIONS, CONNECTIONS_REFUSED_TOTAL};
+use super::conns::{ConnInfo, Place, Registry};
+use crate::metrics::{ACCEPT_ERRORS_TOTAL, CONNECTIONS_REFUSED_TOTAL};
 
 /// What every connection must meet, on every listener.
 #[derive(Debug, Clone)]
 pub struct ConnectionLimits {
-    /// Open connections over all listeners; one more is closed as soon as it is accepted.
+    /// Open connections over all listeners; one more takes the place of the one idle
+    /// longest, or is closed as soon as it is accepted when none is idle.
     pub max_connections: usize,
+    /// A connection with no open stream for this long is closed (None: never), so that
+    /// connections that carry nothing do not keep places.
+    pub idle_after: Option<Duration>,
     /// Time a new connection has for its TLS handshake (or first byte) and, on HTTP/1,
     /// for each request's headers.
     pub handshake_timeout: Duration,
@@ -165,21 +173,6 @@ fn server_config(files: &TlsFiles) -> anyhow::Result<rustls::ServerConfig> {
     Ok(config)
 }
 
-/// The place a connection holds under the cap, and its count in the gauge, for as long
-/// as it is open.
-struct Place {
-    /// One of `--max-connections`, given back when the connection closes.
-    _permit: OwnedSemaphorePermit,
-    /// The gauge's label.
-    listener: &'static str,
-}
-
-impl Drop for Place {
-    fn drop(&mut self) {
-        metrics::gauge!(CONNECTIONS, "listener" => self.listener).decrement(1.0);
-    }
-}
-
 /// The bytes of a connection: as they come, or through TLS.
 enum Stream {
     Plain(TcpStream),
@@ -189,11 +182,21 @@ enum Stream {
 /// A connection that has met the limits, plain or TLS.
 pub struct Conn {
     stream: Stream,
-    /// Both addresses, for tonic's `remote_addr()` (a custom IO must say them itself).
+    /// Both addresses, for the requests' [`ConnInfo`].
     local: Option<SocketAddr>,
     peer: SocketAddr,
-    /// Held for as long as the connection is open.
-    _place: Place,
+    /// Held for as long as the connection is open; its reads end when it is evicted or
+    /// idle.
+    place: Place,
+    /// When the idle time runs out, while the connection has no open stream.
+    idle_clock: Option<Pin<Box<tokio::time::Sleep>>>,
+}
+
+impl Conn {
+    /// What requests on this connection carry in their extensions.
+    pub fn info(&self) -> ConnInfo {
+        self.place.info(self.local, self.peer)
+    }
 }
 
 impl AsyncRead for Conn {
@@ -202,7 +205,12 @@ impl AsyncRead for Conn {
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<io::Result<()>> {
-        match &mut self.get_mut().stream {
+        let this = self.get_mut();
+        if this.place.poll_closing(&mut this.idle_clock, cx) {
+            // As if the peer had closed: tonic and hyper end the connection.
+            return Poll::Ready(Ok(()));
+        }
+        match &mut this.stream {
             Stream::Plain(s) => Pin::new(s).poll_read(cx, buf),
             Stream::Tls(s) => Pin::new(s.as_mut()).poll_read(cx, buf),
         }
@@ -255,13 +263,10 @@ impl AsyncWrite for Conn {
 }
 
 impl tonic::transport::server::Connected for Conn {
-    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
+    type ConnectInfo = ConnInfo;
 
     fn connect_info(&self) -> Self::ConnectInfo {
-        tonic::transport::server::TcpConnectInfo {
-            local_addr: self.local,
-            remote_addr: Some(self.peer),
-        }
+        self.info()
     }
 }
 
@@ -285,12 +290,12 @@ impl futures::Stream for Incoming {
 pub struct Gate {
     limits: ConnectionLimits,
     /// `--max-connections` places, shared by every listener.
-    places: Arc<Semaphore>,
+    places: Arc<Registry>,
 }
 
 impl Gate {
     pub fn new(limits: ConnectionLimits) -> Self {
-        let places = Arc::new(Semaphore::new(limits.max_connections));
+        let places = Registry::new(limits.max_connections, limits.idle_after);
         Self { limits, places }
     }
 
@@ -365,16 +370,9 @@ async fn accept_loop(
             tracing::info!(listener = name, "accepting connections again");
             recovered_logged = true;
         }
-        let Ok(permit) = Arc::clone(&gate.places).try_acquire_owned() else {
-            metrics::counter!(CONNECTIONS_REFUSED_TOTAL, "listener" => name, "reason" => "limit")
-                .increment(1);
-            tracing::debug!(listener = name, %peer, "connection refused: --max-connections reached");
+        let Some(place) = gate.places.admit(name) else {
+            tracing::debug!(listener = name, %peer, "connection refused: --max-connections reached, each with a stream open");
             continue;
-        };
-        metrics::gauge!(CONNECTIONS, "listener" => name).increment(1.0);
-        let place = Place {
-            _permit: permit,
-            listener: name,
         };
         let (tls, tx, timeout) = (tls.clone(), tx.clone(), gate.limits.handshake_timeout);
         // One session per WebSocket connection, so a small buffer costs it nothing; gRPC
@@ -404,7 +402,8 @@ async fn accept_loop(
                     stream,
                     local,
                     peer,
-                    _place: place,
+                    place,
+                    idle_clock: None,
                 })
                 .await;
         });
@@ -455,7 +454,15 @@ pub async fn serve_http(
         };
         let Some(Ok(conn)) = conn else { break };
         let (builder, app, drain) = (Arc::clone(&builder), app.clone(), drain.clone());
+        let info = conn.info();
         connections.spawn(async move {
+            let app = tower::ServiceBuilder::new()
+                .map_request(move |mut request: http::Request<hyper::body::Incoming>| {
+                    request.extensions_mut().insert(info.clone());
+                    request
+                })
+                .layer(super::conns::CountStreamsLayer)
+                .service(app);
             let service = hyper_util::service::TowerToHyperService::new(app);
             let served = builder.serve_connection_with_upgrades(TokioIo::new(conn), service);
             tokio::pin!(served);

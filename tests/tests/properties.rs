@@ -316,7 +316,41 @@ fn keyed_server(dir: &std::path::Path) -> facestream_server::Server {
         "8",
         "--api-keys-file",
         keys.to_str().unwrap(),
+        // Drained sessions seal their state; any server with the key takes it back.
+        "--resume-key",
+        "resume-key-shared-by-the-replicas",
     ])
+}
+
+/// One connection whose server drains while it is open: its messages, then nothing
+/// more until the server, told to drain once the session has started, ends it (with its
+/// snapshot).
+async fn drained_connection(
+    service: &Arc<facestream_server::service::Service>,
+    key: &str,
+    messages: Vec<ClientMessage>,
+) -> Vec<Result<ServerMessage, facestream_server::error::Error>> {
+    let (tx, mut rx) = tokio::sync::mpsc::channel(1 << 16);
+    let inbound = futures::StreamExt::chain(
+        futures::stream::iter(messages.into_iter().map(Ok)),
+        futures::stream::pending(),
+    );
+    let driver = tokio::spawn(session::drive(
+        Arc::clone(service),
+        Transport::Grpc,
+        Some(key.to_owned()),
+        Box::pin(inbound),
+        tx,
+    ));
+    let mut out = Vec::new();
+    while let Some(r) = rx.recv().await {
+        if matches!(r, Ok(ServerMessage::Started(_))) {
+            service.start_drain();
+        }
+        out.push(r);
+    }
+    driver.await.expect("the driver does not panic");
+    out
 }
 
 /// One connection: its messages, then (when `drop`) a transport failure instead of an end.
@@ -352,24 +386,29 @@ async fn connection(
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(24))]
 
-    /// Random drops, wrong retries (another tenant's key, a frame out of reach, a differing
-    /// rate) before each right resume: every frame of the audio comes once, in order, the
-    /// refused retries leave the session parked, and no tenant takes another's session.
+    /// Random drops and drains, wrong retries (another tenant's key, a frame out of reach,
+    /// a differing rate) before each right resume (by token after a drop, by snapshot on
+    /// another server after a drain): every frame of the audio comes once, in order, the
+    /// refused retries leave the session where it was, and no tenant takes another's
+    /// session.
     #[test]
     fn resumes_lose_no_frame_and_cross_no_tenant(
         chunks in 4usize..14,
         drops in proptest::collection::btree_set(1usize..13, 0..4),
+        drains in proptest::collection::vec(any::<bool>(), 4),
         wrongs in proptest::collection::vec(proptest::collection::vec(wrong(), 0..3), 4),
     ) {
-        static SERVER: std::sync::OnceLock<(tokio::runtime::Runtime, facestream_server::Server, std::path::PathBuf)> = std::sync::OnceLock::new();
-        let (rt, server, _) = SERVER.get_or_init(|| {
+        // The server cases begin on: replaced by the one that took over when a case drains it.
+        type Current = std::sync::Mutex<facestream_server::Server>;
+        static SERVER: std::sync::OnceLock<(tokio::runtime::Runtime, Current, std::path::PathBuf)> = std::sync::OnceLock::new();
+        let (rt, current, dir) = SERVER.get_or_init(|| {
             let dir = std::env::temp_dir().join(format!("facestream-prop-resume-{}", std::process::id()));
             std::fs::create_dir_all(&dir).unwrap();
             let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
             let server = rt.block_on(async { keyed_server(&dir) });
-            (rt, server, dir)
+            (rt, std::sync::Mutex::new(server), dir)
         });
-        let service = Arc::clone(server.service());
+        let mut service = Arc::clone(current.lock().unwrap().service());
         let rate = 16_000u32;
         // 100 ms chunks of a tone that changes each chunk.
         let chunk_samples = 1600usize;
@@ -382,32 +421,43 @@ proptest! {
             .collect();
         let drops: Vec<usize> = drops.into_iter().filter(|d| *d < chunks).collect();
         let config = SessionConfig { sample_rate: rate, encoding: Some(Encoding::S16le), ..Default::default() };
-        let (indices, ended) = rt.block_on(async move {
+        let dir = dir.clone();
+        let (indices, ended, took_over) = rt.block_on(async move {
             let mut indices: Vec<u64> = Vec::new();
             let mut token = String::new();
+            // After a drain: the sealed state, resumed on a server of its own; the servers
+            // that took over are kept until the case ends.
+            let mut snapshot: Option<bytes::Bytes> = None;
+            let mut servers = Vec::new();
             let mut sent_to = 0usize; // bytes of audio the server holds
             let mut ended = None;
             for (k, segment_end) in drops.iter().copied().chain([chunks]).enumerate() {
                 let last = segment_end == chunks;
+                let drain = !last && drains[k.min(drains.len() - 1)];
                 let mut first = config.clone();
+                let from = match &snapshot {
+                    Some(data) => session::ResumeFrom::Snapshot(data.clone()),
+                    None => session::ResumeFrom::Token(token.clone()),
+                };
                 if k > 0 {
                     // Wrong retries first: each is refused and must leave the session parked.
                     for w in &wrongs[k.min(wrongs.len() - 1)] {
                         let mut c = SessionConfig::default();
                         let mut key = "acme-key-0123456789";
-                        let mut from = indices.len() as u64;
+                        let mut at = indices.len() as u64;
                         match w {
                             Wrong::OtherTenant => key = "beta-key-0123456789",
-                            Wrong::FrameOutOfReach => from += 1000,
+                            Wrong::FrameOutOfReach => at += 1000,
                             Wrong::OtherRate => c.sample_rate = 8000,
                         }
-                        c.resume = Some(session::Resume { from: session::ResumeFrom::Token(token.clone()), from_frame: from });
+
+                        c.resume = Some(session::Resume { from: from.clone(), from_frame: at });
                         let replies = connection(&service, key, vec![ClientMessage::Config(c)], false).await;
                         let refused = matches!(replies.as_slice(), [Err(e)] if e.kind == ErrorKind::InvalidArgument);
                         assert!(refused, "{w:?} was not refused: {replies:?}");
                     }
                     first = SessionConfig::default();
-                    first.resume = Some(session::Resume { from: session::ResumeFrom::Token(token.clone()), from_frame: indices.len() as u64 });
+                    first.resume = Some(session::Resume { from, from_frame: indices.len() as u64 });
                 }
                 let mut messages = vec![ClientMessage::Config(first)];
                 // The audio from where the server has it, to this segment's end.
@@ -417,25 +467,53 @@ proptest! {
                 if last {
                     messages.push(ClientMessage::End);
                 }
-                let replies = connection(&service, "acme-key-0123456789", messages, !last).await;
+                let replies = if drain {
+                    drained_connection(&service, "acme-key-0123456789", messages).await
+                } else {
+                    connection(&service, "acme-key-0123456789", messages, !last).await
+                };
+                snapshot = None;
                 for r in replies {
                     match r {
                         Ok(ServerMessage::Started(s)) => {
                             assert_eq!(s.next_frame, indices.len() as u64, "a resume goes on where the client is");
-                            // In process nothing is lost in flight: the server holds all it was sent.
+                            // In process nothing is lost in flight: the server holds all it
+                            // was sent (or all its snapshot held).
                             assert_eq!(s.audio_samples as usize * 2, from, "segment {k}");
+                            assert_eq!(s.resumed, k > 0, "segment {k}");
                             token = s.resume_token.clone();
                         }
                         Ok(ServerMessage::Frame(f)) => indices.push(f.index),
+                        Ok(ServerMessage::Snapshot(shot)) => {
+                            assert!(drain, "segment {k}: a snapshot without a drain");
+                            assert_eq!(shot.next_frame, indices.len() as u64, "the snapshot goes on after the last frame sent");
+                            sent_to = shot.audio_samples as usize * 2;
+                            snapshot = Some(shot.data);
+                        }
+                        Ok(ServerMessage::Ended(e)) if drain => {
+                            assert_eq!(e.reason, session::EndReason::Draining, "segment {k}");
+                        }
+                        // What a drained session ends with after its snapshot and `ended`.
+                        Err(e) if drain && e.kind == ErrorKind::Unavailable => {}
                         Ok(ServerMessage::Ended(e)) => ended = Some(e),
-                        Ok(_) => {}
                         Err(e) => panic!("segment {k}: {e:?}"),
                     }
                 }
-                sent_to = to;
+                if drain {
+                    assert!(snapshot.is_some(), "segment {k}: drained without a snapshot");
+                    // The drained server is gone; the session goes on on another.
+                    let next = keyed_server(&dir);
+                    service = Arc::clone(next.service());
+                    servers.push(next);
+                } else {
+                    sent_to = to;
+                }
             }
-            (indices, ended)
+            (indices, ended, servers.pop())
         });
+        if let Some(server) = took_over {
+            *current.lock().unwrap() = server;
+        }
         let owed = facestream_server::dsp::clock::frame_count((chunks * chunk_samples) as u64, rate, 30.0);
         prop_assert_eq!(indices, (0..owed).collect::<Vec<_>>());
         let ended = ended.expect("the last connection ends the session");

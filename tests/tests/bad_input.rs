@@ -302,15 +302,23 @@ async fn every_bad_input_is_refused_clearly_and_others_keep_their_cadence() {
             assert_eq!(close, Some(4400), "{name}: close code");
         }
     }
-    // WebSocket-only: text that is not a control message.
+    // WebSocket-only: text that is not a control message. The third's error quotes a
+    // non-ASCII key far past what a close frame's reason can hold (123 bytes).
     for (text, want) in [
-        ("not json", "bad control message"),
+        ("not json".to_owned(), "bad control message"),
         (
-            r#"{"type":"config","sample_rate":16000,"encodng":"pcm_s16le"}"#,
+            r#"{"type":"config","sample_rate":16000,"encodng":"pcm_s16le"}"#.to_owned(),
+            "unknown field",
+        ),
+        (
+            format!(
+                r#"{{"type":"config","sample_rate":16000,"{}":1}}"#,
+                "ключ€".repeat(40)
+            ),
             "unknown field",
         ),
     ] {
-        let (texts, close) = ws_raw(&server.ws_target(), vec![Message::text(text)])
+        let (texts, close) = ws_raw(&server.ws_target(), vec![Message::text(text.clone())])
             .await
             .unwrap();
         assert!(texts.last().unwrap().contains(want), "{text}: {texts:?}");

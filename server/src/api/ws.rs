@@ -259,6 +259,14 @@ fn read_error(e: axum::Error, max_message: usize) -> (u16, Error) {
 }
 
 /// Runs one WebSocket session to its end.
+/// A close frame's reason: RFC 6455 leaves 123 bytes of the control frame's 125 for it,
+/// and a peer refuses the whole frame when it is longer, so the message is cut to that on
+/// a character boundary (the ellipsis included).
+fn close_reason(message: &str) -> String {
+    const MAX_REASON_BYTES: usize = 123;
+    crate::error::truncate_to(message, MAX_REASON_BYTES - '…'.len_utf8())
+}
+
 pub async fn serve_socket(
     socket: WebSocket,
     service: Arc<Service>,
@@ -310,7 +318,7 @@ pub async fn serve_socket(
                 Err(e) => {
                     let body = json!({ "type": "error", "code": convert::code_name(e.kind), "message": e.message });
                     let _ = sink.send(Message::Text(body.to_string().into())).await;
-                    let reason: String = e.message.chars().take(120).collect();
+                    let reason = close_reason(&e.message);
                     let close = CloseFrame {
                         code: match violation.load(Ordering::SeqCst) {
                             0 if drained => 1001,
@@ -423,6 +431,27 @@ mod properties {
         fn any_binary_message_is_audio(bytes in proptest::collection::vec(any::<u8>(), 0..64)) {
             let flag = AtomicBool::new(false);
             prop_assert!(matches!(decode(Message::Binary(bytes.into()), &flag), Some(Ok(ClientMessage::Audio(_)))));
+        }
+    }
+
+    #[test]
+    fn close_reasons_fit_a_control_frame_whatever_the_text() {
+        for text in [
+            "x".repeat(500),
+            "é".repeat(200),
+            format!("unknown field `{}`", "ключ€🙂".repeat(30)),
+            "short".to_owned(),
+        ] {
+            let reason = close_reason(&text);
+            assert!(reason.len() <= 123, "{} bytes", reason.len());
+            assert!(text.starts_with(reason.trim_end_matches('…')));
+            if text.len() > 123 {
+                assert!(
+                    reason.len() > 115,
+                    "cut more than it must: {}",
+                    reason.len()
+                );
+            }
         }
     }
 

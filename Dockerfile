@@ -14,8 +14,8 @@ ENV FACESTREAM_MODELS=/models \
     FACESTREAM_GRPC_ADDR=0.0.0.0:50051 \
     FACESTREAM_HTTP_ADDR=0.0.0.0:8080
 # glibc gives each thread that frees memory an arena of its own; with sessions moving
-# between tokio and engine threads that held ~14 KiB more per idle session and ~11 KiB
-# more per active one (bench/memory.py, 1000 sessions; BENCHMARKS.md).
+# between tokio and engine threads, each arena holds memory other threads freed
+# (bench/memory.py measures the difference).
 ENV MALLOC_ARENA_MAX=2
 USER 10001
 EXPOSE 50051 8080

@@ -366,7 +366,7 @@ impl Drop for Admission {
 
 /// Decoded input and resampled output of one chunk. Per thread rather than per session:
 /// a chunk goes through them without yielding, and a session between chunks keeps only
-/// its own state (5-10 KiB less each).
+/// its own state.
 #[derive(Default)]
 struct Scratch {
     mono: Vec<f32>,
@@ -386,8 +386,7 @@ pub struct Session {
     resampler: Resampler,
     columns: ColumnStream,
     /// The engine step, present between frames (it travels to the engine and back).
-    /// Made at the first frame: an idle session holds no ring (21 KiB for a split model
-    /// at 30 fps).
+    /// Made at the first frame, so that an idle session holds no ring.
     step: Option<Step>,
     next_frame: u64,
     /// 44.1 kHz samples emitted by the resampler so far.

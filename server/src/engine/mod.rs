@@ -202,8 +202,7 @@ struct Shared {
     policy: BatchPolicy,
     capacity: usize,
     /// Column buffers of steps the workers are done with. A session needs one only while
-    /// its step is queued, so the buffers number the steps in flight, not the sessions
-    /// (6-8 KiB less per session).
+    /// its step is queued, so the buffers number the steps in flight, not the sessions.
     spare_columns: Mutex<Vec<Vec<f32>>>,
     /// Most spare column buffers kept: a full batch per worker. A
     /// burst beyond that (every session's step queued at once) frees its buffers again.

@@ -2,8 +2,9 @@
 //! Pool5..Conv8, with their ReLUs and pools — run by facestream's own matrix kernel
 //! instead of tract, on every CPU (the kernel's AVX-512F, AVX2+FMA or portable path).
 //!
-//! Why: these convolutions are 95% of a frame's multiply-adds, and tract reaches about a
-//! quarter of this CPU's peak on them (im2col, then tiles it picks for skinny shapes).
+//! Why: these convolutions are most of a frame's multiply-adds, and tract's general
+//! convolution (im2col, then tiles it picks for skinny shapes) leaves much of the CPU's
+//! peak unused on them (BENCHMARKS.md).
 //! Every kernel runs along one axis (`(k,1)` over frequency, `(1,k)` over time), so each
 //! column (or frame window) is an independent 1-D signal, and each layer is one matrix
 //! product once the data is laid out for it:

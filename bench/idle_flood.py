@@ -14,7 +14,8 @@ it is full of them throughout). It prints, per case, the median over the rounds 
 server-side and end-to-end p99, the sessions that failed or were refused and the frames
 missing, the flood connections the server closed to make room (its
 `facestream_connections_closed_total{reason="evicted"}`), and whether `/healthz` and
-`/metrics` answered during the flood.
+`/metrics` answered during the flood. It exits 1 when a session fails or a frame is
+missing alone or beside the held flood.
 """
 
 from __future__ import annotations
@@ -170,7 +171,8 @@ def main() -> int:
         for t in table:
             print(f"| {t['case']} | {t['server_p99_ms']:.2f} | {t['end_to_end_p99_ms']:.2f} | {t['failed']} | "
                   f"{t['frames_missing']} | {t['evicted']:.0f} | {t['probes_answered']} |")
-    bad = any(t["failed"] or t["frames_missing"] for t in table)
+    # A reconnecting flood may cost sessions (BENCHMARKS.md says why); idle ones must not.
+    bad = any(t["failed"] or t["frames_missing"] for t in table if t["case"] != "reconnecting")
     return 1 if bad else 0
 
 

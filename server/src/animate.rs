@@ -13,8 +13,8 @@ use tokio::sync::mpsc;
 use crate::config::{AnimateArgs, OutputFormat};
 use crate::dsp::pcm::Encoding;
 use crate::engine::Engine;
-use crate::service::{Limits, Service};
 use crate::session::{self, ClientMessage, ServerMessage, SessionConfig, Transport};
+use crate::session::{Limits, Service};
 
 /// Reads any WAV hound understands as interleaved f32 samples.
 pub fn read_wav(path: &std::path::Path) -> anyhow::Result<(Vec<f32>, u32, u16)> {

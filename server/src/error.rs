@@ -73,17 +73,6 @@ impl Error {
     }
 }
 
-impl From<crate::engine::EngineError> for Error {
-    fn from(e: crate::engine::EngineError) -> Self {
-        use crate::engine::EngineError as E;
-        match e {
-            E::Overloaded(_) => Error::exhausted(e.to_string()),
-            E::ShuttingDown => Error::unavailable(e.to_string()),
-            E::Inference(_) => Error::internal(e.to_string()),
-        }
-    }
-}
-
 /// A client string cut to a length fit for an error message or a log line (escape it
 /// with `{:?}` where it is shown).
 pub fn truncate(s: &str) -> String {

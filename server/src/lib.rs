@@ -37,7 +37,6 @@ pub mod metrics;
 pub mod model;
 pub mod resume;
 pub mod rig;
-pub mod service;
 pub mod session;
 
 use std::future::Future;
@@ -52,7 +51,7 @@ use crate::api::listen::{ConnectionLimits, Gate, Tls, TlsFiles};
 use crate::config::{ConnectionConfig, EngineConfig, LimitsConfig, ModelConfig, ServeConfig};
 use crate::engine::{BatchPolicy, Engine, EngineOptions};
 use crate::model::{BackendChoice, Model, PlanOptions};
-use crate::service::{Limits, Service};
+use crate::session::{Limits, Service};
 
 /// Loads every model folder the config names, in order, failing on the first bad one.
 pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Result<Vec<Arc<Model>>> {

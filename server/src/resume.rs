@@ -12,7 +12,7 @@
 //!   the audio waiting, the clock) in a versioned, size-checked envelope that an
 //!   HMAC-SHA256 under the key seals. Any replica with the same key and model takes it.
 //!
-//! This module knows bytes and time, not sessions: `session.rs` writes and reads the
+//! This module knows bytes and time, not sessions: `session/snapshot.rs` writes and reads the
 //! body with [`Writer`] and [`Reader`].
 
 use std::collections::HashMap;

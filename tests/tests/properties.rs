@@ -326,7 +326,7 @@ fn keyed_server(dir: &std::path::Path) -> facestream_server::Server {
 /// more until the server, told to drain once the session has started, ends it (with its
 /// snapshot).
 async fn drained_connection(
-    service: &Arc<facestream_server::service::Service>,
+    service: &Arc<facestream_server::session::Service>,
     key: &str,
     messages: Vec<ClientMessage>,
 ) -> Vec<Result<ServerMessage, facestream_server::error::Error>> {
@@ -355,7 +355,7 @@ async fn drained_connection(
 
 /// One connection: its messages, then (when `drop`) a transport failure instead of an end.
 async fn connection(
-    service: &Arc<facestream_server::service::Service>,
+    service: &Arc<facestream_server::session::Service>,
     key: &str,
     messages: Vec<ClientMessage>,
     drop: bool,

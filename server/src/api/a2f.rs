@@ -30,7 +30,7 @@ use super::convert;
 use crate::dsp::pcm::Encoding;
 use crate::error::Error;
 use crate::rig::{Rig, ARKIT_52};
-use crate::service::Service;
+use crate::session::Service;
 use crate::session::{
     self, ClientMessage, ControlRequest, ServerMessage, SessionConfig, Transport,
 };

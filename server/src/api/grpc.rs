@@ -15,7 +15,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::convert;
 use crate::error::Error;
-use crate::service::Service;
+use crate::session::Service;
 use crate::session::{self, Transport};
 
 pub struct GrpcApi {

@@ -13,7 +13,7 @@ use tokio_util::task::TaskTracker;
 
 use super::{convert, ws};
 use crate::error::Error;
-use crate::service::Service;
+use crate::session::Service;
 
 #[derive(Clone)]
 struct AppState {

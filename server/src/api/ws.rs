@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use super::convert;
 use crate::dsp::pcm::Encoding;
 use crate::error::Error;
-use crate::service::Service;
+use crate::session::Service;
 use crate::session::{
     self, ClientMessage, ControlRequest, OutputUpdate, Rig, ServerMessage, SessionConfig, Transport,
 };

@@ -36,10 +36,24 @@ pub enum EngineError {
     Inference(String),
 }
 
+/// What a session's client is told: overload is RESOURCE_EXHAUSTED (retry later), a
+/// stopping engine UNAVAILABLE (another replica), a failed inference INTERNAL. Here, not
+/// in `error`, so that `error` stays below every layer that reports through it.
+impl From<EngineError> for crate::error::Error {
+    fn from(e: EngineError) -> Self {
+        use crate::error::Error;
+        match e {
+            EngineError::Overloaded(_) => Error::exhausted(e.to_string()),
+            EngineError::ShuttingDown => Error::unavailable(e.to_string()),
+            EngineError::Inference(_) => Error::internal(e.to_string()),
+        }
+    }
+}
+
 /// The columns of one session that its next window can still need: spectrogram columns
 /// for a window model, Conv1-5 features for a split model. Every frame brings at least
 /// [`clock::min_new_columns`] new ones, so the next window needs at most
-/// `32 - min_new_columns` old ones: 21 at 30 fps (21 KiB of features instead of 32).
+/// `32 - min_new_columns` old ones (21 at 30 fps).
 /// Columns before the stream began are silence and not stored.
 #[derive(Debug, Clone)]
 pub struct ColumnRing {

@@ -11,13 +11,13 @@ use super::messages::{
     ClientMessage, EndReason, FrameOut, ServerMessage, SessionEnded, SessionStarted, Transport,
 };
 use super::parked::{take_back, ParkedSession};
+use super::service::Service;
 use super::snapshot::{check_snapshot_interval, seal, snapshot_every};
 use super::state::Session;
 use super::validate::validate;
 use crate::error::{Error, ErrorKind};
 use crate::metrics as m;
 use crate::resume;
-use crate::service::Service;
 
 /// How [`stream_frames`] ended a session whose frames are all sent: the reason, and the
 /// error that follows `ended` for every reason but completion.

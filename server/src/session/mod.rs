@@ -18,12 +18,15 @@
 //! - [`snapshot`]: the snapshot body of a session's state, written and read;
 //! - [`pose`]: rotation parameters to quaternions and head angles;
 //! - [`driver`]: [`drive`], the loop both transports run;
-//! - [`parked`]: sessions kept for a resume by token, and taking them back.
+//! - [`parked`]: sessions kept for a resume by token, and taking them back;
+//! - [`service`]: [`Service`], what every session and transport shares (models, the
+//!   engine handle, limits, admission, the parked table, the drain).
 
 mod driver;
 mod messages;
 mod parked;
 mod pose;
+pub mod service;
 mod snapshot;
 mod state;
 #[cfg(test)]
@@ -35,6 +38,7 @@ pub use driver::{drive, Outbound};
 pub use messages::*;
 pub use parked::ParkedSession;
 pub use pose::{head_angles, quaternion};
+pub use service::{Limits, Service};
 pub use state::Session;
 pub use validate::{
     FPS_RANGE, MAX_CHANNELS, MAX_LABEL_BYTES, MAX_MODEL_NAME_BYTES, MAX_SMOOTHING,

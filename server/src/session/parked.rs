@@ -2,11 +2,11 @@
 //! resume runs before the session leaves the table.
 
 use super::messages::{Resume, ResumeFrom, SessionConfig};
+use super::service::Service;
 use super::state::Session;
 use crate::error::Error;
 use crate::metrics as m;
 use crate::rig::Rig;
-use crate::service::Service;
 
 /// A session whose connection failed, kept for a resume by token.
 pub struct ParkedSession {

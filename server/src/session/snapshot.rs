@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use super::messages::{StateSnapshot, Transport};
+use super::service::Service;
 use super::state::Session;
 use super::validate::{
     rig_channels, Settings, FPS_RANGE, MAX_CHANNELS, MAX_SMOOTHING, MIN_SNAPSHOT_INTERVAL_MS,
@@ -15,7 +16,6 @@ use crate::error::Error;
 use crate::metrics as m;
 use crate::resume::{self, Reader, SnapshotError, Writer};
 use crate::rig::{OutputControls, Rig};
-use crate::service::Service;
 
 impl Session {
     /// The session's state as a snapshot body (PROTOCOL.md, "State snapshot"); `None`

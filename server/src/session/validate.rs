@@ -4,12 +4,12 @@
 use std::sync::Arc;
 
 use super::messages::SessionConfig;
+use super::service::Service;
 use crate::dsp::{self, pcm::Encoding};
 use crate::error::Error;
 use crate::model::Model;
 use crate::resume;
 use crate::rig::{OutputControls, Rig};
-use crate::service::Service;
 
 /// Highest smoothing factor: above it the face lags the voice visibly.
 pub const MAX_SMOOTHING: f32 = 0.95;

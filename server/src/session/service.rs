@@ -10,13 +10,13 @@ use std::time::Duration;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 
+use super::parked::ParkedSession;
 use crate::auth::KeyRing;
 use crate::dsp::resample::ResamplerBank;
 use crate::engine::EngineHandle;
 use crate::error::Error;
 use crate::model::Model;
 use crate::resume::{Parked, ResumeKey};
-use crate::session::ParkedSession;
 
 /// Per-session limits, from the config.
 #[derive(Debug, Clone)]

@@ -1,6 +1,11 @@
 """The README's commands, taken from the README itself and run as a new user pastes them:
 the server as `cargo run -p facestream-server` (its default ports), then every client and
-`animate` example against it, from the repository root with a `speech.wav` there."""
+`animate` example against it, from the repository root with a `speech.wav` there.
+
+`cargo run -p PACKAGE --` runs the binary the suite already built from the same sources
+(`target/debug`, with the workspace's features): `cargo run` of one package alone would
+build the server a second time, with that package's features only, and overwrite the
+binary other tests are using."""
 
 import json
 import os
@@ -12,7 +17,7 @@ import time
 
 import pytest
 
-from conftest import ROOT
+from conftest import BIN, ROOT
 
 # Commands the README shows that this test does not run, and why.
 NOT_RUN = {
@@ -32,6 +37,14 @@ def readme_commands():
             if line and not line.startswith("#"):
                 out.append(line)
     return out
+
+
+def as_built(cmd):
+    """`cmd` with `cargo run -p facestream-{server,client} [--]` as the binary built."""
+    for package in ("facestream-server", "facestream-client"):
+        binary = str(BIN.parent / package)
+        cmd = re.sub(rf"cargo run -p {package}(?: --(?= |$))?", binary, cmd)
+    return cmd
 
 
 def free(port):
@@ -58,14 +71,14 @@ def test_the_readme_commands_work_as_written(tmp_path):
     subprocess.run(["sox", str(raw), "-r", "16000", "-b", "16", str(speech)], check=True)
     pcm = subprocess.run(["sox", str(speech), "-t", "raw", "-"], check=True, capture_output=True).stdout
 
-    server = subprocess.Popen(serve[0], shell=True, cwd=ROOT, stderr=subprocess.DEVNULL,
+    server = subprocess.Popen(as_built(serve[0]), shell=True, cwd=ROOT, stderr=subprocess.DEVNULL,
                               start_new_session=True)
     try:
-        deadline = time.time() + 300
+        deadline = time.time() + 60
         while free(50051) or free(8080):
             assert time.time() < deadline and server.poll() is None, "the server did not start"
             time.sleep(0.2)
-        for cmd in runnable:
+        for cmd in map(as_built, runnable):
             if "|" in cmd:
                 # A live pipe (`arecord … | …`): the microphone's place taken by the same PCM.
                 left, right = cmd.split("|", 1)

@@ -589,3 +589,13 @@ pub async fn bind_a2f(config: &ServeConfig) -> anyhow::Result<Option<TcpListener
     tracing::info!("a2f listening on {}", l.local_addr()?);
     Ok(Some(l))
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_servers_debug_assertions_run_in_tests() {
+        // Cargo.toml's [profile.test.package.facestream-server]: without it the
+        // `debug_assert!`s in the session, the engine and the kernel would never run.
+        assert!(cfg!(debug_assertions));
+    }
+}

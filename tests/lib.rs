@@ -376,6 +376,78 @@ pub async fn ws_raw(
     }
 }
 
+/// A client session run in the background, with its frames; the receiver fires once
+/// `frames` of them have arrived: what a test waits on for "the session is under way"
+/// (an in-process server's metrics are the whole test process's, so they cannot say it).
+pub fn spawn_session(
+    opts: facestream_client::session::SessionOptions,
+    pcm: facestream_client::audio::Pcm,
+    frames: usize,
+) -> (
+    tokio::task::JoinHandle<(
+        facestream_client::session::SessionResult,
+        Vec<facestream_client::conn::Frame>,
+    )>,
+    oneshot::Receiver<()>,
+) {
+    let (tx, rx) = oneshot::channel();
+    let task = tokio::spawn(async move {
+        let mut got = vec![];
+        let mut tx = Some(tx);
+        let r = facestream_client::session::run(&opts, &pcm, |f| {
+            got.push(f.clone());
+            if got.len() >= frames {
+                if let Some(tx) = tx.take() {
+                    let _ = tx.send(());
+                }
+            }
+        })
+        .await;
+        (r, got)
+    });
+    (task, rx)
+}
+
+/// Waits (at most 20 s) for [`spawn_session`]'s signal.
+pub async fn under_way(signal: oneshot::Receiver<()>) {
+    tokio::time::timeout(Duration::from_secs(20), signal)
+        .await
+        .expect("the session's frames within 20 s")
+        .expect("the session ran until its frames came");
+}
+
+/// The sum of a metric's samples (every label set) in a Prometheus text page.
+pub fn metric_sum(page: &str, name: &str) -> f64 {
+    page.lines()
+        .filter(|l| {
+            l.strip_prefix(name)
+                .is_some_and(|rest| rest.starts_with(' ') || rest.starts_with('{'))
+        })
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+/// Waits (at most 20 s, reading `/metrics` on `addr` every 50 ms) until `name` sums to at
+/// least `at_least`: for a test to wait on a child server's own count of the event it
+/// needs (frames sent, snapshots made) instead of a sleep. Not for an in-process server:
+/// its metrics are the whole test process's.
+pub async fn wait_for_metric(addr: &str, name: &str, at_least: f64) {
+    let addr: std::net::SocketAddr = addr.parse().expect("an address");
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Ok((200, page)) = http_get(addr, "/metrics").await {
+            if metric_sum(&page, name) >= at_least {
+                return;
+            }
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{name} did not reach {at_least} within 20 s"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 /// A minimal HTTP/1.1 GET over a fresh connection: (status, body).
 pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> anyhow::Result<(u16, String)> {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};

@@ -243,8 +243,15 @@ fn a_bad_key_file_stops_the_server_and_sighup_reloads_a_good_one() {
             max_reconnects: 0,
             drop_after: None,
         };
-        let live = tokio::spawn(async move { session::run(&opts, &pcm, |_| {}).await });
-        tokio::time::sleep(Duration::from_millis(500)).await;
+        // Its first frame says it is live before the reload.
+        let first = std::sync::Arc::new(tokio::sync::Notify::new());
+        let live = {
+            let first = std::sync::Arc::clone(&first);
+            tokio::spawn(async move { session::run(&opts, &pcm, |_| first.notify_one()).await })
+        };
+        tokio::time::timeout(Duration::from_secs(10), first.notified())
+            .await
+            .expect("the live session's first frame within 10 s");
         std::fs::write(&file, "new-key\n").unwrap();
         let hup = |pid: u32| {
             std::process::Command::new("kill")
@@ -269,7 +276,7 @@ fn a_bad_key_file_stops_the_server_and_sighup_reloads_a_good_one() {
         // A broken file on reload: the keys in force stay.
         std::fs::write(&file, "").unwrap();
         assert!(hup(server.child.id()).success());
-        tokio::time::sleep(Duration::from_millis(300)).await;
+        server.wait_for_log("API keys not reloaded").await;
         assert_eq!(session_with(&target, Some("new-key")).await.error, None);
         let r = live.await.unwrap();
         assert_eq!(r.error, None, "the live session outlived the reloads");

@@ -382,7 +382,7 @@ async fn every_bad_input_is_refused_clearly_and_others_keep_their_cadence() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_server_answers_resource_exhausted() {
-    use futures::SinkExt;
+    use futures::{SinkExt, StreamExt};
     let server = TestServer::start(&["--max-sessions", "2"]).await.unwrap();
     let mut held = vec![];
     for _ in 0..2 {
@@ -396,8 +396,16 @@ async fn a_full_server_answers_resource_exhausted() {
         .unwrap();
         held.push(ws);
     }
-    // Let both sessions be admitted.
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // Both admitted: each has its `started`.
+    for ws in &mut held {
+        let started = tokio::time::timeout(Duration::from_secs(10), ws.next())
+            .await
+            .expect("started within 10 s");
+        assert!(
+            matches!(&started, Some(Ok(Message::Text(t))) if t.contains("\"started\"")),
+            "{started:?}"
+        );
+    }
     let (_, status) = grpc_raw(
         server.grpc,
         vec![config_request(16_000, pb::AudioEncoding::PcmS16le)],

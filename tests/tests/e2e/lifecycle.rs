@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use facestream_client::audio;
 use facestream_client::load::{self, LoadOptions};
-use facestream_client::session::{self, SessionOptions};
+use facestream_client::session::SessionOptions;
 use facestream_tests::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -25,10 +25,11 @@ async fn shutdown_flushes_live_sessions_and_ends_them() {
         max_reconnects: 0,
         drop_after: None,
     };
-    let live = tokio::spawn(async move { session::run(&opts, &pcm, |_| {}).await });
-    tokio::time::sleep(Duration::from_millis(1200)).await;
+    // A second of its frames in: the session is well under way when the drain comes.
+    let (live, signal) = spawn_session(opts, pcm, 30);
+    under_way(signal).await;
     server.stop().await.unwrap();
-    let r = live.await.unwrap();
+    let (r, _) = live.await.unwrap();
     let (frames, seconds) = r
         .ended
         .expect("the live session was ended with SessionEnded, not cut off");
@@ -122,7 +123,14 @@ fn a_server_killed_mid_run_is_reported_as_failures() {
             .output()
             .unwrap()
     });
-    std::thread::sleep(Duration::from_millis(1500));
+    // A second of each session's frames sent, then the kill.
+    tokio::runtime::Runtime::new()
+        .unwrap()
+        .block_on(wait_for_metric(
+            &server.http,
+            "facestream_frames_total",
+            4.0 * 30.0,
+        ));
     server.child.kill().unwrap();
     let out = client.join().unwrap();
     assert_eq!(

@@ -108,8 +108,9 @@ async fn a_drained_session_resumes_from_its_snapshot_on_another_replica() {
         } else {
             (a.grpc_target(), b.grpc_target())
         };
-        let live = tokio::spawn(run(options(at, vec![to], &pcm), pcm.clone()));
-        tokio::time::sleep(Duration::from_millis(500)).await;
+        // Half a second of frames in before the drain.
+        let (live, signal) = spawn_session(options(at, vec![to], &pcm), pcm.clone(), 15);
+        under_way(signal).await;
         // Live sessions go on for the shutdown timeout, then get their snapshot.
         a.stop().await.unwrap();
         let (r, frames) = live.await.unwrap();
@@ -606,7 +607,11 @@ fn a_killed_servers_sessions_go_on_from_their_last_snapshot() {
         "--target grpc://{},grpc://{} --snapshot-interval-secs 1 --json load --sessions 4 --duration 5 --ramp 100 --quiet",
         a.grpc, b.grpc
     )));
-    std::thread::sleep(Duration::from_millis(2500));
+    // Two snapshots of each of a's three sessions (the stream and half the load), then
+    // the kill.
+    tokio::runtime::Runtime::new()
+        .unwrap()
+        .block_on(wait_for_metric(&a.http, "facestream_snapshots_total", 6.0));
     a.child.kill().unwrap();
     let out = load.join().unwrap();
     let streamed = streamed.join().unwrap();

@@ -596,6 +596,6 @@ mod tests {
     fn the_servers_debug_assertions_run_in_tests() {
         // Cargo.toml's [profile.test.package.facestream-server]: without it the
         // `debug_assert!`s in the session, the engine and the kernel would never run.
-        assert!(cfg!(debug_assertions));
+        const { assert!(cfg!(debug_assertions)) };
     }
 }

@@ -416,12 +416,14 @@ pub async fn under_way(signal: oneshot::Receiver<()>) {
         .expect("the session ran until its frames came");
 }
 
-/// The sum of a metric's samples (every label set) in a Prometheus text page.
-pub fn metric_sum(page: &str, name: &str) -> f64 {
+/// The sum of a metric's samples in a Prometheus text page, over the label sets that
+/// have every one of `labels` (`reason="idle"`; none: all of them).
+pub fn metric_sum(page: &str, name: &str, labels: &[&str]) -> f64 {
     page.lines()
         .filter(|l| {
             l.strip_prefix(name)
                 .is_some_and(|rest| rest.starts_with(' ') || rest.starts_with('{'))
+                && labels.iter().all(|x| l.contains(x))
         })
         .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
         .sum()
@@ -436,7 +438,7 @@ pub async fn wait_for_metric(addr: &str, name: &str, at_least: f64) {
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
     loop {
         if let Ok((200, page)) = http_get(addr, "/metrics").await {
-            if metric_sum(&page, name) >= at_least {
+            if metric_sum(&page, name, &[]) >= at_least {
                 return;
             }
         }

@@ -133,15 +133,6 @@ async fn bare_http2(addr: SocketAddr) -> TcpStream {
     s
 }
 
-/// The sum over the lines of `metrics` that start with `name` and have every label.
-fn metric(metrics: &str, name: &str, labels: &[&str]) -> f64 {
-    metrics
-        .lines()
-        .filter(|l| l.starts_with(name) && labels.iter().all(|x| l.contains(x)))
-        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-        .sum()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn connections_that_carry_nothing_never_shut_out_those_that_work() {
     let dir = tempdir("idle-flood");
@@ -174,7 +165,7 @@ async fn connections_that_carry_nothing_never_shut_out_those_that_work() {
     let (status, body) = http_get(metrics_addr, "/metrics").await.unwrap();
     assert_eq!(status, 200, "/metrics under the flood");
     assert!(
-        metric(
+        metric_sum(
             &body,
             "facestream_connections_closed_total",
             &["reason=\"evicted\""]
@@ -216,7 +207,7 @@ async fn connections_that_carry_nothing_never_shut_out_those_that_work() {
     };
     assert_eq!(status, 200);
     assert!(
-        metric(
+        metric_sum(
             &body,
             "facestream_connections_refused_total",
             &["reason=\"limit\""]
@@ -280,7 +271,7 @@ async fn connections_with_no_open_stream_are_closed_after_the_idle_time() {
     );
     let (_, metrics) = http_get(server.http, "/metrics").await.unwrap();
     assert!(
-        metric(
+        metric_sum(
             &metrics,
             "facestream_connections_closed_total",
             &["reason=\"idle\""]

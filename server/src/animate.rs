@@ -52,6 +52,7 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
     let engine = Engine::start(models, crate::engine_options(&args.engine)?)?;
     let limits = Limits {
         max_sessions: 1,
+        ready_max_sessions: None,
         max_chunk_bytes: usize::MAX,
         config_timeout: Duration::from_secs(3600),
         idle_timeout: Duration::from_secs(3600),

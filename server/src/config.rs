@@ -233,6 +233,13 @@ pub struct LimitsConfig {
     /// Sessions open at once; one more is refused with RESOURCE_EXHAUSTED.
     #[arg(long, env = "FACESTREAM_MAX_SESSIONS", default_value_t = 1000)]
     pub max_sessions: usize,
+    /// Readiness (`/readyz` 503 "full", gRPC health NOT_SERVING) goes false while this many
+    /// sessions are open, and true again below it; sessions are still admitted up to
+    /// `--max-sessions`. A balancer then sends new sessions to other replicas before
+    /// this one is past what its cores sustain. At most `--max-sessions`; unset, readiness
+    /// does not look at sessions.
+    #[arg(long, env = "FACESTREAM_READY_MAX_SESSIONS")]
+    pub ready_max_sessions: Option<usize>,
     /// Largest audio chunk accepted, in bytes.
     #[arg(long, env = "FACESTREAM_MAX_CHUNK_BYTES", default_value_t = 1 << 20)]
     pub max_chunk_bytes: usize,

@@ -155,12 +155,20 @@ fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
 
 pub fn limits(l: &LimitsConfig) -> anyhow::Result<Limits> {
     anyhow::ensure!(l.max_sessions > 0, "--max-sessions must be at least 1");
+    if let Some(mark) = l.ready_max_sessions {
+        anyhow::ensure!(
+            mark > 0 && mark <= l.max_sessions,
+            "--ready-max-sessions must be between 1 and --max-sessions ({}), not {mark}",
+            l.max_sessions
+        );
+    }
     anyhow::ensure!(
         l.max_chunk_bytes >= 8,
         "--max-chunk-bytes must be at least 8"
     );
     Ok(Limits {
         max_sessions: l.max_sessions,
+        ready_max_sessions: l.ready_max_sessions,
         max_chunk_bytes: l.max_chunk_bytes,
         config_timeout: seconds("config-timeout-secs", l.config_timeout_secs)?,
         idle_timeout: seconds("idle-timeout-secs", l.idle_timeout_secs)?,
@@ -389,6 +397,8 @@ impl Server {
                     timeout_secs = timeout.as_secs_f64(),
                     "shutdown requested: not ready, refusing new sessions"
                 );
+                // First, so that the high-water watcher below sets nothing after this.
+                service.stop_admitting();
                 health
                     .set_not_serving::<FaceAnimationServer<api::grpc::GrpcApi>>()
                     .await;
@@ -396,7 +406,6 @@ impl Server {
                 health
                     .set_service_status("", tonic_health::ServingStatus::NotServing)
                     .await;
-                service.stop_admitting();
                 let ending = {
                     let service = Arc::clone(&service);
                     async move {
@@ -412,6 +421,41 @@ impl Server {
             }
         };
         tokio::spawn(drain_trigger);
+
+        // With --ready-max-sessions, gRPC health follows the session count as /readyz
+        // does (which asks at each request): NOT_SERVING at the mark, SERVING below it.
+        if service.limits.ready_max_sessions.is_some() {
+            let (service, health) = (Arc::clone(&service), health.clone());
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(READINESS_POLL);
+                let mut was = session::Readiness::Ready;
+                loop {
+                    tokio::select! {
+                        _ = tick.tick() => {}
+                        _ = service.stopping().cancelled() => break,
+                    }
+                    let now = service.readiness();
+                    if now == was || service.stopping().is_cancelled() {
+                        continue;
+                    }
+                    let status = if now == session::Readiness::Ready {
+                        tonic_health::ServingStatus::Serving
+                    } else {
+                        tonic_health::ServingStatus::NotServing
+                    };
+                    tracing::info!(
+                        readiness = now.name(),
+                        sessions = service.sessions_open(),
+                        "readiness changed"
+                    );
+                    health
+                        .set_service_status("facestream.v1.FaceAnimation", status)
+                        .await;
+                    health.set_service_status("", status).await;
+                    was = now;
+                }
+            });
+        }
 
         // Parked sessions are dropped when their window ends, not at the next park or
         // take: what they hold (a resampler channel, the ring) goes back on time.
@@ -539,6 +583,10 @@ impl Server {
 /// How long sessions ended by the drain get to send their last frames, snapshot and
 /// `ended` before the server stops.
 const ENDING_GRACE: Duration = Duration::from_secs(5);
+
+/// How often gRPC health looks at the session count under `--ready-max-sessions`: a
+/// balancer's health checks come seconds apart.
+const READINESS_POLL: Duration = Duration::from_millis(250);
 
 /// Runs `fut` to completion, or until `grace` after live sessions were ended, whichever
 /// is first.

@@ -13,7 +13,7 @@ use tokio_util::task::TaskTracker;
 
 use super::{convert, ws};
 use crate::error::Error;
-use crate::session::Service;
+use crate::session::{Readiness, Service};
 
 #[derive(Clone)]
 struct AppState {
@@ -140,11 +140,12 @@ async fn animate(
 }
 
 async fn readyz(State(s): State<AppState>) -> Response {
-    if s.service.is_ready() {
-        (StatusCode::OK, "ready\n").into_response()
-    } else {
-        (StatusCode::SERVICE_UNAVAILABLE, "draining\n").into_response()
-    }
+    let readiness = s.service.readiness();
+    let status = match readiness {
+        Readiness::Ready => StatusCode::OK,
+        _ => StatusCode::SERVICE_UNAVAILABLE,
+    };
+    (status, format!("{}\n", readiness.name())).into_response()
 }
 
 async fn models(State(s): State<AppState>, headers: HeaderMap, uri: Uri) -> Response {

@@ -38,7 +38,7 @@ pub use driver::{drive, Outbound};
 pub use messages::*;
 pub use parked::ParkedSession;
 pub use pose::{head_angles, quaternion};
-pub use service::{Limits, Service};
+pub use service::{Limits, Readiness, Service};
 pub use state::Session;
 pub use validate::{
     FPS_RANGE, MAX_CHANNELS, MAX_LABEL_BYTES, MAX_MODEL_NAME_BYTES, MAX_SMOOTHING,

@@ -18,11 +18,38 @@ use crate::error::Error;
 use crate::model::Model;
 use crate::resume::{Parked, ResumeKey};
 
+/// What readiness reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Readiness {
+    Ready,
+    /// Shutting down: new sessions are refused.
+    Draining,
+    /// No inference thread is left.
+    NoWorkers,
+    /// At `--ready-max-sessions`: new sessions are still taken, but should go elsewhere.
+    Full,
+}
+
+impl Readiness {
+    /// What `/readyz` says.
+    pub fn name(self) -> &'static str {
+        match self {
+            Readiness::Ready => "ready",
+            Readiness::Draining => "draining",
+            Readiness::NoWorkers => "no inference thread",
+            Readiness::Full => "full",
+        }
+    }
+}
+
 /// Per-session limits, from the config.
 #[derive(Debug, Clone)]
 pub struct Limits {
     /// Sessions open at once; one more is refused with RESOURCE_EXHAUSTED.
     pub max_sessions: usize,
+    /// Readiness is false while this many sessions are open (None: sessions do not
+    /// count): a balancer stops sending new ones before the pod is past its cores.
+    pub ready_max_sessions: Option<usize>,
     /// Largest audio chunk accepted, in bytes.
     pub max_chunk_bytes: usize,
     /// How long a new stream may take to send its config.
@@ -260,9 +287,29 @@ impl Service {
     }
 
     pub fn is_ready(&self) -> bool {
-        self.ready.load(Ordering::SeqCst)
-            && !self.stopping.is_cancelled()
-            && self.engine.live_workers() > 0
+        self.readiness() == Readiness::Ready
+    }
+
+    /// Whether the server takes new sessions gladly now, and if not, why.
+    pub fn readiness(&self) -> Readiness {
+        if !self.ready.load(Ordering::SeqCst) || self.stopping.is_cancelled() {
+            Readiness::Draining
+        } else if self.engine.live_workers() == 0 {
+            Readiness::NoWorkers
+        } else if self
+            .limits
+            .ready_max_sessions
+            .is_some_and(|mark| self.sessions_open() >= mark)
+        {
+            Readiness::Full
+        } else {
+            Readiness::Ready
+        }
+    }
+
+    /// Sessions holding a place under `--max-sessions` now.
+    pub fn sessions_open(&self) -> usize {
+        self.limits.max_sessions - self.permits.available_permits()
     }
 
     /// A place for one more session, or why there is none.

@@ -393,3 +393,82 @@ async fn a_drained_session_says_so_on_both_transports() {
     assert_eq!(close, Some(1001), "going away");
     stopping.await.unwrap().unwrap();
 }
+
+/// The gRPC health of the whole server ("") and the HTTP readiness, as a balancer sees
+/// them.
+async fn readiness(server: &TestServer) -> (i32, u16, String) {
+    use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc))
+        .expect("a URI")
+        .connect()
+        .await
+        .expect("the server accepts connections");
+    let mut health = HealthClient::new(channel);
+    let status = health
+        .check(HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .expect("health answers")
+        .into_inner()
+        .status;
+    let (code, body) = http_get(server.http, "/readyz").await.expect("/readyz");
+    (status, code, body)
+}
+
+/// Polls [`readiness`] (every 50 ms, at most 10 s) until `want` holds.
+async fn readiness_until(
+    server: &TestServer,
+    what: &str,
+    want: impl Fn(&(i32, u16, String)) -> bool,
+) -> (i32, u16, String) {
+    let t = std::time::Instant::now();
+    loop {
+        let r = readiness(server).await;
+        if want(&r) {
+            return r;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "{what}: still {r:?} after 10 s"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn readiness_goes_false_at_the_high_water_mark_and_back_below_it() {
+    use tonic_health::ServingStatus;
+    let (serving, not_serving) = (
+        ServingStatus::Serving as i32,
+        ServingStatus::NotServing as i32,
+    );
+    let server = TestServer::start(&["--max-sessions", "3", "--ready-max-sessions", "2"])
+        .await
+        .unwrap();
+    let r = readiness(&server).await;
+    assert_eq!((r.0, r.1, r.2.as_str()), (serving, 200, "ready\n"));
+    let mut held = vec![held_session(server.grpc, None).await];
+    assert_eq!(
+        readiness(&server).await.1,
+        200,
+        "one session: below the mark"
+    );
+    held.push(held_session(server.grpc, None).await);
+    let r = readiness_until(&server, "at the mark", |r| r.0 == not_serving).await;
+    assert_eq!((r.1, r.2.as_str()), (503, "full\n"));
+    // Full for the balancer, not for the server: a third session still gets in, and the
+    // ones open go on.
+    held.push(held_session(server.grpc, None).await);
+    for (tx, stream) in &mut held {
+        tx.send(audio_request(s16_bytes(&vec![0.1; 1_600])))
+            .await
+            .unwrap();
+        assert!(stream.message().await.expect("still served").is_some());
+    }
+    held.truncate(1);
+    let r = readiness_until(&server, "below the mark", |r| r.0 == serving && r.1 == 200).await;
+    assert_eq!(r.2, "ready\n");
+    drop(held);
+    server.stop().await.unwrap();
+}

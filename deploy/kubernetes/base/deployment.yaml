@@ -42,6 +42,11 @@ spec:
           env:
             - name: FACESTREAM_MAX_SESSIONS
               value: "150"
+            # Readiness goes false at this many sessions, so the Service's endpoints stop
+            # sending this pod new ones while the sessions it has go on; set it to what
+            # `facestream-client capacity` holds on your nodes (README), below the cap.
+            - name: FACESTREAM_READY_MAX_SESSIONS
+              value: "120"
             - name: FACESTREAM_SHUTDOWN_TIMEOUT_SECS
               value: "20"
             - name: FACESTREAM_DRAIN_GRACE_SECS

@@ -198,11 +198,16 @@ impl ChildServer {
 
     /// Waits (at most 10 s) until a line containing `text` has been logged.
     pub async fn wait_for_log(&self, text: &str) {
+        self.wait_for_logged(text, 1).await;
+    }
+
+    /// Waits (at most 10 s) until `times` lines containing `text` have been logged.
+    pub async fn wait_for_logged(&self, text: &str, times: usize) {
         let deadline = std::time::Instant::now() + Duration::from_secs(10);
-        while self.logged(text) == 0 {
+        while self.logged(text) < times {
             assert!(
                 std::time::Instant::now() < deadline,
-                "the server did not log {text:?} within 10 s"
+                "the server did not log {text:?} {times} times within 10 s"
             );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }

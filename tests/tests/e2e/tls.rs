@@ -163,7 +163,8 @@ async fn sighup_reloads_the_certificate_and_live_sessions_keep_going() {
     let mut live = args(&target, Some(&first.ca), &long);
     live.retain(|a| a != "--fast");
     let live = tokio::spawn(client(live));
-    tokio::time::sleep(std::time::Duration::from_millis(800)).await;
+    // Its session has started (the first was the short one's) before the reload.
+    server.wait_for_logged("session started", 2).await;
     std::fs::copy(&second.server_cert, &cert).unwrap();
     std::fs::copy(&second.server_key, &key).unwrap();
     server.signal("HUP");

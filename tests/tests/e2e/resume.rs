@@ -484,11 +484,14 @@ fn a_rolling_restart_loses_no_frame() {
             std::thread::sleep(Duration::from_millis(50));
         }
     };
-    std::thread::sleep(Duration::from_millis(1500));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    // A's sessions (the stream and half the load) under way: a second of frames each.
+    rt.block_on(wait_for_metric(&a.http, "facestream_frames_total", 90.0));
     stop(a);
-    // The same address again: the client knows the replicas by address.
+    // The same address again: the client knows the replicas by address. B's sessions
+    // go there once it is ready.
     let a = ChildServer::spawn_at(&grpc_a, &flags).unwrap();
-    std::thread::sleep(Duration::from_millis(1000));
+    rt.block_on(a.wait_for_log("ready"));
     stop(b);
     let out = client.join().unwrap();
     let streamed = streamed.join().unwrap();

@@ -84,17 +84,29 @@ pub fn read(path: &Path, raw: Option<(u32, u32)>) -> anyhow::Result<Pcm> {
     let mut reader = hound::WavReader::open(path)
         .with_context(|| format!("cannot read WAV file {}", path.display()))?;
     let spec = reader.spec();
-    let bytes = match spec.sample_format {
-        hound::SampleFormat::Float => to_s16(reader.samples::<f32>().map(|s| s.unwrap_or(0.0))),
+    // A sample that does not decode (a file cut short) fails the read, as the server's
+    // `animate` does, rather than becoming silence.
+    let unreadable = || {
+        format!(
+            "{}: its samples do not decode (is it cut short?)",
+            path.display()
+        )
+    };
+    let samples: Vec<f32> = match spec.sample_format {
+        hound::SampleFormat::Float => reader
+            .samples::<f32>()
+            .collect::<Result<_, _>>()
+            .with_context(unreadable)?,
         hound::SampleFormat::Int => {
             let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
-            to_s16(
-                reader
-                    .samples::<i32>()
-                    .map(|s| s.map(|v| v as f32 * scale).unwrap_or(0.0)),
-            )
+            reader
+                .samples::<i32>()
+                .map(|s| s.map(|v| v as f32 * scale))
+                .collect::<Result<_, _>>()
+                .with_context(unreadable)?
         }
     };
+    let bytes = to_s16(samples.into_iter());
     Ok(Pcm {
         bytes,
         rate: spec.sample_rate,
@@ -144,5 +156,36 @@ pub fn speech_like(rate: u32, seconds: f64, seed: u64) -> Pcm {
         bytes: to_s16(out.into_iter()),
         rate,
         channels: 1,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_wav_cut_short_is_an_error_not_silence() {
+        let dir =
+            std::env::temp_dir().join(format!("facestream-client-wav-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("speech.wav");
+        let spec = hound::WavSpec {
+            channels: 1,
+            sample_rate: 16_000,
+            bits_per_sample: 16,
+            sample_format: hound::SampleFormat::Int,
+        };
+        let mut w = hound::WavWriter::create(&path, spec).unwrap();
+        for k in 0..1_000 {
+            w.write_sample((k % 200) as i16 * 100).unwrap();
+        }
+        w.finalize().unwrap();
+        assert_eq!(read(&path, None).unwrap().bytes.len(), 2_000);
+        // The header still promises 1000 samples; the last one and a half are gone.
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
+        let e = format!("{:#}", read(&path, None).unwrap_err());
+        assert!(e.contains("speech.wav") && e.contains("cut short"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -2,8 +2,9 @@
 //! and binary audio (PROTOCOL.md has the wire format byte by byte). Frames go back as
 //! JSON text, or as binary serialized `AnimateResponse`s when the config asks.
 
-use std::sync::atomic::{AtomicBool, AtomicU16, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU64, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use futures::{SinkExt, StreamExt};
@@ -259,6 +260,10 @@ fn read_error(e: axum::Error, max_message: usize) -> (u16, Error) {
 }
 
 /// Runs one WebSocket session to its end.
+fn millis(d: Duration) -> u64 {
+    u64::try_from(d.as_millis()).unwrap_or(u64::MAX)
+}
+
 /// A close frame's reason: RFC 6455 leaves 123 bytes of the control frame's 125 for it,
 /// and a peer refuses the whole frame when it is longer, so the message is cut to that on
 /// a character boundary (the ellipsis included).
@@ -279,11 +284,24 @@ pub async fn serve_socket(
     // The close code a protocol error asks for (1002, 1007), if one ended the input.
     let violation = Arc::new(AtomicU16::new(0));
     let seen = Arc::clone(&violation);
+    // A client that stops reading cannot answer a ping, however much its kernel buffers
+    // of what is sent to it: the writer pings every send timeout and gives the session
+    // up when no pong has come for twice that (its last ping unanswered a whole send
+    // timeout). Milliseconds after `opened` of the last pong.
+    let opened = std::time::Instant::now();
+    let answered = Arc::new(AtomicU64::new(0));
+    let pong = Arc::clone(&answered);
+    let send_timeout = service.limits.send_timeout;
     let inbound = stream
         // A close frame ends the session's input, as the end of a gRPC stream does: the
         // driver takes it as the end of audio (though the frames still owed can no longer
         // reach a client that has closed).
         .take_while(|m| std::future::ready(!matches!(m, Ok(Message::Close(_)))))
+        .inspect(move |m| {
+            if let Ok(Message::Pong(_)) = m {
+                pong.store(millis(opened.elapsed()), Ordering::Relaxed);
+            }
+        })
         .map(move |m| match m {
             Ok(msg) => decode(msg, &flag),
             Err(e) => {
@@ -298,7 +316,29 @@ pub async fn serve_socket(
     let writer = async move {
         // A session ended by the drain closes with 1001 ("going away"), after its error.
         let mut drained = false;
-        while let Some(msg) = rx.recv().await {
+        let mut ping =
+            tokio::time::interval_at(tokio::time::Instant::now() + send_timeout, send_timeout);
+        ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            let msg = tokio::select! {
+                m = rx.recv() => match m {
+                    Some(m) => m,
+                    None => break,
+                },
+                _ = ping.tick() => {
+                    let last = Duration::from_millis(answered.load(Ordering::Relaxed));
+                    if opened.elapsed().saturating_sub(last) > 2 * send_timeout {
+                        // Not reading: dropping the receiver ends the session as a
+                        // client that is gone, and frees its place.
+                        tracing::info!(send_timeout_secs = send_timeout.as_secs_f64(), "WebSocket client answers no ping: it is not reading; session closed");
+                        return;
+                    }
+                    if sink.send(Message::Ping(Default::default())).await.is_err() {
+                        return;
+                    }
+                    continue;
+                }
+            };
             if let Ok(ServerMessage::Ended(e)) = &msg {
                 drained = e.reason == session::EndReason::Draining;
             }

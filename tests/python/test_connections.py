@@ -89,6 +89,7 @@ def test_a_websocket_client_that_never_reads_frees_its_place_within_the_send_tim
         stop_server(proc)
     print(f"a non-reading WebSocket client's place was free again after {freed} s (send timeout {send_timeout} s)")
     assert freed is not None, "the non-reading client held its place for a minute"
-    # Its frames fill the 64-kiB send buffer and the client's receive buffer (seconds of
-    # JSON frames), then the session's queue, then the send timeout runs.
-    assert freed < send_timeout + 15, freed
+    # The server pings every send timeout and gives up when none is answered for twice
+    # that; waiting for its frames to fill the buffers took 12 s here, and longer the
+    # smaller the frames, since the client's kernel grows its receive buffer as they come.
+    assert freed < 2 * send_timeout + 3, freed

@@ -307,16 +307,41 @@ pub fn window_only_model(dir: &Path) -> anyhow::Result<PathBuf> {
 /// The default model's graphs under another name with a look-ahead of `samples` in its
 /// manifest: the serving side of a look-ahead, tested apart from any trained weights.
 pub fn look_ahead_model(dir: &Path, samples: u64) -> anyhow::Result<PathBuf> {
+    edited_model(dir, "look-ahead-test", |m| {
+        m["look_ahead_samples"] = samples.into()
+    })
+}
+
+/// The default model's graphs with per-session normalisation (MODELS.md,
+/// "Normalisation"): a flat prior and a short prior weight, so the running mean moves
+/// the columns far within a few seconds of speech, and reaches its `max_columns` step.
+pub fn normalised_model(dir: &Path) -> anyhow::Result<PathBuf> {
+    edited_model(dir, "normalised-test", |m| {
+        m["features"]["normalisation"] = serde_json::json!({
+            "prior_db": vec![-10.0; 128],
+            "gate_db": -35.0,
+            "prior_columns": 20.0,
+            "max_columns": 60.0,
+        })
+    })
+}
+
+/// A copy of the default model named `name` under `dir`, its manifest changed by `edit`.
+fn edited_model(
+    dir: &Path,
+    name: &str,
+    edit: impl FnOnce(&mut serde_json::Value),
+) -> anyhow::Result<PathBuf> {
     let src = default_model_dir();
-    let dst = dir.join("look-ahead-test");
+    let dst = dir.join(name);
     std::fs::create_dir_all(&dst)?;
     for g in ["column.onnx", "frame.onnx", "window.onnx"] {
         std::fs::copy(src.join(g), dst.join(g))?;
     }
     let mut m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(src.join("manifest.json"))?)?;
-    m["name"] = "look-ahead-test".into();
-    m["look_ahead_samples"] = samples.into();
+    m["name"] = name.into();
+    edit(&mut m);
     std::fs::write(dst.join("manifest.json"), serde_json::to_string_pretty(&m)?)?;
     Ok(dst)
 }

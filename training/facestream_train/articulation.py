@@ -252,11 +252,11 @@ def audio_sets(folder: Path, cache: Path, progress=print) -> dict[str, list[dict
     return {"yours": items}
 
 
-def torch_predictor(net, look_ahead_samples: int = 0) -> Predictor:
+def torch_predictor(net, look_ahead_samples: int = 0, cfg: features.FeatureConfig = features.DEFAULT) -> Predictor:
     import torch
 
     def predict(audio: np.ndarray, frames: int) -> np.ndarray:
-        cols, index = features.utterance_columns(audio, FPS, frames, look_ahead_samples=look_ahead_samples)
+        cols, index = features.utterance_columns(audio, FPS, frames, cfg, look_ahead_samples=look_ahead_samples)
         with torch.no_grad():
             c = torch.from_numpy(np.ascontiguousarray(cols.T[None, None]))
             _, expr = net.sequence(c, torch.from_numpy(index[None]))
@@ -264,13 +264,14 @@ def torch_predictor(net, look_ahead_samples: int = 0) -> Predictor:
     return predict
 
 
-def saturated_fraction(net, items: list[dict], look_ahead_samples: int = 0) -> float:
+def saturated_fraction(net, items: list[dict], look_ahead_samples: int = 0,
+                       cfg: features.FeatureConfig = features.DEFAULT) -> float:
     """Share of Dense1's units whose pre-activation is beyond |x| = 2 (tanh 0.96) over
     `items`: where it is high, the gradient to the convolutions has vanished."""
     import torch
     net.frame.preactivations = []
     try:
-        predict = torch_predictor(net, look_ahead_samples)
+        predict = torch_predictor(net, look_ahead_samples, cfg)
         fractions = []
         for it in items:
             net.frame.preactivations.clear()
@@ -288,6 +289,7 @@ def onnx_predictor(folder: Path) -> tuple[Predictor, dict]:
 
     manifest = json.loads((folder / "manifest.json").read_text())
     look = int(manifest.get("look_ahead_samples", 0))
+    cfg = features.FeatureConfig.from_manifest(manifest["features"])
     graphs = manifest["graphs"]
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
@@ -296,7 +298,7 @@ def onnx_predictor(folder: Path) -> tuple[Predictor, dict]:
     state_size = manifest["state_size"]
 
     def predict(audio: np.ndarray, frames: int) -> np.ndarray:
-        cols, index = features.utterance_columns(audio, FPS, frames, look_ahead_samples=look)
+        cols, index = features.utterance_columns(audio, FPS, frames, cfg, look_ahead_samples=look)
         out = np.zeros((frames, len(manifest["outputs"]["expression"]["channels"])), np.float32)
         state = np.zeros((1, state_size), np.float32)
         if "column" in sess:

@@ -67,9 +67,9 @@ def loss_description(velocity_weight: float, smooth, sigma: float | None, mouth_
 def articulation_logger(sets, look_ahead_samples: int):
     """An `on_epoch` callback: the articulation of the epoch's model, logged and kept in
     the run's history."""
-    def on_epoch(net):
-        res = articulation.evaluate(articulation.torch_predictor(net, look_ahead_samples), sets)
-        res["dense1_saturated"] = articulation.saturated_fraction(net, sets["real"][:20], look_ahead_samples)
+    def on_epoch(net, cfg=features.DEFAULT):
+        res = articulation.evaluate(articulation.torch_predictor(net, look_ahead_samples, cfg), sets)
+        res["dense1_saturated"] = articulation.saturated_fraction(net, sets["real"][:20], look_ahead_samples, cfg)
         log(f"Dense1 saturated: {res['dense1_saturated']:.2f}; articulation: " + "; ".join(f"{k} closure {v['closure_fraction']:.2f} jaw {v['jaw_fraction']:.2f} "
                                          f"rounding {v['rounding_fraction']:.2f} jitter {v['jitter_ratio']:.2f}"
                                          for k, v in res.items() if isinstance(v, dict))
@@ -118,7 +118,7 @@ def pipeline(args) -> int:
         run = train(arch, cdir, work / "runs" / run_name, epochs=epochs[arch], seed=args.seed, velocity_weight=velocity[arch],
                     max_utterances=args.max_utterances, max_minutes=minutes[arch], mouth_weight=args.mouth_weight,
                     look_ahead_samples=la, expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
-                    on_epoch=on_epoch, progress=log)
+                    normalise=args.normalise, on_epoch=on_epoch, progress=log)
         run["stage1"] = run["state"]
         if arch in smooth_archs and la == 0:
             stage1[arch] = run["net"]
@@ -129,15 +129,17 @@ def pipeline(args) -> int:
                          lr=args.smooth_lr, dropout=0.0, velocity_weight=0.0, smooth_weight=args.smooth_weight,
                          smooth_where=args.smooth_where, init=work / "runs" / arch, mouth_weight=args.mouth_weight,
                          expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
-                         max_utterances=args.max_utterances, on_epoch=on_epoch, progress=log)
+                         max_utterances=args.max_utterances, normalise=args.normalise, on_epoch=on_epoch, progress=log)
             run = {**run2, "stage1": run["state"]}
         key = arch if la == 0 else f"{arch}-la"
         nets[key], runs[key] = run["net"], {**run, "look_ahead": la, "name": name, "arch": arch}
+        cfg = run["features"]
     log("evaluating")
     plain = {k: v for k, v in nets.items() if not k.endswith("-la")}
-    test = evaluate.evaluate(plain, cdir, "test")
-    trainerr = evaluate.evaluate(plain, cdir, "train", most=TRAIN_ERROR_UTTERANCES)
-    test1 = evaluate.evaluate(stage1, cdir, "test") if stage1 else None
+    # Every run of one pipeline has the same features (the same training utterances' prior).
+    test = evaluate.evaluate(plain, cdir, "test", cfg=cfg)
+    trainerr = evaluate.evaluate(plain, cdir, "train", most=TRAIN_ERROR_UTTERANCES, cfg=cfg)
+    test1 = evaluate.evaluate(stage1, cdir, "test", cfg=cfg) if stage1 else None
     table = evaluate.tables(test, trainerr, test1)
     audio_min = sum(r["seconds"] for r in records if r["split"] == "train") / 60
     arts = {}
@@ -148,7 +150,7 @@ def pipeline(args) -> int:
         out = (Path(args.models_out) / name) if shipped else (work / "export" / name)
         if out.exists():
             shutil.rmtree(out)
-        held = test.get(key) or evaluate.evaluate({key: net}, cdir, "test", look_ahead_samples=la)[key]
+        held = test.get(key) or evaluate.evaluate({key: net}, cdir, "test", look_ahead_samples=la, cfg=cfg)[key]
         extra = {
             "look_ahead_samples": la,
             "training": {
@@ -174,7 +176,7 @@ def pipeline(args) -> int:
                            **({"held_out_stage1": {k: test1[arch][k] for k in ("expression_mse", "rotation_mse", "jitter", "excess_jitter")}}
                               if test1 and arch in test1 and la == 0 else {})},
         }
-        export.export(net, out, name, extra)
+        export.export(net, out, name, extra, runs[key]["features"])
         parity = export.check(net, out)
         manifest = json.loads((out / "manifest.json").read_text())
         manifest["evaluation"]["parity"] = parity
@@ -295,7 +297,8 @@ def train_cmd(args) -> int:
           velocity_weight=args.velocity_weight, dropout=args.dropout, mouth_weight=args.mouth_weight,
           look_ahead_samples=look, max_minutes=args.minutes, on_epoch=on_epoch, progress=log,
           expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
-          smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None)
+          smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None,
+          normalise=args.normalise)
     return 0
 
 
@@ -378,6 +381,11 @@ def main(argv=None) -> int:
                     help="mse: squared error (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pt.add_argument("--synthetic-only", action="store_true", help="train without the real prompts")
     pt.add_argument("--init", help="start from this run folder's weights")
+    for q in (pp, pt):
+        q.add_argument("--normalise", action="store_true",
+                       help="per-session normalisation of the log spectrum: a causal running mean of each bin over "
+                            "the session's speech, moved onto the training set's mean (features.Normalisation); "
+                            "the manifest carries it and the server applies it")
     pf = sub.add_parser("fit-probe", help="can the network fit a few training utterances' articulation at all?")
     pf.add_argument("--work", default="training/work")
     pf.add_argument("--utterances", type=int, default=8)

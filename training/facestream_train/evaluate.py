@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from . import corpus as corpus_mod
+from . import features
 from .teacher import EMOTIONS
 from .train import collate, prepare
 
@@ -30,14 +31,15 @@ def predict(net, items):
     return out
 
 
-def evaluate(nets: dict, corpus, split: str = "test", look_ahead_samples: int = 0, most: int | None = None) -> dict:
+def evaluate(nets: dict, corpus, split: str = "test", look_ahead_samples: int = 0, most: int | None = None,
+             cfg: features.FeatureConfig = features.DEFAULT) -> dict:
     """`most`: at most this many utterances, spread evenly over the split (the training
     split is large, and its error is a check on fitting, not a result)."""
     _, records = corpus_mod.load(corpus)
     recs = [r for r in records if r["split"] == split]
     if most is not None and len(recs) > most:
         recs = [recs[i] for i in np.linspace(0, len(recs) - 1, most).astype(int)]
-    items = prepare(corpus, recs, look_ahead_samples)
+    items = prepare(corpus, recs, look_ahead_samples, cfg)
     result = {}
     teacher_jitter = float(np.mean([np.abs(np.diff(it["targets"][:, 3:], axis=0)).mean() for it in items]))
     for arch, net in nets.items():

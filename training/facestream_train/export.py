@@ -49,8 +49,10 @@ def io_names(arch: str) -> dict:
     }
 
 
-def export(net: FaceNet, out_dir: Path, name: str, extra: dict | None = None) -> dict:
-    """Write the three graphs and the manifest; returns the manifest."""
+def export(net: FaceNet, out_dir: Path, name: str, extra: dict | None = None,
+           cfg: features.FeatureConfig = features.DEFAULT) -> dict:
+    """Write the three graphs and the manifest (with the features `net` trained on);
+    returns the manifest."""
     net = net.eval()
     out_dir.mkdir(parents=True, exist_ok=True)
     arch, s = net.arch, state_size(net.arch)
@@ -75,7 +77,7 @@ def export(net: FaceNet, out_dir: Path, name: str, extra: dict | None = None) ->
         "name": name,
         "architecture": arch,
         "paper": "Pham, Wang, Pavlovic 2018, End-to-end learning for 3D facial animation from speech",
-        "features": features.DEFAULT.to_manifest(),
+        "features": cfg.to_manifest(),
         "state_size": s,
         "look_ahead_samples": 0,
         "outputs": {

@@ -7,7 +7,7 @@ and the test vectors the Rust server is checked against.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, asdict
+from dataclasses import dataclass, asdict, field
 
 import numpy as np
 
@@ -16,6 +16,31 @@ HOP = 128
 FFT_SIZE = 256
 BINS = 128
 WINDOW_COLUMNS = 32
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """A causal running mean of each bin's dB over the session's speech, moved onto the
+    training corpus's mean (`prior_db`): column `c` is scaled from
+    `d[c] - m[c] + prior_db`, where `m` starts at `prior_db` and, for each column whose
+    energy `10 log10(mean(|X|^2) + power_floor)` is above `gate_db`, moves towards `d`
+    by `1 / min(prior_columns + n, max_columns)` (`n`: such columns so far, this one
+    included). A new voice, microphone or room shifts every column of a session by its
+    own long-term spectrum; this takes that shift away as the session goes, as
+    speaker-independent speech models do, and silence neither updates it nor is moved
+    far from silence. It needs nothing after column `c`, so the face stays causal.
+    """
+
+    prior_db: tuple[float, ...]
+    gate_db: float = -35.0
+    prior_columns: float = 345.0
+    max_columns: float = 3445.0
+
+    def __post_init__(self):
+        if len(self.prior_db) != BINS:
+            raise ValueError(f"normalisation.prior_db has {len(self.prior_db)} values, not {BINS}")
+        if not (1.0 <= self.prior_columns <= self.max_columns):
+            raise ValueError("normalisation: need 1 <= prior_columns <= max_columns")
 
 
 @dataclass(frozen=True)
@@ -32,9 +57,28 @@ class FeatureConfig:
     power_floor: float = 1e-10
     db_min: float = -60.0
     db_max: float = 40.0
+    # None: every column is scaled from its own dB alone (the models before it).
+    normalisation: Normalisation | None = None
 
     def to_manifest(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if self.normalisation is None:
+            del d["normalisation"]
+        else:
+            d["normalisation"]["prior_db"] = [round(v, 3) for v in self.normalisation.prior_db]
+        return d
+
+    @staticmethod
+    def from_manifest(d: dict) -> "FeatureConfig":
+        d = dict(d)
+        norm = d.pop("normalisation", None)
+        if norm is not None:
+            norm = Normalisation(**{**norm, "prior_db": tuple(float(v) for v in norm["prior_db"])})
+        return FeatureConfig(**d, normalisation=norm)
+
+    def with_normalisation(self, norm: "Normalisation | None") -> "FeatureConfig":
+        from dataclasses import replace
+        return replace(self, normalisation=norm)
 
 
 DEFAULT = FeatureConfig()
@@ -56,16 +100,51 @@ def frame_count(input_samples: int, input_rate: int, fps: float) -> int:
     return max(0, math.ceil(input_samples * fps / input_rate - 1e-9))
 
 
-def scale_power(power: np.ndarray, cfg: FeatureConfig = DEFAULT) -> np.ndarray:
-    db = 10.0 * np.log10(power + cfg.power_floor)
+def scale_db(db: np.ndarray, cfg: FeatureConfig = DEFAULT) -> np.ndarray:
     return np.clip((db - cfg.db_min) / (cfg.db_max - cfg.db_min), 0.0, 1.0)
+
+
+def scale_power(power: np.ndarray, cfg: FeatureConfig = DEFAULT) -> np.ndarray:
+    return scale_db(10.0 * np.log10(power + cfg.power_floor), cfg)
+
+
+def column_energy_db(power: np.ndarray, cfg: FeatureConfig = DEFAULT) -> np.ndarray:
+    """[C]: each column's energy in dB, the normalisation's speech gate."""
+    return 10.0 * np.log10(power.mean(axis=-1) + cfg.power_floor)
+
+
+def normalise_db(db: np.ndarray, energy_db: np.ndarray, norm: Normalisation) -> np.ndarray:
+    """`db` [C,128] of a session's columns in order from its start, each moved by the
+    running mean of the speech columns up to and including it (`Normalisation`)."""
+    prior = np.asarray(norm.prior_db, dtype=np.float64)
+    mean = prior.copy()
+    out = np.empty_like(db)
+    n = 0
+    for c in range(len(db)):
+        if energy_db[c] > norm.gate_db:
+            n += 1
+            mean += (db[c] - mean) / min(norm.prior_columns + n, norm.max_columns)
+        out[c] = db[c] - mean + prior
+    return out
 
 
 def columns(signal: np.ndarray, first: int, last: int, cfg: FeatureConfig = DEFAULT) -> np.ndarray:
     """Scaled columns first..=last as [last-first+1, 128] float32.
 
     Column c covers samples [128c - 256, 128c); samples outside the signal are silence.
+    With a normalisation, `first` must be at or before column 1 (the session's first
+    column holding a sample): the running mean starts there.
     """
+    if cfg.normalisation is not None and first > 1:
+        raise ValueError(f"a normalised column stream starts at or before column 1, not {first}")
+    db, energy = column_db(signal, first, last, cfg)
+    if cfg.normalisation is not None:
+        db = normalise_db(db, energy, cfg.normalisation)
+    return scale_db(db, cfg).astype(np.float32)
+
+
+def column_db(signal: np.ndarray, first: int, last: int, cfg: FeatureConfig = DEFAULT) -> tuple[np.ndarray, np.ndarray]:
+    """(dB [C,128], energy dB [C]) of columns first..=last, unscaled."""
     signal = np.asarray(signal, dtype=np.float64)
     count = last - first + 1
     start = cfg.hop * first - cfg.fft_size
@@ -78,7 +157,21 @@ def columns(signal: np.ndarray, first: int, last: int, cfg: FeatureConfig = DEFA
     frames = padded[idx] * hann_periodic(cfg.fft_size)[None, :]
     spectrum = np.fft.rfft(frames, axis=1)[:, : cfg.bins]
     power = spectrum.real**2 + spectrum.imag**2
-    return scale_power(power, cfg).astype(np.float32)
+    return 10.0 * np.log10(power + cfg.power_floor), column_energy_db(power, cfg)
+
+
+def speech_mean_db(signals, cfg: FeatureConfig = DEFAULT, gate_db: float = -35.0) -> tuple[float, ...]:
+    """Each bin's mean dB over the columns of `signals` whose energy is above `gate_db`:
+    the prior a `Normalisation` moves every session onto."""
+    total, count = np.zeros(cfg.bins), 0
+    for x in signals:
+        db, energy = column_db(x, 1, len(x) // cfg.hop, cfg)
+        speech = energy > gate_db
+        total += db[speech].sum(axis=0)
+        count += int(speech.sum())
+    if count == 0:
+        raise ValueError("no column of the signals is above the speech gate")
+    return tuple(float(v) for v in total / count)
 
 
 # The most look-ahead a model may declare (MODELS.md: at most 100 ms), in 44.1 kHz samples.

@@ -41,11 +41,12 @@ from . import features
 from .model import FaceNet
 
 
-def prepare(corpus: Path, records: list[dict], look_ahead_samples: int = 0) -> list[dict]:
+def prepare(corpus: Path, records: list[dict], look_ahead_samples: int = 0,
+            cfg: features.FeatureConfig = features.DEFAULT) -> list[dict]:
     items = []
     for r in records:
         audio, targets = corpus_mod.load_utterance(corpus, r["id"])
-        cols, index = features.utterance_columns(audio, corpus_mod.FPS, len(targets),
+        cols, index = features.utterance_columns(audio, corpus_mod.FPS, len(targets), cfg,
                                                  look_ahead_samples=look_ahead_samples)
         items.append({"id": r["id"], "actor": r["actor"], "emotion": r["emotion"], "cols": cols,
                       "index": index, "targets": targets})
@@ -220,16 +221,30 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
           smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
-          saturation_weight: float = 0.0, on_epoch=None, progress=print) -> dict:
+          saturation_weight: float = 0.0, normalise: bool = False, on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
-    `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer)."""
+    `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer).
+    `normalise`: features with a `features.Normalisation` whose prior is the training
+    utterances' mean speech spectrum (kept in the checkpoint, so a resumed run and its
+    export use the same one). `on_epoch(net, cfg)` gets the features it trained on."""
     if smooth_where not in ("steady", "everywhere"):
         raise ValueError(f"smooth_where must be 'steady' or 'everywhere', not {smooth_where!r}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     index, records = corpus_mod.load(corpus)
     train_recs = [r for r in records if r["split"] == "train"][: max_utterances or None]
-    items = prepare(corpus, train_recs, look_ahead_samples)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    cfg = features.DEFAULT
+    if normalise:
+        saved_cfg = torch.load(ckpt, weights_only=False)["state"].get("features") if ckpt.exists() else None
+        if saved_cfg is None or saved_cfg.get("normalisation") is None:
+            progress(f"train {arch} ({out.name}): the speech mean of {len(train_recs)} training utterances")
+            prior = features.speech_mean_db(corpus_mod.load_utterance(corpus, r["id"])[0] for r in train_recs)
+            cfg = cfg.with_normalisation(features.Normalisation(prior_db=prior))
+        else:
+            cfg = features.FeatureConfig.from_manifest(saved_cfg)
+    items = prepare(corpus, train_recs, look_ahead_samples, cfg)
     frames_total = sum(len(it["targets"]) for it in items)
     net = FaceNet(arch, dropout=dropout)
     if init is not None:
@@ -237,14 +252,14 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     else:
         init_heads(net, items)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.pt"
     recipe = {"velocity_weight": velocity_weight, "smooth_weight": smooth_weight,
               "smooth_where": smooth_where if smooth_weight > 0 else None, "dropout": dropout,
               "mouth_weight": mouth_weight, "look_ahead_samples": look_ahead_samples,
               "expression_loss": expression_loss, "saturation_weight": saturation_weight}
+    if normalise:
+        recipe["normalise"] = True
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
-    state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe}
+    state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():
         saved = torch.load(ckpt, weights_only=False)
         had = saved["state"].get("recipe")
@@ -253,7 +268,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
                              "delete that run or train into another folder")
         net.load_state_dict(saved["model"])
         opt.load_state_dict(saved["opt"])
-        state = {**saved["state"], "recipe": recipe}
+        state = {**saved["state"], "recipe": recipe, "features": cfg.to_manifest()}
         progress(f"train {arch} ({out.name}): resuming after epoch {state['epoch']}")
     sigma = None
     if smooth_weight > 0 and smooth_where == "steady":
@@ -291,11 +306,12 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         state["history"].append({"epoch": epoch + 1, "loss": total / max(count, 1), "seconds": dt})
         if on_epoch is not None:
             net.eval()
-            state["history"][-1].update(on_epoch(net))
+            state["history"][-1].update(on_epoch(net, cfg))
         torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
         progress(f"train {arch} ({out.name}): epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} ({dt:.0f} s)")
     (out / "history.json").write_text(json.dumps(state, indent=1))
-    return {"net": net.eval(), "state": state, "train_frames": frames_total, "train_utterances": len(items)}
+    return {"net": net.eval(), "state": state, "train_frames": frames_total, "train_utterances": len(items),
+            "features": cfg}
 
 
 def load_trained(arch: str, out: Path) -> FaceNet:

@@ -35,6 +35,7 @@ def make(model_dir: Path, speech: np.ndarray | None, fps: float = 30.0, seed: in
 
     manifest = json.loads((model_dir / "manifest.json").read_text())
     s = manifest["state_size"]
+    cfg = features.FeatureConfig.from_manifest(manifest["features"])
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     win = ort.InferenceSession(str(model_dir / "window.onnx"), opts, providers=["CPUExecutionProvider"])
@@ -42,7 +43,7 @@ def make(model_dir: Path, speech: np.ndarray | None, fps: float = 30.0, seed: in
     for name, pcm in signals(np.random.default_rng(seed), speech).items():
         x = pcm.astype(np.float64) / 32768.0
         frames = features.frame_count(len(x), features.SAMPLE_RATE, fps)
-        windows = features.frame_windows(x.astype(np.float32), fps, frames,
+        windows = features.frame_windows(x.astype(np.float32), fps, frames, cfg,
                                          look_ahead_samples=int(manifest.get("look_ahead_samples", 0)))
         state = np.zeros((1, s), np.float32)
         outs = []
@@ -54,7 +55,7 @@ def make(model_dir: Path, speech: np.ndarray | None, fps: float = 30.0, seed: in
             if s:
                 state = r[2]
             outs.append({"rotation": r[0][0].tolist(), "expression": r[1][0].tolist()})
-        cols = features.columns(x, 1, columns_kept)
+        cols = features.columns(x, 1, columns_kept, cfg)
         result["signals"].append({
             "name": name,
             "samples_s16": pcm.tolist(),

@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from facestream_train import features as F
 
@@ -49,3 +50,33 @@ def test_windows_are_the_columns_transposed():
     end = F.frame_window_end(7, 30) // 128
     np.testing.assert_allclose(win[7, 0, :, -1], F.columns(x, end, end)[0], atol=1e-6)
     assert math.isclose(win[0].max(), 0.0)
+
+
+def _normalised(signal, shift_db=0.0, **kw):
+    prior = tuple(v + shift_db for v in F.speech_mean_db([signal]))
+    return F.DEFAULT.with_normalisation(F.Normalisation(prior_db=prior, **kw))
+
+
+def test_normalisation_is_causal_and_moves_a_voice_onto_the_prior():
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal(44100) * 0.05
+    cfg = _normalised(x, prior_columns=20.0, max_columns=60.0)
+    full = F.columns(x, 1, 300, cfg)
+    # No column depends on audio after it.
+    assert np.array_equal(full[:150], F.columns(x[: 128 * 150], 1, 150, cfg))
+    # The same voice 12 dB louder is moved back onto the prior as the session goes.
+    loud = F.columns(x * 4, 1, 300, cfg)
+    plain_loud = F.columns(x * 4, 1, 300)
+    assert abs(plain_loud[250:].mean() - full[250:].mean()) > 0.1
+    assert abs(loud[250:].mean() - full[250:].mean()) < 0.01
+
+
+def test_normalisation_leaves_silence_alone_and_round_trips_through_the_manifest():
+    cfg = _normalised(np.random.default_rng(2).standard_normal(22050) * 0.1, shift_db=-6.0)
+    silence = np.zeros(44100)
+    assert np.all(F.columns(silence, -31, 200, cfg) == 0.0)
+    assert F.FeatureConfig.from_manifest(cfg.to_manifest()).normalisation.gate_db == cfg.normalisation.gate_db
+    assert "normalisation" not in F.DEFAULT.to_manifest()
+    assert F.FeatureConfig.from_manifest(F.DEFAULT.to_manifest()) == F.DEFAULT
+    with pytest.raises(ValueError, match="starts at or before column 1"):
+        F.columns(silence, 5, 10, cfg)

@@ -48,6 +48,32 @@ def test_small_pipeline_end_to_end(tmp_path):
     assert real["train_utterances"] > 0 and real["held_out_utterances"] > 0
 
 
+def test_a_normalised_pipeline_ships_its_prior_and_the_vectors_made_with_it(tmp_path):
+    """--normalise: the prior reaches the manifest, the vectors are the normalised columns,
+    and the parity checks hold."""
+    from facestream_train import features
+    rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--models-out", str(tmp_path / "models"),
+                   "--small", "--no-librispeech", "--archs", "gru", "--look-ahead-samples", "0",
+                   "--epochs", "1", "--threads", "2", "--normalise"])
+    assert rc == 0
+    m = json.loads((tmp_path / "models" / "default" / "manifest.json").read_text())
+    cfg = features.FeatureConfig.from_manifest(m["features"])
+    assert cfg.normalisation is not None and len(cfg.normalisation.prior_db) == 128
+    ckpt = train.torch.load(tmp_path / "work" / "runs" / "gru" / "checkpoint.pt", weights_only=False)
+    assert ckpt["state"]["features"] == m["features"] and ckpt["state"]["recipe"]["normalise"]
+    parity = m["evaluation"]["parity"]
+    assert parity["split_vs_window_max_abs"] <= 1e-5 and parity["onnxruntime_vs_torch_max_abs"] <= 1e-4
+    v = json.loads((tmp_path / "models" / "default" / "test_vectors.json").read_text())
+    moved = 0.0
+    for s in v["signals"]:
+        x = np.asarray(s["samples_s16"], np.float64) / 32768.0
+        got = np.asarray(s["columns"]["values"])
+        assert np.allclose(got, features.columns(x, 1, len(got), cfg), atol=1e-6)
+        moved = max(moved, np.abs(got - features.columns(x, 1, len(got))).max())
+    # The chirp and the noise bursts are speech to the gate: the normalisation moves them.
+    assert moved > 1e-2
+
+
 def fake_ravdess(tmp_path):
     """A RAVDESS-layout folder of 4 noise utterances with random targets, converted."""
     root = tmp_path / "ravdess"

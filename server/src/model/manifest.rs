@@ -66,6 +66,18 @@ pub struct FeatureSpec {
     pub power_floor: f32,
     pub db_min: f32,
     pub db_max: f32,
+    /// Per-session normalisation of the log spectrum (MODELS.md, "Normalisation"); absent
+    /// in models trained without it.
+    #[serde(default)]
+    pub normalisation: Option<NormalisationSpec>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct NormalisationSpec {
+    pub prior_db: Vec<f32>,
+    pub gate_db: f32,
+    pub prior_columns: f64,
+    pub max_columns: f64,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -150,6 +162,25 @@ impl Manifest {
         let above = |a: f32, b: f32| a.partial_cmp(&b) == Some(std::cmp::Ordering::Greater);
         if !above(f.db_max, f.db_min) || !above(f.power_floor, 0.0) {
             return bad("features need db_max > db_min and power_floor > 0".into());
+        }
+        if let Some(n) = &f.normalisation {
+            if n.prior_db.len() != dsp::BINS
+                || !n.prior_db.iter().all(|v| v.is_finite())
+                || !n.gate_db.is_finite()
+            {
+                return bad(format!(
+                    "features.normalisation needs {} finite prior_db values and a finite gate_db",
+                    dsp::BINS
+                ));
+            }
+            if !(n.prior_columns >= 1.0
+                && n.max_columns.is_finite()
+                && n.prior_columns <= n.max_columns)
+            {
+                return bad(
+                    "features.normalisation needs 1 <= prior_columns <= max_columns".into(),
+                );
+            }
         }
         if !self.look_ahead_samples.is_multiple_of(dsp::HOP as u64)
             || self.look_ahead_samples > dsp::MAX_LOOK_AHEAD_SAMPLES
@@ -236,6 +267,18 @@ impl Manifest {
             db_max: self.features.db_max,
         }
     }
+
+    pub fn normalisation(&self) -> Option<dsp::stft::Normalisation> {
+        self.features
+            .normalisation
+            .as_ref()
+            .map(|n| dsp::stft::Normalisation {
+                prior_db: n.prior_db.clone(),
+                gate_db: n.gate_db,
+                prior_columns: n.prior_columns,
+                max_columns: n.max_columns,
+            })
+    }
 }
 
 #[cfg(test)]
@@ -257,6 +300,34 @@ mod tests {
         edit(&mut m);
         std::fs::write(dst.join("manifest.json"), m.to_string()).unwrap();
         dst
+    }
+
+    #[test]
+    fn a_normalisation_needs_a_finite_prior_for_every_bin_and_an_ordered_weight() {
+        let norm = |prior: serde_json::Value, prior_columns: f64| {
+            serde_json::json!({"prior_db": prior, "gate_db": -35.0,
+                               "prior_columns": prior_columns, "max_columns": 100.0})
+        };
+        for (case, value, ok) in [
+            ("good", norm(vec![-20.0; 128].into(), 10.0), true),
+            ("short", norm(vec![-20.0; 3].into(), 10.0), false),
+            ("unordered", norm(vec![-20.0; 128].into(), 200.0), false),
+            ("zero", norm(vec![-20.0; 128].into(), 0.0), false),
+        ] {
+            let dir = folder_with(&format!("norm-{case}"), |m| {
+                m["features"]["normalisation"] = value
+            });
+            let result = Manifest::read(&dir);
+            std::fs::remove_dir_all(&dir).unwrap();
+            match (result, ok) {
+                (Ok(m), true) => assert_eq!(m.normalisation().unwrap().prior_db.len(), 128),
+                (Err(e), false) => assert!(
+                    e.to_string().contains("features.normalisation needs"),
+                    "{case}: unclear refusal: {e}"
+                ),
+                (r, _) => panic!("{case}: expected ok={ok}, got {r:?}"),
+            }
+        }
     }
 
     #[test]

@@ -296,7 +296,7 @@ impl Model {
             channels: manifest.outputs.expression.channels.clone().into(),
             arkit52,
             state_size: manifest.state_size,
-            stft: StftPlan::new(manifest.scaling()),
+            stft: StftPlan::new(manifest.scaling(), manifest.normalisation()),
             silent_column,
             runtime,
             manifest,

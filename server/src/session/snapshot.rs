@@ -60,6 +60,14 @@ impl Session {
         w.i64(base);
         w.i64(next);
         w.f32s(signal);
+        // Only a normalising model's streams have a running mean: the bodies of the others
+        // are as they were before normalisation existed.
+        if let Some(m) = self.columns.running_mean() {
+            w.u64(m.speech_columns);
+            for &v in &m.mean {
+                w.f64(v);
+            }
+        }
         match &self.step {
             None => w.u8(0),
             Some(step) => {
@@ -163,8 +171,23 @@ impl Session {
             .restore(sample_rate, state)
             .map_err(bad)?;
         let (base, next) = (r.i64()?, r.i64()?);
-        session.columns = ColumnStream::from_parts(Arc::clone(&model.stft), base, next, r.f32s()?)
-            .map_err(bad)?;
+        let signal = r.f32s()?;
+        let mean = match model.stft.normalisation() {
+            None => None,
+            Some(norm) => {
+                let speech_columns = r.u64()?;
+                let mean = (0..norm.prior_db.len())
+                    .map(|_| r.f64())
+                    .collect::<Result<Vec<_>, _>>()?;
+                Some(dsp::stft::RunningMean {
+                    mean,
+                    speech_columns,
+                })
+            }
+        };
+        session.columns =
+            ColumnStream::from_parts(Arc::clone(&model.stft), base, next, signal, mean)
+                .map_err(bad)?;
         session.step = match r.u8()? {
             0 => None,
             1 => {

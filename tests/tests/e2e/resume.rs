@@ -91,37 +91,49 @@ fn speech(name: &str) -> Pcm {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_drained_session_resumes_from_its_snapshot_on_another_replica() {
     let pcm = speech("resume-snapshot");
-    let flags = [
-        "--resume-key",
-        KEY,
-        "--shutdown-timeout-secs",
-        "1",
-        "--drain-grace-secs",
-        "0",
-    ];
-    let b = TestServer::start(&flags).await.unwrap();
-    let expected = reference(b.grpc_target(), &pcm).await;
-    for ws in [false, true] {
-        let a = TestServer::start(&flags).await.unwrap();
-        let (at, to) = if ws {
-            (a.ws_target(), b.ws_target())
-        } else {
-            (a.grpc_target(), b.grpc_target())
-        };
-        // Half a second of frames in before the drain.
-        let (live, signal) = spawn_session(options(at, vec![to], &pcm), pcm.clone(), 15);
-        under_way(signal).await;
-        // Live sessions go on for the shutdown timeout, then get their snapshot.
-        a.stop().await.unwrap();
-        let (r, frames) = live.await.unwrap();
-        assert_eq!(r.reconnects, 1, "one move (ws {ws}): {:?}", r.error);
-        assert_continuous(
-            &r,
-            &frames,
-            &expected,
-            if ws { "websocket" } else { "grpc" },
-        );
+    let dir = tempdir("resume-snapshot-models");
+    // The default model, and one whose streams carry a running mean in their snapshot.
+    let normalised = normalised_model(&dir).unwrap();
+    let normalised = normalised.to_str().unwrap();
+    for (model, ws) in [("default", false), ("default", true), (normalised, false)] {
+        let mut flags = vec![
+            "--resume-key",
+            KEY,
+            "--shutdown-timeout-secs",
+            "1",
+            "--drain-grace-secs",
+            "0",
+        ];
+        if model != "default" {
+            flags.extend(["--models", model]);
+        }
+        drained_and_resumed(&pcm, &flags, ws).await;
     }
+}
+
+/// A session on replica a, drained mid-speech, goes on on replica b with every frame
+/// equal to an unbroken session's.
+async fn drained_and_resumed(pcm: &Pcm, flags: &[&str], ws: bool) {
+    let b = TestServer::start(flags).await.unwrap();
+    let expected = reference(b.grpc_target(), pcm).await;
+    let a = TestServer::start(flags).await.unwrap();
+    let (at, to) = if ws {
+        (a.ws_target(), b.ws_target())
+    } else {
+        (a.grpc_target(), b.grpc_target())
+    };
+    // Half a second of frames in before the drain.
+    let (live, signal) = spawn_session(options(at, vec![to], pcm), pcm.clone(), 15);
+    under_way(signal).await;
+    // Live sessions go on for the shutdown timeout, then get their snapshot.
+    a.stop().await.unwrap();
+    let (r, frames) = live.await.unwrap();
+    assert_eq!(
+        r.reconnects, 1,
+        "one move (ws {ws}, {flags:?}): {:?}",
+        r.error
+    );
+    assert_continuous(&r, &frames, &expected, &format!("ws {ws}, {flags:?}"));
     b.stop().await.unwrap();
 }
 

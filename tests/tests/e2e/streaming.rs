@@ -188,7 +188,10 @@ fn columns_match_the_training_code() {
             .iter()
             .map(|&v| f32::from(v) / 32768.0)
             .collect();
-        let mut stream = ColumnStream::new(StftPlan::new(manifest.scaling()), s.columns.first);
+        let mut stream = ColumnStream::new(
+            StftPlan::new(manifest.scaling(), manifest.normalisation()),
+            s.columns.first,
+        );
         stream.push(&samples);
         let last = s.columns.first + s.columns.values.len() as i64 - 1;
         let mut out = vec![];

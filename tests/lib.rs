@@ -203,14 +203,14 @@ impl ChildServer {
 
     /// Waits (at most 10 s) until `times` lines containing `text` have been logged.
     pub async fn wait_for_logged(&self, text: &str, times: usize) {
-        let deadline = std::time::Instant::now() + Duration::from_secs(10);
-        while self.logged(text) < times {
-            assert!(
-                std::time::Instant::now() < deadline,
-                "the server did not log {text:?} {times} times within 10 s"
-            );
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        let what = format!("the server logging {text:?} {times} times");
+        poll_until(&what, Duration::from_secs(10), || async {
+            match self.logged(text) {
+                n if n >= times => Ok(()),
+                n => Err(format!("{n} times")),
+            }
+        })
+        .await
     }
 
     /// Sends a signal (`HUP`, `TERM`...) with kill(1).
@@ -465,20 +465,65 @@ pub fn metric_sum(page: &str, name: &str, labels: &[&str]) -> f64 {
 /// its metrics are the whole test process's.
 pub async fn wait_for_metric(addr: &str, name: &str, at_least: f64) {
     let addr: std::net::SocketAddr = addr.parse().expect("an address");
-    let deadline = std::time::Instant::now() + Duration::from_secs(20);
-    loop {
-        if let Ok((200, page)) = http_get(addr, "/metrics").await {
-            if metric_sum(&page, name, &[]) >= at_least {
-                return;
-            }
+    let what = format!("{name} reaching {at_least}");
+    poll_until(&what, Duration::from_secs(20), || async {
+        match http_get(addr, "/metrics").await {
+            Ok((200, page)) => match metric_sum(&page, name, &[]) {
+                v if v >= at_least => Ok(()),
+                v => Err(format!("{v}")),
+            },
+            other => Err(format!("/metrics gave {other:?}")),
         }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "{name} did not reach {at_least} within 20 s"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
+    })
+    .await
+}
+
+/// Runs `check` every 50 ms until it gives `Ok`, and returns that; fails after `within`
+/// naming `what` and the last `Err` (the state seen). The tests' one polling loop: each
+/// wait is on the event it needs, its step and bound stated here once.
+pub async fn poll_until<T, E: std::fmt::Debug, F, Fut>(
+    what: &str,
+    within: Duration,
+    mut check: F,
+) -> T
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, E>>,
+{
+    let deadline = std::time::Instant::now() + within;
+    loop {
+        match check().await {
+            Ok(v) => return v,
+            Err(last) => assert!(
+                std::time::Instant::now() < deadline,
+                "no {what} within {within:?}: last {last:?}"
+            ),
+        }
+        tokio::time::sleep(POLL_STEP).await;
     }
 }
+
+/// [`poll_until`] for a test without a runtime (child processes waited on from a thread).
+pub fn poll_until_blocking<T, E: std::fmt::Debug>(
+    what: &str,
+    within: Duration,
+    mut check: impl FnMut() -> Result<T, E>,
+) -> T {
+    let deadline = std::time::Instant::now() + within;
+    loop {
+        match check() {
+            Ok(v) => return v,
+            Err(last) => assert!(
+                std::time::Instant::now() < deadline,
+                "no {what} within {within:?}: last {last:?}"
+            ),
+        }
+        std::thread::sleep(POLL_STEP);
+    }
+}
+
+/// How often the polling waits look again.
+const POLL_STEP: Duration = Duration::from_millis(50);
 
 /// A minimal HTTP/1.1 GET over a fresh connection: (status, body).
 pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> anyhow::Result<(u16, String)> {

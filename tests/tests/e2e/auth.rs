@@ -2,7 +2,7 @@
 //! lists need a key from `--api-keys-file`; per-tenant caps; SIGHUP reloads the file
 //! without dropping sessions.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use facestream_client::audio;
 use facestream_client::session::{self, SessionOptions};
@@ -183,18 +183,16 @@ async fn sessions_and_model_lists_need_a_key_on_every_transport() {
     drop(tx);
     while held.message().await.ok().flatten().is_some() {}
     // The slot is given back when the session ends.
-    let t0 = Instant::now();
-    while session_with(&server.grpc_target(), Some("acme-key"))
-        .await
-        .error
-        .is_some()
-    {
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "acme's slot was not given back"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    poll_until("acme's slot given back", Duration::from_secs(5), || async {
+        match session_with(&server.grpc_target(), Some("acme-key"))
+            .await
+            .error
+        {
+            None => Ok(()),
+            Some(e) => Err(e),
+        }
+    })
+    .await;
     let (_, metrics) = http_get(server.http, "/metrics").await.unwrap();
     assert!(
         metrics.contains(r#"facestream_errors_total{kind="unauthenticated"}"#),
@@ -260,14 +258,13 @@ fn a_bad_key_file_stops_the_server_and_sighup_reloads_a_good_one() {
                 .unwrap()
         };
         assert!(hup(server.child.id()).success());
-        let t0 = Instant::now();
-        while session_with(&target, Some("new-key")).await.error.is_some() {
-            assert!(
-                t0.elapsed() < Duration::from_secs(10),
-                "the new key never worked"
-            );
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        poll_until("new key working", Duration::from_secs(10), || async {
+            match session_with(&target, Some("new-key")).await.error {
+                None => Ok(()),
+                Some(e) => Err(e),
+            }
+        })
+        .await;
         assert!(session_with(&target, Some("old-key"))
             .await
             .error

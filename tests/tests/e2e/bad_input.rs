@@ -427,8 +427,7 @@ async fn a_full_server_answers_resource_exhausted() {
     assert!(texts.last().unwrap().contains("RESOURCE_EXHAUSTED"));
     drop(held);
     // Places come back as soon as the held sessions' connections close.
-    let deadline = Instant::now() + Duration::from_secs(5);
-    loop {
+    let resp = poll_until("places freed", Duration::from_secs(5), || async {
         let (resp, status) = grpc_raw(
             server.grpc,
             vec![
@@ -438,19 +437,13 @@ async fn a_full_server_answers_resource_exhausted() {
         )
         .await
         .unwrap();
-        if status.is_none() {
-            assert!(matches!(
-                resp.last().unwrap().kind,
-                Some(pb::animate_response::Kind::Ended(_))
-            ));
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "places were not freed: {status:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+        status.map_or(Ok(resp), Err)
+    })
+    .await;
+    assert!(matches!(
+        resp.last().unwrap().kind,
+        Some(pb::animate_response::Kind::Ended(_))
+    ));
     server.stop().await.unwrap();
 }
 

@@ -264,18 +264,10 @@ fn sigterm_drains_and_exits_cleanly() {
     let pid = server.child.id().to_string();
     let st = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
     assert!(st.success());
-    let begin = std::time::Instant::now();
-    loop {
-        if let Some(code) = server.child.try_wait().unwrap() {
-            assert!(code.success(), "exit status after SIGTERM: {code}");
-            break;
-        }
-        assert!(
-            begin.elapsed() < Duration::from_secs(15),
-            "the server did not exit within 15 s of SIGTERM"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let code = poll_until_blocking("exit after SIGTERM", Duration::from_secs(15), || {
+        server.child.try_wait().unwrap().ok_or("running")
+    });
+    assert!(code.success(), "exit status after SIGTERM: {code}");
 }
 
 /// One second of 16 kHz s16 audio: 30 frames.
@@ -416,24 +408,21 @@ async fn readiness(server: &TestServer) -> (i32, u16, String) {
     (status, code, body)
 }
 
-/// Polls [`readiness`] (every 50 ms, at most 10 s) until `want` holds.
+/// Polls [`readiness`] (at most 10 s) until `want` holds.
 async fn readiness_until(
     server: &TestServer,
     what: &str,
     want: impl Fn(&(i32, u16, String)) -> bool,
 ) -> (i32, u16, String) {
-    let t = std::time::Instant::now();
-    loop {
+    poll_until(what, Duration::from_secs(10), || async {
         let r = readiness(server).await;
         if want(&r) {
-            return r;
+            Ok(r)
+        } else {
+            Err(r)
         }
-        assert!(
-            t.elapsed() < Duration::from_secs(10),
-            "{what}: still {r:?} after 10 s"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    })
+    .await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

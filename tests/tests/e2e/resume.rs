@@ -487,14 +487,9 @@ fn a_rolling_restart_loses_no_frame() {
     });
     let stop = |mut s: ChildServer| {
         s.signal("TERM");
-        let begin = std::time::Instant::now();
-        while s.child.try_wait().unwrap().is_none() {
-            assert!(
-                begin.elapsed() < Duration::from_secs(20),
-                "no exit after SIGTERM"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
+        poll_until_blocking("exit after SIGTERM", Duration::from_secs(20), || {
+            s.child.try_wait().unwrap().ok_or("running")
+        });
     };
     let rt = tokio::runtime::Runtime::new().unwrap();
     // A's sessions (the stream and half the load) under way: a second of frames each.

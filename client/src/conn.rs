@@ -162,6 +162,9 @@ pub enum Event {
     /// A gRPC status or a WebSocket error message / close code.
     Error {
         code: String,
+        /// The server's reason (`RESUME_TOKEN_UNKNOWN`, …; PROTOCOL.md, "Errors"): what a
+        /// client acts on. None when the error is the client's own or the transport's.
+        reason: Option<String>,
         message: String,
     },
     /// The connection ended without `Ended` or an error.
@@ -293,53 +296,96 @@ fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
 }
 
 fn from_json(text: &str) -> anyhow::Result<Event> {
-    let v: serde_json::Value =
-        serde_json::from_str(text).context("server sent text that is not JSON")?;
-    let f64_of = |k: &str| v[k].as_f64().unwrap_or_default();
-    Ok(match v["type"].as_str().unwrap_or_default() {
-        "started" => Event::Started {
-            session_id: v["session_id"].as_str().unwrap_or_default().into(),
-            model: v["model"].as_str().unwrap_or_default().into(),
-            channels: serde_json::from_value(v["channels"].clone()).unwrap_or_default(),
-            fps: f64_of("fps"),
-            look_ahead_ms: f64_of("look_ahead_ms"),
-            resampler_delay_ms: f64_of("resampler_delay_ms"),
-            resume_token: v["resume_token"].as_str().unwrap_or_default().into(),
-            next_frame: v["next_frame"].as_u64().unwrap_or_default(),
-            audio_samples: v["audio_samples"].as_u64().unwrap_or_default(),
+    use facestream_proto::ws::ServerText;
+    let msg: ServerText = serde_json::from_str(text).with_context(|| {
+        format!(
+            "server sent a text message this client cannot read: {:?}",
+            text.chars().take(200).collect::<String>()
+        )
+    })?;
+    Ok(match msg {
+        ServerText::Started(s) => Event::Started {
+            session_id: s.session_id.into_owned(),
+            model: s.model.into_owned(),
+            channels: s.channels.into_owned(),
+            fps: s.fps,
+            look_ahead_ms: s.look_ahead_ms,
+            resampler_delay_ms: s.resampler_delay_ms,
+            resume_token: s.resume_token.into_owned(),
+            next_frame: s.next_frame,
+            audio_samples: s.audio_samples,
         },
-        "snapshot" => {
+        ServerText::Snapshot(s) => {
             use base64::Engine as _;
             Event::Snapshot {
                 data: base64::engine::general_purpose::STANDARD
-                    .decode(v["data"].as_str().unwrap_or_default())
+                    .decode(s.data.as_bytes())
                     .context("snapshot data is not base64")?,
-                next_frame: v["next_frame"].as_u64().unwrap_or_default(),
-                audio_samples: v["audio_samples"].as_u64().unwrap_or_default(),
+                next_frame: s.next_frame,
+                audio_samples: s.audio_samples,
             }
         }
-        "frame" => {
-            let r = &v["rotation"];
+        ServerText::Frame(f) => {
+            let r = f.rotation;
+            let a = f.head_angles;
             Event::Frame(Frame {
-                index: v["index"].as_u64().context("frame without index")?,
-                timestamp: f64_of("timestamp"),
-                rotation: ["w", "x", "y", "z"].map(|k| r[k].as_f64().unwrap_or_default()),
-                head_angles: ["yaw", "pitch", "roll"]
-                    .map(|k| v["head_angles"][k].as_f64().unwrap_or_default()),
-                weights: serde_json::from_value(v["weights"].clone()).context("frame weights")?,
-                server_latency: f64_of("latency"),
+                index: f.index,
+                timestamp: f.timestamp,
+                rotation: [r.w, r.x, r.y, r.z],
+                head_angles: [a.yaw, a.pitch, a.roll],
+                weights: f.weights.into_owned(),
+                server_latency: f.latency,
             })
         }
-        "ended" => Event::Ended {
-            frames: v["frames"].as_u64().unwrap_or_default(),
-            audio_seconds: f64_of("audio_seconds"),
-            reason: v["reason"].as_str().unwrap_or("unspecified").into(),
+        ServerText::Ended(e) => Event::Ended {
+            frames: e.frames,
+            audio_seconds: e.audio_seconds,
+            reason: e.reason.into_owned(),
         },
-        "error" => Event::Error {
-            code: v["code"].as_str().unwrap_or_default().into(),
-            message: v["message"].as_str().unwrap_or_default().into(),
+        ServerText::Error(e) => Event::Error {
+            code: e.code.into_owned(),
+            reason: Some(e.reason.into_owned()),
+            message: e.message.into_owned(),
         },
-        other => bail!("server sent a message of unknown type {other:?}"),
+    })
+}
+
+/// The config message of a WebSocket session.
+fn ws_config(c: &ClientConfig) -> facestream_proto::ws::ClientText {
+    use base64::Engine as _;
+    let resume = c.resume.as_ref();
+    facestream_proto::ws::ClientText::Config(facestream_proto::ws::Config {
+        sample_rate: c.sample_rate,
+        encoding: Some(if c.float { "pcm_f32le" } else { "pcm_s16le" }.into()),
+        channels: c.channels,
+        fps: c.fps,
+        model: c.model.clone(),
+        rig: Some(
+            if c.arkit52 {
+                "arkit_52"
+            } else {
+                "facewarehouse_46"
+            }
+            .into(),
+        ),
+        smoothing: c.smoothing,
+        frame_encoding: Some(
+            if c.protobuf_frames {
+                "protobuf"
+            } else {
+                "json"
+            }
+            .into(),
+        ),
+        client_label: "facestream-client".into(),
+        output: None,
+        resume_token: resume.and_then(|r| r.token.clone()).unwrap_or_default(),
+        resume_snapshot: resume
+            .and_then(|r| r.snapshot.as_ref())
+            .map(|s| base64::engine::general_purpose::STANDARD.encode(s))
+            .unwrap_or_default(),
+        resume_from_frame: resume.map_or(0, |r| r.from_frame),
+        snapshot_interval_ms: c.snapshot_interval_ms,
     })
 }
 
@@ -437,6 +483,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                             drop(client);
                             let _ = ev_tx.send((Instant::now(), Event::Error {
                                 code: "DROPPED".into(),
+                                reason: None,
                                 message: "the client dropped the connection".into(),
                             })).await;
                             return;
@@ -477,35 +524,20 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                     .await
                     .with_context(|| format!("cannot connect to {target}"))?;
             let (mut sink, mut stream) = socket.split();
-            let c = config;
-            let mut cfg = serde_json::json!({
-                "type": "config", "sample_rate": c.sample_rate, "encoding": if c.float { "pcm_f32le" } else { "pcm_s16le" },
-                "channels": c.channels, "fps": c.fps, "model": c.model, "smoothing": c.smoothing,
-                "rig": if c.arkit52 { "arkit_52" } else { "facewarehouse_46" },
-                "frame_encoding": if c.protobuf_frames { "protobuf" } else { "json" }, "client_label": "facestream-client",
-            });
-            if c.snapshot_interval_ms > 0 {
-                cfg["snapshot_interval_ms"] = c.snapshot_interval_ms.into();
-            }
-            if let Some(r) = &c.resume {
-                use base64::Engine as _;
-                cfg["resume_from_frame"] = r.from_frame.into();
-                if let Some(t) = &r.token {
-                    cfg["resume_token"] = t.clone().into();
-                }
-                if let Some(s) = &r.snapshot {
-                    cfg["resume_snapshot"] =
-                        base64::engine::general_purpose::STANDARD.encode(s).into();
-                }
-            }
-            sink.send(Message::text(cfg.to_string())).await?;
+            sink.send(Message::text(serde_json::to_string(&ws_config(config))?))
+                .await?;
             let dropped = tokio_util::sync::CancellationToken::new();
             let drop_now = dropped.clone();
             let writer = tokio::spawn(async move {
                 while let Some(o) = out_rx.recv().await {
                     let msg = match o {
                         Outgoing::Audio(pcm) => Message::binary(pcm),
-                        Outgoing::End => Message::text(r#"{"type":"end"}"#),
+                        Outgoing::End => Message::text(
+                            serde_json::to_string(&facestream_proto::ws::ClientText::End(
+                                facestream_proto::ws::End {},
+                            ))
+                            .expect("end serialises"),
+                        ),
                         Outgoing::Drop => {
                             drop_now.cancel();
                             return Some(sink);
@@ -531,6 +563,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                             }
                             let _ = ev_tx.send((Instant::now(), Event::Error {
                                 code: "DROPPED".into(),
+                                reason: None,
                                 message: "the client dropped the connection".into(),
                             })).await;
                             return;
@@ -543,6 +576,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                             Ok(e) => e,
                             Err(e) => Event::Error {
                                 code: "CLIENT".into(),
+                                reason: None,
                                 message: e.to_string(),
                             },
                         },
@@ -553,6 +587,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                             },
                             Err(e) => Event::Error {
                                 code: "CLIENT".into(),
+                                reason: None,
                                 message: format!("bad protobuf frame: {e}"),
                             },
                         },
@@ -565,6 +600,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                                             now,
                                             Event::Error {
                                                 code: format!("close {code}"),
+                                                reason: None,
                                                 message: f.reason.to_string(),
                                             },
                                         ))
@@ -577,6 +613,7 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                         Err(tungstenite::Error::ConnectionClosed) => break,
                         Err(e) => Event::Error {
                             code: "TRANSPORT".into(),
+                            reason: None,
                             message: e.to_string(),
                         },
                     };
@@ -593,8 +630,13 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
 }
 
 fn status_event(status: &tonic::Status) -> Event {
+    use tonic_types::StatusExt;
     Event::Error {
         code: format!("{:?}", status.code()),
+        reason: status
+            .get_details_error_info()
+            .filter(|i| i.domain == facestream_proto::REASON_DOMAIN)
+            .map(|i| i.reason),
         message: status.message().to_owned(),
     }
 }

@@ -94,7 +94,25 @@ fn samples_needed(t: u64, rate: u32, fps: f64, look_ahead_s: f64, resampler_dela
     owed.max(window)
 }
 
-fn refused_code(code: &str) -> bool {
+/// An error as the report shows it: the code, the server's reason if it gave one, the
+/// message.
+fn error_text(code: &str, reason: Option<&str>, message: &str) -> String {
+    match reason {
+        Some(r) => format!("{code} ({r}): {message}"),
+        None => format!("{code}: {message}"),
+    }
+}
+
+/// Whether an error refused the session for want of a place (the server or the tenant
+/// full, the server overloaded or draining): by the server's reason, else (an error
+/// without one) by its code.
+fn refused(code: &str, reason: Option<&str>) -> bool {
+    if let Some(reason) = reason {
+        return matches!(
+            reason,
+            "SERVER_FULL" | "TENANT_FULL" | "OVERLOADED" | "DRAINING"
+        );
+    }
     matches!(
         code,
         "ResourceExhausted"
@@ -320,11 +338,19 @@ async fn connection(
         // Audio goes once the server has said where the session stands.
         match conn.rx.recv().await {
             Some((_, ev @ Event::Started { .. })) => break (conn, ev),
-            Some((_, Event::Error { code, message })) => {
+            Some((
+                _,
+                Event::Error {
+                    code,
+                    reason,
+                    message,
+                },
+            )) => {
                 // The token's server may not have seen the old connection fail yet, or
                 // be dying (its socket still takes a connection, then resets it).
                 let retry = config.resume.as_ref().is_some_and(|r| r.token.is_some())
-                    && (message.contains("not known here") || connection_failed(&code));
+                    && (reason.as_deref() == Some("RESUME_TOKEN_UNKNOWN")
+                        || connection_failed(&code));
                 if retry && tries < TOKEN_TRIES {
                     tokio::time::sleep(RETRY_GAP).await;
                     continue;
@@ -334,8 +360,8 @@ async fn connection(
                         return o;
                     }
                 }
-                g.result.refused = refused_code(&code) && g.received.is_empty();
-                g.result.error = Some(format!("{code}: {message}"));
+                g.result.refused = refused(&code, reason.as_deref()) && g.received.is_empty();
+                g.result.error = Some(error_text(&code, reason.as_deref(), &message));
                 return Outcome::Over;
             }
             _ => {
@@ -488,9 +514,13 @@ async fn connection(
                     "the server ended the session early ({reason}) after {audio_seconds:.2} s of audio"
                 ));
             }
-            Event::Error { code, message } => {
-                g.result.refused = refused_code(&code) && g.received.is_empty();
-                g.result.error = Some(format!("{code}: {message}"));
+            Event::Error {
+                code,
+                reason,
+                message,
+            } => {
+                g.result.refused = refused(&code, reason.as_deref()) && g.received.is_empty();
+                g.result.error = Some(error_text(&code, reason.as_deref(), &message));
                 if let (true, Some((data, from_frame))) = (drained, g.snapshot.clone()) {
                     outcome = Outcome::Reconnect {
                         to: opts_index(opts, target) + 1,

@@ -1,8 +1,16 @@
-//! The `facestream.v1` wire types, the tonic client and server stubs, and the encoded
-//! file descriptor set that the server's reflection service publishes.
+//! The `facestream.v1` wire types, the tonic client and server stubs, the encoded file
+//! descriptor set that the server's reflection service publishes, and the WebSocket
+//! session's JSON messages ([`ws`]).
 //!
 //! Only the transports (`server::api`) and the client use this crate: everything below
 //! the transports works on plain Rust types.
+
+/// The `domain` of the `google.rpc.ErrorInfo` in a failed call's status details; its
+/// `reason` is one of PROTOCOL.md's reasons ("Errors"), the same word a WebSocket `error`
+/// message carries.
+pub const REASON_DOMAIN: &str = "facestream";
+
+pub mod ws;
 
 #[allow(clippy::all, missing_docs)]
 pub mod v1 {

@@ -20,10 +20,19 @@ const FW46_TO_ARKIT = {
   MouthPress_R: "mouthPressRight", LipsPucker: "mouthPucker", LipsFunnel: "mouthFunnel", MouthLeft: "mouthLeft",
   MouthRight: "mouthRight", ChinLowerRaise: "mouthShrugLower", ChinUpperRaise: "mouthShrugUpper",
 };
+// What to tell a person, by the `reason` of the server's error message (PROTOCOL.md,
+// "Reasons"); a close without one falls back on its code.
+const REASONS = {
+  SERVER_FULL: "The server is full: every session is in use. Try again in a moment.",
+  TENANT_FULL: "This API key holds all the sessions its tenant may have: end one, or try again in a moment.",
+  OVERLOADED: "The server is overloaded. Try again in a moment.",
+  DRAINING: "The server is shutting down (a restart or a deploy). Try again in a moment.",
+  UNAUTHENTICATED: "The server wants an API key: open this page as /?access_token=YOUR_KEY.",
+};
 const CLOSE_REASONS = {
-  4429: "The server is full: every session is in use. Try again in a moment.",
-  4503: "The server is shutting down (a restart or a deploy). Try again in a moment.",
-  4401: "The server wants an API key: open this page as /?access_token=YOUR_KEY.",
+  4429: REASONS.SERVER_FULL,
+  4503: REASONS.DRAINING,
+  4401: REASONS.UNAUTHENTICATED,
 };
 
 const $ = (id) => document.getElementById(id);
@@ -414,6 +423,7 @@ async function start(fromFile) {
       demo.state = "ended";
     } else if (m.type === "error") {
       s.error = `${m.code}: ${m.message}`;
+      s.reason = m.reason;
     }
   };
   ws.onclose = (ev) => {
@@ -426,7 +436,7 @@ async function start(fromFile) {
       if (demo.state !== "error" && demo.state !== "ended") { status("Stopped."); demo.state = "idle"; }
       return;
     }
-    showError(CLOSE_REASONS[ev.code] || (s.error ? `The server ended the session: ${s.error}` : `The connection to the server was lost (code ${ev.code}).`));
+    showError(REASONS[s.reason] || CLOSE_REASONS[ev.code] || (s.error ? `The server ended the session: ${s.error}` : `The connection to the server was lost (code ${ev.code}).`));
   };
   ws.onerror = () => {};
 }

@@ -36,10 +36,110 @@ impl ErrorKind {
     }
 }
 
+/// Why, in a word a program can match: the WebSocket `error` message's `reason` and the
+/// gRPC status's `google.rpc.ErrorInfo` (domain `facestream`) carry it, so a client
+/// acts on it without reading the message text (PROTOCOL.md, "Errors"). Most errors have
+/// their kind's general reason; the ones a client acts on differently have their own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reason {
+    /// Something the client sent is wrong (the message says what).
+    BadRequest,
+    /// The server holds its `--max-sessions`: try another replica or later.
+    ServerFull,
+    /// The key's tenant holds its maximum of sessions: end one first.
+    TenantFull,
+    /// Frames wait for a worker beyond the queue's capacity: try later.
+    Overloaded,
+    /// The client took no message for the send timeout: it is not reading.
+    ClientNotReading,
+    /// No API key, or one that is not valid.
+    Unauthenticated,
+    /// The server is draining or shutting down: go on on another replica.
+    Draining,
+    /// A time limit ran out (config, audio, idle, the session's maximum length).
+    Timeout,
+    /// The resume token is not parked here: resume from the last snapshot, elsewhere.
+    ResumeTokenUnknown,
+    /// The snapshot cannot be resumed here (another key, model, age or shape).
+    ResumeSnapshotRejected,
+    /// A bug or a failed model run.
+    Internal,
+    /// The client went away.
+    Cancelled,
+}
+
+impl Reason {
+    /// UPPER_SNAKE_CASE, as `google.rpc.ErrorInfo.reason` is written.
+    pub fn name(self) -> &'static str {
+        match self {
+            Reason::BadRequest => "BAD_REQUEST",
+            Reason::ServerFull => "SERVER_FULL",
+            Reason::TenantFull => "TENANT_FULL",
+            Reason::Overloaded => "OVERLOADED",
+            Reason::ClientNotReading => "CLIENT_NOT_READING",
+            Reason::Unauthenticated => "UNAUTHENTICATED",
+            Reason::Draining => "DRAINING",
+            Reason::Timeout => "TIMEOUT",
+            Reason::ResumeTokenUnknown => "RESUME_TOKEN_UNKNOWN",
+            Reason::ResumeSnapshotRejected => "RESUME_SNAPSHOT_REJECTED",
+            Reason::Internal => "INTERNAL",
+            Reason::Cancelled => "CANCELLED",
+        }
+    }
+
+    /// Every reason, for docs and tests.
+    pub const ALL: [Reason; 12] = [
+        Reason::BadRequest,
+        Reason::ServerFull,
+        Reason::TenantFull,
+        Reason::Overloaded,
+        Reason::ClientNotReading,
+        Reason::Unauthenticated,
+        Reason::Draining,
+        Reason::Timeout,
+        Reason::ResumeTokenUnknown,
+        Reason::ResumeSnapshotRejected,
+        Reason::Internal,
+        Reason::Cancelled,
+    ];
+
+    /// The kind of error this reason goes with (its gRPC code).
+    pub fn kind(self) -> ErrorKind {
+        match self {
+            Reason::BadRequest | Reason::ResumeTokenUnknown | Reason::ResumeSnapshotRejected => {
+                ErrorKind::InvalidArgument
+            }
+            Reason::ServerFull
+            | Reason::TenantFull
+            | Reason::Overloaded
+            | Reason::ClientNotReading => ErrorKind::ResourceExhausted,
+            Reason::Unauthenticated => ErrorKind::Unauthenticated,
+            Reason::Draining => ErrorKind::Unavailable,
+            Reason::Timeout => ErrorKind::DeadlineExceeded,
+            Reason::Internal => ErrorKind::Internal,
+            Reason::Cancelled => ErrorKind::Cancelled,
+        }
+    }
+
+    /// The reason an error of `kind` has unless it is given its own.
+    fn general(kind: ErrorKind) -> Self {
+        match kind {
+            ErrorKind::InvalidArgument => Reason::BadRequest,
+            ErrorKind::ResourceExhausted => Reason::ServerFull,
+            ErrorKind::Unauthenticated => Reason::Unauthenticated,
+            ErrorKind::Unavailable => Reason::Draining,
+            ErrorKind::DeadlineExceeded => Reason::Timeout,
+            ErrorKind::Internal => Reason::Internal,
+            ErrorKind::Cancelled => Reason::Cancelled,
+        }
+    }
+}
+
 #[derive(Debug, Clone, thiserror::Error)]
 #[error("{message}")]
 pub struct Error {
     pub kind: ErrorKind,
+    pub reason: Reason,
     pub message: String,
 }
 
@@ -47,8 +147,21 @@ impl Error {
     pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
         Self {
             kind,
+            reason: Reason::general(kind),
             message: message.into(),
         }
+    }
+
+    /// The same error with its own reason, one of its kind's.
+    pub fn because(mut self, reason: Reason) -> Self {
+        debug_assert_eq!(
+            reason.kind(),
+            self.kind,
+            "{reason:?} is not a reason of {:?}",
+            self.kind
+        );
+        self.reason = reason;
+        self
     }
     pub fn invalid(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::InvalidArgument, message)

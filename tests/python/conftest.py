@@ -13,6 +13,20 @@ sys.path.insert(0, str(ROOT / "bench"))
 import serverproc  # noqa: E402  (the bench scripts' way to start the server, shared)
 
 
+def grpc_reason(error):
+    """The reason of a failed gRPC call, as grpcio-status reads it: the ErrorInfo of domain
+    `facestream` in the status details (PROTOCOL.md, "Reasons"), else None."""
+    from google.rpc import error_details_pb2
+    from grpc_status import rpc_status
+
+    status = rpc_status.from_call(error)
+    for detail in status.details if status else ():
+        info = error_details_pb2.ErrorInfo()
+        if detail.Unpack(info) and info.domain == "facestream":
+            return info.reason
+    return None
+
+
 def spawn_server(extra, listeners=("grpc", "http"), env=None):
     """The server binary on port 0 with `extra` flags (and `env` added to the environment);
     (process, {listener: address})."""

@@ -12,7 +12,7 @@ import threading
 
 import grpc
 
-from conftest import spawn_server, stop_server
+from conftest import grpc_reason, spawn_server, stop_server
 
 KEY = "python-replicas-share-this-key"
 CHUNK = 640  # 20 ms at 16 kHz s16
@@ -76,7 +76,7 @@ def test_websockets_resumes_by_token_after_its_connection_drops(speech16k):
             if m["type"] == "started":
                 resumed = m
                 break
-            assert "not known here" in m["message"], m
+            assert m.get("reason") == "RESUME_TOKEN_UNKNOWN", m
             await ws.close()
             await asyncio.sleep(0.2)
         assert resumed and resumed["resumed"] and resumed["next_frame"] == indices[-1] + 1
@@ -249,7 +249,7 @@ def test_grpcio_cancel_parks_the_session_and_refused_resumes_leave_it_parked(pb,
                     resume(resume_from_frame=10**6)
                 except grpc.RpcError as e:
                     assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
-                    if "not known here" in e.details():
+                    if grpc_reason(e) == "RESUME_TOKEN_UNKNOWN":
                         continue
                     assert "out of reach" in e.details(), e.details()
                     break
@@ -324,7 +324,7 @@ def test_a_churning_tenant_never_evicts_another_tenants_parked_session(speech16k
             await ws.send(json.dumps({"type": "config", "resume_token": token, "resume_from_frame": 0}))
             m = json.loads(await ws.recv())
             await ws.close()
-            if m["type"] == "started" or "not known here" not in m["message"]:
+            if m["type"] == "started" or m.get("reason") != "RESUME_TOKEN_UNKNOWN":
                 return m
             await asyncio.sleep(0.1)
         return m
@@ -337,7 +337,7 @@ def test_a_churning_tenant_never_evicts_another_tenants_parked_session(speech16k
         # The churning tenant's newest is parked; its oldest gave way to its own.
         assert (await resume("noisy-key-0123456789abcdef", noisy[-1]))["type"] == "started"
         old = await resume("noisy-key-0123456789abcdef", noisy[0])
-        assert old["type"] == "error" and "not known here" in old["message"], old
+        assert old["type"] == "error" and old.get("reason") == "RESUME_TOKEN_UNKNOWN", old
         # Another tenant's key cannot take the quiet tenant's session, and trying leaves it.
         other = await resume("noisy-key-0123456789abcdef", quiet)
         assert other["type"] == "error" and "another API key's tenant" in other["message"], other
@@ -406,7 +406,7 @@ def test_key_tenants_come_from_the_keys_not_their_lines(speech16k, tmp_path):
             raise AssertionError("the reload never took the first key away")
         for _ in range(50):
             m = await first_message(second, {"type": "config", "resume_token": token, "resume_from_frame": 0})
-            if m["type"] != "error" or "not known here" not in m["message"]:
+            if m["type"] != "error" or m.get("reason") != "RESUME_TOKEN_UNKNOWN":
                 return m
             await asyncio.sleep(0.1)
         return m

@@ -70,8 +70,16 @@ pub fn code_name(kind: ErrorKind) -> &'static str {
     }
 }
 
+/// The gRPC status of `e`: its code, its message, and its reason as a
+/// `google.rpc.ErrorInfo` in the details (domain [`facestream_proto::REASON_DOMAIN`]).
 pub fn status(e: Error) -> tonic::Status {
-    tonic::Status::new(grpc_code(e.kind), e.message)
+    use tonic_types::{ErrorDetails, StatusExt};
+    let details = ErrorDetails::with_error_info(
+        e.reason.name(),
+        facestream_proto::REASON_DOMAIN,
+        std::collections::HashMap::<String, String>::new(),
+    );
+    tonic::Status::with_error_details(grpc_code(e.kind), e.message, details)
 }
 
 pub fn encoding(value: i32) -> Result<Option<Encoding>, Error> {
@@ -246,5 +254,24 @@ pub fn model_info(m: &Model) -> pb::ModelInfo {
                 })
             })
             .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::Reason;
+
+    #[test]
+    fn every_reason_is_documented_with_its_code() {
+        let protocol = include_str!("../../../PROTOCOL.md");
+        let mut names = std::collections::HashSet::new();
+        for r in Reason::ALL {
+            assert!(names.insert(r.name()), "{} twice", r.name());
+            let row = format!("| `{}` | `{}` |", r.name(), code_name(r.kind()));
+            assert!(protocol.contains(&row), "PROTOCOL.md has no row {row}");
+            // An error of a kind takes its general reason, which is one of that kind's.
+            assert_eq!(Error::new(r.kind(), "").reason.kind(), r.kind());
+        }
     }
 }

@@ -81,8 +81,11 @@ pub fn metrics_router(metrics: PrometheusHandle) -> Router {
 
 impl IntoResponse for Error {
     fn into_response(self) -> Response {
-        let body =
-            serde_json::json!({ "code": convert::code_name(self.kind), "message": self.message });
+        let body = serde_json::json!({
+            "code": convert::code_name(self.kind),
+            "reason": self.reason.name(),
+            "message": self.message,
+        });
         (convert::http_status(self.kind), Json(body)).into_response()
     }
 }

@@ -7,10 +7,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
+use facestream_proto::ws as wire;
 use futures::{SinkExt, StreamExt};
 use prost::Message as _;
-use serde::Deserialize;
-use serde_json::json;
 use tokio::sync::mpsc;
 
 use super::convert;
@@ -21,65 +20,12 @@ use crate::session::{
     self, ClientMessage, ControlRequest, OutputUpdate, Rig, ServerMessage, SessionConfig, Transport,
 };
 
-/// Client text messages.
-#[derive(Debug, Deserialize)]
-#[serde(tag = "type", rename_all = "snake_case")]
-enum Control {
-    Config(JsonConfig),
-    Update(JsonUpdate),
-    End(JsonEnd),
-}
-
-/// `OutputControls` under its proto names.
-#[derive(Debug, Default, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-struct JsonControls {
-    multipliers: std::collections::BTreeMap<String, f32>,
-    offsets: std::collections::BTreeMap<String, f32>,
-    clamp: Option<bool>,
-}
-
-impl From<JsonControls> for ControlRequest {
-    fn from(c: JsonControls) -> Self {
-        ControlRequest {
-            multipliers: c.multipliers.into_iter().collect(),
-            offsets: c.offsets.into_iter().collect(),
-            clamp: c.clamp,
-        }
+fn controls(c: wire::Controls) -> ControlRequest {
+    ControlRequest {
+        multipliers: c.multipliers.into_iter().collect(),
+        offsets: c.offsets.into_iter().collect(),
+        clamp: c.clamp,
     }
-}
-
-/// `OutputUpdate` under its proto names.
-#[derive(Debug, Default, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-struct JsonUpdate {
-    output: Option<JsonControls>,
-    smoothing: Option<f32>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct JsonEnd {}
-
-/// The fields of `SessionConfig` under their proto names; enums by name.
-#[derive(Debug, Default, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-struct JsonConfig {
-    sample_rate: u32,
-    encoding: Option<String>,
-    channels: u32,
-    fps: f64,
-    model: String,
-    rig: Option<String>,
-    smoothing: f32,
-    frame_encoding: Option<String>,
-    client_label: String,
-    output: Option<JsonControls>,
-    resume_token: String,
-    /// Base64 (standard alphabet, padded), as the snapshot message gives it.
-    resume_snapshot: String,
-    resume_from_frame: u64,
-    snapshot_interval_ms: u32,
 }
 
 /// Enum names are accepted as the proto spells them (`AUDIO_ENCODING_PCM_S16LE`) or
@@ -92,7 +38,7 @@ fn enum_name(value: &str, prefix: &str) -> String {
         .unwrap_or(upper)
 }
 
-fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
+fn parse_config(c: wire::Config) -> Result<(SessionConfig, bool), Error> {
     let encoding = match c
         .encoding
         .as_deref()
@@ -161,7 +107,7 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
         model: c.model,
         rig,
         smoothing: c.smoothing,
-        output: c.output.map(Into::into).unwrap_or_default(),
+        output: c.output.map(controls).unwrap_or_default(),
         client_label: c.client_label,
     };
     Ok((config, protobuf))
@@ -171,14 +117,14 @@ fn parse_config(c: JsonConfig) -> Result<(SessionConfig, bool), Error> {
 fn decode(msg: Message, protobuf: &AtomicBool) -> Option<Result<ClientMessage, Error>> {
     match msg {
         Message::Binary(pcm) => Some(Ok(ClientMessage::Audio(pcm))),
-        Message::Text(text) => Some(match serde_json::from_str::<Control>(text.as_str()) {
-            Ok(Control::Config(c)) => parse_config(c).map(|(config, pb)| {
+        Message::Text(text) => Some(match serde_json::from_str::<wire::ClientText>(text.as_str()) {
+            Ok(wire::ClientText::Config(c)) => parse_config(c).map(|(config, pb)| {
                 protobuf.store(pb, Ordering::SeqCst);
                 ClientMessage::Config(config)
             }),
-            Ok(Control::End(_)) => Ok(ClientMessage::End),
-            Ok(Control::Update(u)) => Ok(ClientMessage::Update(OutputUpdate {
-                output: u.output.map(Into::into),
+            Ok(wire::ClientText::End(_)) => Ok(ClientMessage::End),
+            Ok(wire::ClientText::Update(u)) => Ok(ClientMessage::Update(OutputUpdate {
+                output: u.output.map(controls),
                 smoothing: u.smoothing,
             })),
             // serde's message quotes the client's field names and values: cut to a size
@@ -193,35 +139,61 @@ fn decode(msg: Message, protobuf: &AtomicBool) -> Option<Result<ClientMessage, E
     }
 }
 
-pub fn frame_json(msg: &ServerMessage) -> serde_json::Value {
-    match msg {
-        ServerMessage::Started(s) => json!({
-            "type": "started", "session_id": s.session_id, "model": s.model, "channels": &*s.channels,
-            "fps": s.fps, "look_ahead_ms": s.look_ahead_ms, "resampler_delay_ms": s.resampler_delay_ms,
-            "sample_rate": s.sample_rate, "resume_token": s.resume_token, "resumed": s.resumed,
-            "next_frame": s.next_frame, "audio_samples": s.audio_samples,
+/// A session message as the JSON text the client reads.
+pub fn text(msg: &ServerMessage) -> String {
+    use std::borrow::Cow;
+    let text = match msg {
+        ServerMessage::Started(s) => wire::ServerText::Started(wire::Started {
+            session_id: Cow::Borrowed(&s.session_id),
+            model: Cow::Borrowed(&s.model),
+            channels: Cow::Borrowed(&*s.channels),
+            fps: s.fps,
+            look_ahead_ms: s.look_ahead_ms,
+            resampler_delay_ms: s.resampler_delay_ms,
+            sample_rate: s.sample_rate,
+            resume_token: Cow::Borrowed(&s.resume_token),
+            resumed: s.resumed,
+            next_frame: s.next_frame,
+            audio_samples: s.audio_samples,
         }),
         ServerMessage::Snapshot(snap) => {
             use base64::Engine as _;
-            json!({
-                "type": "snapshot",
-                "data": base64::engine::general_purpose::STANDARD.encode(&snap.data),
-                "next_frame": snap.next_frame, "audio_samples": snap.audio_samples,
+            wire::ServerText::Snapshot(wire::Snapshot {
+                data: Cow::Owned(base64::engine::general_purpose::STANDARD.encode(&snap.data)),
+                next_frame: snap.next_frame,
+                audio_samples: snap.audio_samples,
             })
         }
         ServerMessage::Frame(f) => {
             let [w, x, y, z] = f.rotation;
-            json!({
-                "type": "frame", "index": f.index, "timestamp": f.timestamp,
-                "rotation": { "w": w, "x": x, "y": y, "z": z }, "weights": f.weights,
-                "head_angles": { "yaw": f.head_angles[0], "pitch": f.head_angles[1], "roll": f.head_angles[2] },
-                "latency": f.finish_latency(Transport::WebSocket),
+            let [yaw, pitch, roll] = f.head_angles;
+            wire::ServerText::Frame(wire::Frame {
+                index: f.index,
+                timestamp: f.timestamp,
+                rotation: wire::Rotation { w, x, y, z },
+                weights: Cow::Borrowed(&f.weights),
+                head_angles: wire::HeadAngles { yaw, pitch, roll },
+                latency: f.finish_latency(Transport::WebSocket),
             })
         }
-        ServerMessage::Ended(e) => {
-            json!({ "type": "ended", "frames": e.frames, "audio_seconds": e.audio_seconds, "reason": e.reason.name() })
-        }
-    }
+        ServerMessage::Ended(e) => wire::ServerText::Ended(wire::Ended {
+            frames: e.frames,
+            audio_seconds: e.audio_seconds,
+            reason: Cow::Borrowed(e.reason.name()),
+        }),
+    };
+    serde_json::to_string(&text).expect("the server's messages serialise")
+}
+
+/// An error as the JSON text the client reads.
+fn error_text(e: &Error) -> String {
+    use std::borrow::Cow;
+    serde_json::to_string(&wire::ServerText::Error(wire::ErrorText {
+        code: Cow::Borrowed(convert::code_name(e.kind)),
+        reason: Cow::Borrowed(e.reason.name()),
+        message: Cow::Borrowed(&e.message),
+    }))
+    .expect("an error serialises")
 }
 
 /// What a failed read means for the session, and the close code it asks for (0: the
@@ -351,13 +323,9 @@ pub async fn serve_socket(
                     ))
                     .await
                 }
-                Ok(m) => {
-                    sink.send(Message::Text(frame_json(&m).to_string().into()))
-                        .await
-                }
+                Ok(m) => sink.send(Message::Text(text(&m).into())).await,
                 Err(e) => {
-                    let body = json!({ "type": "error", "code": convert::code_name(e.kind), "message": e.message });
-                    let _ = sink.send(Message::Text(body.to_string().into())).await;
+                    let _ = sink.send(Message::Text(error_text(&e).into())).await;
                     let reason = close_reason(&e.message);
                     let close = CloseFrame {
                         code: match violation.load(Ordering::SeqCst) {

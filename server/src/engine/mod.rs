@@ -43,7 +43,9 @@ impl From<EngineError> for crate::error::Error {
     fn from(e: EngineError) -> Self {
         use crate::error::Error;
         match e {
-            EngineError::Overloaded(_) => Error::exhausted(e.to_string()),
+            EngineError::Overloaded(_) => {
+                Error::exhausted(e.to_string()).because(crate::error::Reason::Overloaded)
+            }
             EngineError::ShuttingDown => Error::unavailable(e.to_string()),
             EngineError::Inference(_) => Error::internal(e.to_string()),
         }

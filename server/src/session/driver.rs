@@ -15,7 +15,7 @@ use super::service::Service;
 use super::snapshot::{check_snapshot_interval, seal, snapshot_every};
 use super::state::Session;
 use super::validate::validate;
-use crate::error::{Error, ErrorKind};
+use crate::error::{Error, ErrorKind, Reason};
 use crate::metrics as m;
 use crate::resume;
 
@@ -149,7 +149,8 @@ macro_rules! send {
                 return Ok(Err(Error::exhausted(format!(
                     "client is not reading: no message taken for {} s; the session is closed",
                     $service.limits.send_timeout.as_secs_f64()
-                ))))
+                ))
+                .because(Reason::ClientNotReading)))
             }
         }
     };

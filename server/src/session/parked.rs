@@ -4,7 +4,7 @@
 use super::messages::{Resume, ResumeFrom, SessionConfig};
 use super::service::Service;
 use super::state::Session;
-use crate::error::Error;
+use crate::error::{Error, Reason};
 use crate::metrics as m;
 use crate::rig::Rig;
 
@@ -36,6 +36,7 @@ pub(super) fn take_back(
                         "config.resume_token is not known here: a token continues a session whose connection failed, on the replica that issued it, for {} s",
                         service.limits.resume_window.as_secs_f64()
                     ))
+                    .because(Reason::ResumeTokenUnknown)
                 })?;
             ::metrics::gauge!(m::PARKED_SESSIONS).set(service.parked().purge() as f64);
             (parked.session, parked.id)
@@ -43,11 +44,14 @@ pub(super) fn take_back(
         ResumeFrom::Snapshot(data) => {
             let key = service.resume_key().ok_or_else(|| {
                 Error::invalid("config.resume_snapshot: this server takes no snapshots (it runs without --resume-key)")
+                    .because(Reason::ResumeSnapshotRejected)
             })?;
             let (session, id, owner) = key
                 .open(data)
                 .and_then(|body| Session::from_snapshot(service, body))
-                .map_err(|e| Error::invalid(e.to_string()))?;
+                .map_err(|e| {
+                    Error::invalid(e.to_string()).because(Reason::ResumeSnapshotRejected)
+                })?;
             check(&owner, &session)?;
             (session, id)
         }

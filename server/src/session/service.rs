@@ -14,7 +14,7 @@ use super::parked::ParkedSession;
 use crate::auth::KeyRing;
 use crate::dsp::resample::ResamplerBank;
 use crate::engine::EngineHandle;
-use crate::error::Error;
+use crate::error::{Error, Reason};
 use crate::model::Model;
 use crate::resume::{Parked, ResumeKey};
 
@@ -242,7 +242,8 @@ impl Service {
             if *n >= cap {
                 return Err(Error::exhausted(format!(
                     "tenant {tenant} holds its maximum of {cap} sessions; end one or try later"
-                )));
+                ))
+                .because(Reason::TenantFull));
             }
         }
         *n += 1;

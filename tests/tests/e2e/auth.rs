@@ -168,11 +168,10 @@ async fn sessions_and_model_lists_need_a_key_on_every_transport() {
     // acme may hold one session: a second is refused, beta is not affected.
     let (tx, mut held) = held_session(server.grpc, Some("acme-key")).await;
     let e = session_with(&server.grpc_target(), Some("acme-key")).await;
+    let error = e.error.unwrap();
     assert!(
-        e.refused
-            && e.error
-                .unwrap()
-                .contains("tenant acme holds its maximum of 1")
+        e.refused && error.contains("(TENANT_FULL): tenant acme holds its maximum of 1"),
+        "{error}"
     );
     assert_eq!(
         session_with(&server.grpc_target(), Some("beta-key"))

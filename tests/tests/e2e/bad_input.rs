@@ -414,6 +414,7 @@ async fn a_full_server_answers_resource_exhausted() {
     .unwrap();
     let status = status.expect("refused");
     assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert_eq!(status_reason(&status).as_deref(), Some("SERVER_FULL"));
     assert!(status.message().contains("full"), "{}", status.message());
     let (texts, close) = ws_raw(
         &server.ws_target(),
@@ -425,6 +426,10 @@ async fn a_full_server_answers_resource_exhausted() {
     .unwrap();
     assert_eq!(close, Some(4429));
     assert!(texts.last().unwrap().contains("RESOURCE_EXHAUSTED"));
+    assert_eq!(
+        ws_error_reason(texts.last().unwrap()).as_deref(),
+        Some("SERVER_FULL")
+    );
     drop(held);
     // Places come back as soon as the held sessions' connections close.
     let resp = poll_until("places freed", Duration::from_secs(5), || async {

@@ -170,12 +170,14 @@ async fn resumes_that_cannot_be_are_refused() {
     refused(
         a.grpc,
         resume("0123abcd", vec![], 0),
+        "RESUME_TOKEN_UNKNOWN",
         "resume_token is not known here",
     )
     .await;
     refused(
         a.grpc,
         resume("", b"FSRS\x01\x00".to_vec(), 0),
+        "RESUME_SNAPSHOT_REJECTED",
         "not a facestream snapshot",
     )
     .await;
@@ -186,10 +188,11 @@ async fn resumes_that_cannot_be_are_refused() {
             vec![0; facestream_server::resume::MAX_SNAPSHOT_BYTES + 1],
             0,
         ),
+        "RESUME_SNAPSHOT_REJECTED",
         "more than the",
     )
     .await;
-    refused(a.grpc, resume("t", vec![1], 0), "send one").await;
+    refused(a.grpc, resume("t", vec![1], 0), "BAD_REQUEST", "send one").await;
 
     // A real snapshot: a drained session's.
     let b = TestServer::start(&["--resume-key", KEY, "--shutdown-timeout-secs", "0.3"])
@@ -244,6 +247,7 @@ async fn resumes_that_cannot_be_are_refused() {
     refused(
         other_key.grpc,
         resume("", snap.data.clone(), snap.next_frame),
+        "RESUME_SNAPSHOT_REJECTED",
         "does not verify",
     )
     .await;
@@ -253,12 +257,14 @@ async fn resumes_that_cannot_be_are_refused() {
     refused(
         a.grpc,
         resume("", changed, snap.next_frame),
+        "RESUME_SNAPSHOT_REJECTED",
         "does not verify",
     )
     .await;
     refused(
         a.grpc,
         resume("", snap.data.clone(), snap.next_frame + 1),
+        "BAD_REQUEST",
         "out of reach",
     )
     .await;
@@ -266,7 +272,13 @@ async fn resumes_that_cannot_be_are_refused() {
     if let Some(pb::animate_request::Kind::Config(c)) = &mut other_rate.kind {
         c.sample_rate = 48_000;
     }
-    refused(a.grpc, other_rate, "config.sample_rate differs").await;
+    refused(
+        a.grpc,
+        other_rate,
+        "BAD_REQUEST",
+        "config.sample_rate differs",
+    )
+    .await;
     let dir = tempdir("resume-other-model");
     let window = window_only_model(&dir).unwrap();
     let again = || resume("", snap.data.clone(), snap.next_frame);
@@ -278,7 +290,13 @@ async fn resumes_that_cannot_be_are_refused() {
             models.display().to_string(),
         ]
     };
-    refused_by(&flags(&window), again(), "does not serve").await;
+    refused_by(
+        &flags(&window),
+        again(),
+        "RESUME_SNAPSHOT_REJECTED",
+        "does not serve",
+    )
+    .await;
     // The same name on other files: the default model's, its manifest written anew.
     let copy = dir.join("default");
     std::fs::create_dir_all(&copy).unwrap();
@@ -290,11 +308,17 @@ async fn resumes_that_cannot_be_are_refused() {
     )
     .unwrap();
     std::fs::write(copy.join("manifest.json"), manifest.to_string()).unwrap();
-    refused_by(&flags(&copy), again(), "another build").await;
+    refused_by(
+        &flags(&copy),
+        again(),
+        "RESUME_SNAPSHOT_REJECTED",
+        "another build",
+    )
+    .await;
     // Older than the window of the server it is shown to.
     tokio::time::sleep(Duration::from_millis(300)).await;
     let brief = ["--resume-key", KEY, "--resume-window-secs", "0.2"].map(String::from);
-    refused_by(&brief, again(), "resume window").await;
+    refused_by(&brief, again(), "RESUME_SNAPSHOT_REJECTED", "resume window").await;
     // The real one resumes: the rest of its frames for the audio it holds, then more.
     let (responses, status) = grpc_raw(
         a.grpc,
@@ -394,25 +418,52 @@ async fn snapshots_come_as_often_as_asked_and_each_resumes() {
         assert_eq!(frame_count(&again) as u64, 96 - s.next_frame);
     }
     // What cannot have them.
-    refused(a.grpc, asking(16_000, 100), "out of range: 500 to 30000").await;
-    refused(a.grpc, asking(16_000, 31_000), "out of range").await;
-    refused(a.grpc, asking(16_001, 1_000), "cannot resume").await;
+    refused(
+        a.grpc,
+        asking(16_000, 100),
+        "BAD_REQUEST",
+        "out of range: 500 to 30000",
+    )
+    .await;
+    refused(
+        a.grpc,
+        asking(16_000, 31_000),
+        "BAD_REQUEST",
+        "out of range",
+    )
+    .await;
+    refused(
+        a.grpc,
+        asking(16_001, 1_000),
+        "BAD_REQUEST",
+        "cannot resume",
+    )
+    .await;
     let plain = TestServer::start(&[]).await.unwrap();
-    refused(plain.grpc, asking(16_000, 1_000), "without --resume-key").await;
+    refused(
+        plain.grpc,
+        asking(16_000, 1_000),
+        "BAD_REQUEST",
+        "without --resume-key",
+    )
+    .await;
     plain.stop().await.unwrap();
     a.stop().await.unwrap();
     b.stop().await.unwrap();
 }
 
-/// `request` is refused with INVALID_ARGUMENT, its message holding `needle`.
+/// `request` is refused with INVALID_ARGUMENT and `reason` in its `ErrorInfo`, its message
+/// holding `needle`.
 async fn refused(
     addr: std::net::SocketAddr,
     request: facestream_proto::v1::AnimateRequest,
+    reason: &str,
     needle: &str,
 ) {
     let (_, status) = grpc_raw(addr, vec![request]).await.unwrap();
     let s = status.expect("refused");
     assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+    assert_eq!(status_reason(&s).as_deref(), Some(reason), "{s:?}");
     assert!(
         s.message().contains(needle),
         "{needle:?} in {:?}",
@@ -421,10 +472,15 @@ async fn refused(
 }
 
 /// [`refused`] by a server of its own, started with `flags`.
-async fn refused_by(flags: &[String], request: facestream_proto::v1::AnimateRequest, needle: &str) {
+async fn refused_by(
+    flags: &[String],
+    request: facestream_proto::v1::AnimateRequest,
+    reason: &str,
+    needle: &str,
+) {
     let flags: Vec<&str> = flags.iter().map(String::as_str).collect();
     let server = TestServer::start(&flags).await.unwrap();
-    refused(server.grpc, request, needle).await;
+    refused(server.grpc, request, reason, needle).await;
     server.stop().await.unwrap();
 }
 

@@ -440,7 +440,7 @@ pub fn spawn_session(
     let task = tokio::spawn(async move {
         let mut got = vec![];
         let mut tx = Some(tx);
-        let r = facestream_client::session::run(&opts, &pcm, |f| {
+        let r = facestream_client::session::run(&opts, &pcm, |f, _| {
             got.push(f.clone());
             if got.len() >= frames {
                 if let Some(tx) = tx.take() {

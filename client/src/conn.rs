@@ -128,6 +128,22 @@ pub struct Frame {
     pub server_latency: f64,
 }
 
+impl Frame {
+    /// The frame as the wire and the frame files carry it (`facestream_proto::output`).
+    pub fn wire(&self) -> facestream_proto::ws::Frame<'_> {
+        let [w, x, y, z] = self.rotation;
+        let [yaw, pitch, roll] = self.head_angles;
+        facestream_proto::ws::Frame {
+            index: self.index,
+            timestamp: self.timestamp,
+            rotation: facestream_proto::ws::Rotation { w, x, y, z },
+            weights: std::borrow::Cow::Borrowed(&self.weights),
+            head_angles: facestream_proto::ws::HeadAngles { yaw, pitch, roll },
+            latency: self.server_latency,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub enum Event {
     Started {

@@ -72,7 +72,7 @@ pub async fn run(opts: &LoadOptions, audio: &Pcm) -> LoadReport {
         o.others = all;
         tasks.push(tokio::spawn(async move {
             live.started.fetch_add(1, Ordering::Relaxed);
-            let r = session::run_source(&o, session::Source::Memory(audio), |_| {
+            let r = session::run_source(&o, session::Source::Memory(audio), |_, _| {
                 live.frames.fetch_add(1, Ordering::Relaxed);
             })
             .await;

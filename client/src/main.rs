@@ -11,6 +11,7 @@ use facestream_client::load::{self, LoadOptions};
 use facestream_client::report::{self, Percentiles};
 use facestream_client::session::{self, SessionOptions};
 use facestream_client::Target;
+use facestream_proto::output;
 
 /// Stream audio to a facestream server, load-test it, and find its capacity.
 #[derive(Debug, Parser)]
@@ -298,29 +299,22 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
         .is_some_and(|p| p.extension().is_some_and(|e| e == "csv"));
     let mut header_done = false;
     let mut write_err = None;
-    let r = session::run_source(&opts, source, |f| {
+    let r = session::run_source(&opts, source, |f, channels| {
         if let Some(l) = &live_link {
             l.send(f);
         }
         let Some(w) = out.as_mut() else { return };
+        let frame = f.wire();
         let res = if csv {
-            let mut line = String::new();
-            if !header_done {
+            let header = if header_done {
+                Ok(())
+            } else {
                 header_done = true;
-                line += "index,timestamp,qw,qx,qy,qz";
-                for i in 0..f.weights.len() {
-                    line += &format!(",w{i}");
-                }
-                line += "\n";
-            }
-            line += &format!("{},{},{},{},{},{}", f.index, f.timestamp, f.rotation[0], f.rotation[1], f.rotation[2], f.rotation[3]);
-            for v in &f.weights {
-                line += &format!(",{v}");
-            }
-            writeln!(w, "{line}")
+                writeln!(w, "{}", output::csv_header(channels))
+            };
+            header.and_then(|()| writeln!(w, "{}", output::csv_row(&frame)))
         } else {
-            let v = serde_json::json!({"index": f.index, "timestamp": f.timestamp, "rotation": f.rotation, "head_angles": f.head_angles, "weights": f.weights, "server_latency": f.server_latency});
-            writeln!(w, "{v}")
+            writeln!(w, "{}", output::json(&frame))
         };
         if let Err(e) = res {
             write_err.get_or_insert(e);

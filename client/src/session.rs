@@ -147,7 +147,11 @@ struct Sent {
 
 /// Streams `pcm` (s16le, as [`crate::audio`] holds it; `opts.config` says s16 at its rate
 /// and channels) and collects what comes back.
-pub async fn run(opts: &SessionOptions, pcm: &Pcm, on_frame: impl FnMut(&Frame)) -> SessionResult {
+pub async fn run(
+    opts: &SessionOptions,
+    pcm: &Pcm,
+    on_frame: impl FnMut(&Frame, &[String]),
+) -> SessionResult {
     run_source(opts, Source::Memory(Arc::new(pcm.clone())), on_frame).await
 }
 
@@ -187,7 +191,7 @@ struct Gathered {
 pub async fn run_source(
     opts: &SessionOptions,
     source: Source,
-    mut on_frame: impl FnMut(&Frame),
+    mut on_frame: impl FnMut(&Frame, &[String]),
 ) -> SessionResult {
     let rate = opts.config.sample_rate;
     // Audio in memory is owed its frames whether or not it all got sent (a failed session
@@ -314,7 +318,7 @@ async fn connection(
     source: Source,
     drop_after: Option<f64>,
     g: &mut Gathered,
-    on_frame: &mut impl FnMut(&Frame),
+    on_frame: &mut impl FnMut(&Frame, &[String]),
 ) -> Outcome {
     let rate = opts.config.sample_rate;
     let mut tries = 0;
@@ -491,7 +495,7 @@ async fn connection(
             Event::Started { .. } => {}
             Event::Frame(f) if f.index < resent_below => {}
             Event::Frame(f) => {
-                on_frame(&f);
+                on_frame(&f, &g.result.channels);
                 g.next_frame = g.next_frame.max(f.index + 1);
                 g.received.push((f.index, at, f.server_latency));
             }

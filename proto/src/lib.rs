@@ -10,6 +10,7 @@
 /// message carries.
 pub const REASON_DOMAIN: &str = "facestream";
 
+pub mod output;
 pub mod ws;
 
 #[allow(clippy::all, missing_docs)]

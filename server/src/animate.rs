@@ -12,6 +12,8 @@ use tokio::sync::mpsc;
 
 use crate::config::{AnimateArgs, OutputFormat};
 use crate::dsp::pcm::Encoding;
+use facestream_proto::output;
+
 use crate::engine::Engine;
 use crate::session::{self, ClientMessage, ServerMessage, SessionConfig, Transport};
 use crate::session::{Limits, Service};
@@ -117,32 +119,16 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
                     s.look_ahead_ms,
                     serde_json::to_string(&*s.channels)?
                 )?,
-                OutputFormat::Csv => writeln!(
-                    out,
-                    "index,timestamp,qw,qx,qy,qz,yaw,pitch,roll,{}",
-                    s.channels.join(",")
-                )?,
+                OutputFormat::Csv => writeln!(out, "{}", output::csv_header(&s.channels))?,
             },
             ServerMessage::Frame(f) => {
-                let [w, x, y, z] = f.rotation;
-                let [yaw, pitch, roll] = f.head_angles;
+                let frame = crate::api::ws::frame(&f, f.finish_latency(Transport::File));
                 match format {
                     OutputFormat::Json => {
                         let sep = if written > 0 { "," } else { "" };
-                        let v = serde_json::json!({"index": f.index, "timestamp": f.timestamp, "rotation": [w, x, y, z], "head_angles": [yaw, pitch, roll], "weights": f.weights});
-                        write!(out, "{sep}\n{v}")?;
+                        write!(out, "{sep}\n{}", output::json(&frame))?;
                     }
-                    OutputFormat::Csv => {
-                        let weights: Vec<String> =
-                            f.weights.iter().map(|v| v.to_string()).collect();
-                        writeln!(
-                            out,
-                            "{},{},{w},{x},{y},{z},{yaw},{pitch},{roll},{}",
-                            f.index,
-                            f.timestamp,
-                            weights.join(",")
-                        )?;
-                    }
+                    OutputFormat::Csv => writeln!(out, "{}", output::csv_row(&frame))?,
                 }
                 written += 1;
                 if last_progress.elapsed() > Duration::from_secs(1) {

@@ -64,7 +64,7 @@ def test_stdin_pcm_to_live_link_packets(server, speech16k, tmp_path):
         for k, w in enumerate(frame["weights"]):
             assert face._blend_shapes[k] == f32(w)
         assert face.get_blendshape(FaceBlendShape.JawOpen) == f32(frame["weights"][17])
-        yaw, pitch, roll = frame["head_angles"]
+        yaw, pitch, roll = (frame["head_angles"][k] for k in ("yaw", "pitch", "roll"))
         assert face.get_blendshape(FaceBlendShape.HeadYaw) == f32(yaw)
         assert face.get_blendshape(FaceBlendShape.HeadPitch) == f32(pitch)
         assert face.get_blendshape(FaceBlendShape.HeadRoll) == f32(roll)

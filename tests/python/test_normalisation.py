@@ -57,7 +57,7 @@ def _worst(frames, expected):
     worst = 0.0
     for f, e in zip(frames, expected):
         worst = max(worst, np.abs(np.asarray(f["weights"]) - e["expression"]).max(),
-                    np.abs(np.asarray(f["rotation"][1:]) - e["rotation"]).max())
+                    np.abs(np.asarray([f["rotation"][k] for k in "xyz"]) - e["rotation"]).max())
     return worst
 
 
@@ -107,7 +107,7 @@ def test_grpc_streams_the_normalised_frames(normalised_model, pb):
     finally:
         stop_server(proc)
     frames = [{"weights": list(r.frame.weights),
-               "rotation": [r.frame.rotation.w, r.frame.rotation.x, r.frame.rotation.y, r.frame.rotation.z]}
+               "rotation": {k: getattr(r.frame.rotation, k) for k in "wxyz"}}
               for r in responses if r.WhichOneof("kind") == "frame"]
     assert len(frames) == speech["frames"]
     worst = _worst(frames, speech["expected"])

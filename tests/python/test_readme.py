@@ -90,8 +90,12 @@ def test_the_readme_commands_work_as_written(tmp_path):
         lines = (ROOT / "frames.jsonl").read_text().splitlines()
         assert len(lines) == -(-len(pcm) // 2 * 30 // 16000)
         assert len(json.loads(lines[0])["weights"]) == 46
-        assert (ROOT / "frames.csv").read_text().startswith("index,timestamp,")
-        assert len(json.loads((ROOT / "frames.json").read_text())["frames"]) == len(lines)
+        # The client's files and animate's are one format (facestream_proto::output).
+        header = "index,timestamp,qw,qx,qy,qz,yaw,pitch,roll,latency,EyeBlink_L,"
+        assert (ROOT / "frames.csv").read_text().startswith(header)
+        animated = json.loads((ROOT / "frames.json").read_text())["frames"]
+        assert len(animated) == len(lines)
+        assert json.loads(lines[0]).keys() == animated[0].keys() >= {"rotation", "head_angles", "weights"}
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)

@@ -17,7 +17,8 @@ use crate::dsp::pcm::Encoding;
 use crate::error::Error;
 use crate::session::Service;
 use crate::session::{
-    self, ClientMessage, ControlRequest, OutputUpdate, Rig, ServerMessage, SessionConfig, Transport,
+    self, ClientMessage, ControlRequest, FrameOut, OutputUpdate, Rig, ServerMessage, SessionConfig,
+    Transport,
 };
 
 fn controls(c: wire::Controls) -> ControlRequest {
@@ -139,6 +140,20 @@ fn decode(msg: Message, protobuf: &AtomicBool) -> Option<Result<ClientMessage, E
     }
 }
 
+/// A frame as the wire (and the frame files) carry it, with its latency.
+pub fn frame(f: &FrameOut, latency: f64) -> wire::Frame<'_> {
+    let [w, x, y, z] = f.rotation;
+    let [yaw, pitch, roll] = f.head_angles;
+    wire::Frame {
+        index: f.index,
+        timestamp: f.timestamp,
+        rotation: wire::Rotation { w, x, y, z },
+        weights: std::borrow::Cow::Borrowed(&f.weights),
+        head_angles: wire::HeadAngles { yaw, pitch, roll },
+        latency,
+    }
+}
+
 /// A session message as the JSON text the client reads.
 pub fn text(msg: &ServerMessage) -> String {
     use std::borrow::Cow;
@@ -165,16 +180,7 @@ pub fn text(msg: &ServerMessage) -> String {
             })
         }
         ServerMessage::Frame(f) => {
-            let [w, x, y, z] = f.rotation;
-            let [yaw, pitch, roll] = f.head_angles;
-            wire::ServerText::Frame(wire::Frame {
-                index: f.index,
-                timestamp: f.timestamp,
-                rotation: wire::Rotation { w, x, y, z },
-                weights: Cow::Borrowed(&f.weights),
-                head_angles: wire::HeadAngles { yaw, pitch, roll },
-                latency: f.finish_latency(Transport::WebSocket),
-            })
+            wire::ServerText::Frame(frame(f, f.finish_latency(Transport::WebSocket)))
         }
         ServerMessage::Ended(e) => wire::ServerText::Ended(wire::Ended {
             frames: e.frames,

@@ -37,7 +37,7 @@ async fn session_with(target: &str, key: Option<&str>) -> session::SessionResult
         max_reconnects: 0,
         drop_after: None,
     };
-    session::run(&opts, &pcm, |_| {}).await
+    session::run(&opts, &pcm, |_, _| {}).await
 }
 
 async fn list_models(
@@ -244,7 +244,7 @@ fn a_bad_key_file_stops_the_server_and_sighup_reloads_a_good_one() {
         let first = std::sync::Arc::new(tokio::sync::Notify::new());
         let live = {
             let first = std::sync::Arc::clone(&first);
-            tokio::spawn(async move { session::run(&opts, &pcm, |_| first.notify_one()).await })
+            tokio::spawn(async move { session::run(&opts, &pcm, |_, _| first.notify_one()).await })
         };
         tokio::time::timeout(Duration::from_secs(10), first.notified())
             .await

@@ -28,7 +28,7 @@ async fn frames(
         drop_after: None,
     };
     let mut out = vec![];
-    let r = session::run(&opts, pcm, |f| out.push(f.clone())).await;
+    let r = session::run(&opts, pcm, |f, _| out.push(f.clone())).await;
     assert_eq!(r.error, None);
     (r, out)
 }

@@ -260,7 +260,7 @@ async fn good_session(target: String) -> session::SessionResult {
         max_reconnects: 0,
         drop_after: None,
     };
-    session::run(&opts, &pcm, |_| {}).await
+    session::run(&opts, &pcm, |_, _| {}).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -628,7 +628,7 @@ async fn time_limits_end_sessions_with_deadline_exceeded_and_cannot_be_gamed() {
         drop_after: None,
     };
     let t0 = Instant::now();
-    let r = session::run(&opts, &pcm, |_| {}).await;
+    let r = session::run(&opts, &pcm, |_, _| {}).await;
     let e = r.error.unwrap();
     assert!(
         e.contains("DeadlineExceeded") && e.contains("maximum length of 2.5 s"),

@@ -222,7 +222,7 @@ fn animate_writes_every_frame_of_a_file() {
         expected + 1,
         "header + one line per frame"
     );
-    assert!(text.starts_with("index,timestamp,qw,qx,qy,qz,yaw,pitch,roll,EyeBlink_L"));
+    assert!(text.starts_with("index,timestamp,qw,qx,qy,qz,yaw,pitch,roll,latency,EyeBlink_L"));
     let st = Command::new(binary("facestream-server"))
         .arg("animate")
         .arg(dir.join("missing.wav"))

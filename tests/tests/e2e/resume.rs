@@ -27,7 +27,7 @@ fn options(target: String, others: Vec<String>, pcm: &Pcm) -> SessionOptions {
 async fn run(opts: SessionOptions, pcm: Pcm) -> (SessionResult, Vec<Frame>) {
     tokio::spawn(async move {
         let mut frames = vec![];
-        let r = session::run(&opts, &pcm, |f| frames.push(f.clone())).await;
+        let r = session::run(&opts, &pcm, |f, _| frames.push(f.clone())).await;
         (r, frames)
     })
     .await
@@ -581,7 +581,7 @@ fn assert_same_as_unbroken(grpc: &str, wav: &std::path::Path, got: &std::path::P
         .status()
         .unwrap();
     assert!(st.success());
-    let frames = |p: &std::path::Path| -> Vec<serde_json::Value> {
+    let frames = |p: &std::path::Path| -> Vec<facestream_proto::ws::Frame<'static>> {
         std::fs::read_to_string(p)
             .unwrap()
             .lines()
@@ -591,20 +591,22 @@ fn assert_same_as_unbroken(grpc: &str, wav: &std::path::Path, got: &std::path::P
     let (got, want) = (frames(got), frames(&reference));
     assert_eq!(got.len(), want.len(), "ceil(D·fps) frames");
     for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-        assert_eq!(g["index"], i, "contiguous");
-        for key in ["weights", "rotation"] {
-            for (x, y) in g[key]
-                .as_array()
-                .unwrap()
-                .iter()
-                .zip(w[key].as_array().unwrap())
-            {
-                let d = (x.as_f64().unwrap() - y.as_f64().unwrap()).abs();
-                assert!(
-                    d <= 1e-5,
-                    "frame {i} {key} differs by {d} from the unbroken session"
-                );
-            }
+        assert_eq!(g.index, i as u64, "contiguous");
+        let (gr, wr) = (g.rotation, w.rotation);
+        let rotation = [gr.w - wr.w, gr.x - wr.x, gr.y - wr.y, gr.z - wr.z];
+        let weights = g
+            .weights
+            .iter()
+            .zip(w.weights.iter())
+            .map(|(x, y)| f64::from(x - y));
+        for (key, d) in weights
+            .map(|d| ("weights", d))
+            .chain(rotation.map(|d| ("rotation", d)))
+        {
+            assert!(
+                d.abs() <= 1e-5,
+                "frame {i} {key} differs by {d} from the unbroken session"
+            );
         }
     }
 }

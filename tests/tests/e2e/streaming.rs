@@ -34,7 +34,7 @@ async fn collect(
         drop_after: None,
     };
     let mut frames = vec![];
-    let r = session::run(&opts, pcm, |f| frames.push(f.clone())).await;
+    let r = session::run(&opts, pcm, |f, _| frames.push(f.clone())).await;
     (r, frames)
 }
 
@@ -458,7 +458,7 @@ async fn smoothing_is_an_exponential_average_of_the_raw_frames() {
                 drop_after: None,
             };
             let mut frames = vec![];
-            let r = session::run(&opts, &pcm, |f| frames.push(f.clone())).await;
+            let r = session::run(&opts, &pcm, |f, _| frames.push(f.clone())).await;
             assert_eq!(r.error, None);
             frames
         }

@@ -378,20 +378,14 @@ pub async fn grpc_raw(
     }
 }
 
-/// The reason of a failed call: the `google.rpc.ErrorInfo` of domain `facestream` in its
-/// status details (PROTOCOL.md, "Reasons").
-pub fn status_reason(status: &tonic::Status) -> Option<String> {
-    use tonic_types::StatusExt;
-    status
-        .get_details_error_info()
-        .filter(|i| i.domain == facestream_proto::REASON_DOMAIN)
-        .map(|i| i.reason)
-}
+pub use facestream_client::conn::status_reason;
 
 /// The `reason` of a WebSocket `error` message, if `text` is one.
 pub fn ws_error_reason(text: &str) -> Option<String> {
-    let v: serde_json::Value = serde_json::from_str(text).ok()?;
-    (v["type"] == "error").then(|| v["reason"].as_str().map(str::to_owned))?
+    match serde_json::from_str(text).ok()? {
+        facestream_proto::ws::ServerText::Error(e) => Some(e.reason.into_owned()),
+        _ => None,
+    }
 }
 
 /// Sends `messages` on a WebSocket session; returns the text messages received and the

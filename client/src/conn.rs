@@ -645,14 +645,20 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
     Ok(Conn { tx, rx })
 }
 
-fn status_event(status: &tonic::Status) -> Event {
+/// The reason of a failed call: the `google.rpc.ErrorInfo` of domain `facestream` in its
+/// status details (PROTOCOL.md, "Reasons").
+pub fn status_reason(status: &tonic::Status) -> Option<String> {
     use tonic_types::StatusExt;
+    status
+        .get_details_error_info()
+        .filter(|i| i.domain == facestream_proto::REASON_DOMAIN)
+        .map(|i| i.reason)
+}
+
+fn status_event(status: &tonic::Status) -> Event {
     Event::Error {
         code: format!("{:?}", status.code()),
-        reason: status
-            .get_details_error_info()
-            .filter(|i| i.domain == facestream_proto::REASON_DOMAIN)
-            .map(|i| i.reason),
+        reason: status_reason(status),
         message: status.message().to_owned(),
     }
 }

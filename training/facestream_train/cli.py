@@ -380,7 +380,8 @@ def main(argv=None) -> int:
     pt.add_argument("--expression-loss", choices=["mse", "bce"], default="mse",
                     help="mse: squared error (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pt.add_argument("--synthetic-only", action="store_true", help="train without the real prompts")
-    pt.add_argument("--init", help="start from this run folder's weights")
+    pt.add_argument("--init", help="start from this run folder's weights, or from an exported model folder's "
+                    "(e.g. models/default: same architecture, features and look-ahead)")
     for q in (pp, pt):
         q.add_argument("--normalise", action="store_true",
                        help="per-session normalisation of the log spectrum: a causal running mean of each bin over "

@@ -223,7 +223,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
           saturation_weight: float = 0.0, normalise: bool = False, on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
-    `init`, from the weights of the run in that folder (a fine-tune: fresh optimizer).
+    `init`, from the weights of the run in that folder, or of the exported model in that
+    folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
     `normalise`: features with a `features.Normalisation` whose prior is the training
     utterances' mean speech spectrum (kept in the checkpoint, so a resumed run and its
     export use the same one). `on_epoch(net, cfg)` gets the features it trained on."""
@@ -247,7 +248,10 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     items = prepare(corpus, train_recs, look_ahead_samples, cfg)
     frames_total = sum(len(it["targets"]) for it in items)
     net = FaceNet(arch, dropout=dropout)
-    if init is not None:
+    if init is not None and (Path(init) / "manifest.json").exists():
+        if not ckpt.exists():
+            net.load_state_dict(from_model_folder(Path(init), arch, items, look_ahead_samples, cfg, progress).state_dict())
+    elif init is not None:
         net.load_state_dict(torch.load(Path(init) / "checkpoint.pt", weights_only=False)["model"])
     else:
         init_heads(net, items)
@@ -312,6 +316,34 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     (out / "history.json").write_text(json.dumps(state, indent=1))
     return {"net": net.eval(), "state": state, "train_frames": frames_total, "train_utterances": len(items),
             "features": cfg}
+
+
+CALIBRATION_UTTERANCES = 64
+
+
+def from_model_folder(folder: Path, arch: str, items: list[dict], look_ahead_samples: int,
+                      cfg: features.FeatureConfig, progress=print) -> FaceNet:
+    """A shipped model folder's network to fine-tune (`from_onnx`), its batch norms
+    calibrated on training utterances. The folder must have been trained on the features,
+    architecture and look-ahead this run uses: a fine-tune cannot change what the
+    network's input means."""
+    from . import from_onnx
+    manifest = json.loads((folder / "manifest.json").read_text())
+    wrong = []
+    if manifest["architecture"] != arch:
+        wrong.append(f"architecture {manifest['architecture']!r}, not {arch!r}")
+    if manifest.get("look_ahead_samples", 0) != look_ahead_samples:
+        wrong.append(f"look-ahead {manifest.get('look_ahead_samples', 0)} samples, not {look_ahead_samples}")
+    if json.dumps(manifest["features"], sort_keys=True) != json.dumps(cfg.to_manifest(), sort_keys=True):
+        wrong.append("other features (normalisation, bins or hop)")
+    if wrong:
+        raise ValueError(f"cannot fine-tune {folder}: it has " + "; ".join(wrong))
+    step = max(1, len(items) // CALIBRATION_UTTERANCES)
+    specs = (torch.from_numpy(np.ascontiguousarray(it["cols"].T))[None, None] for it in items[::step])
+    net, _ = from_onnx.load(folder, specs)
+    progress(f"train {arch}: starting from {folder} (its ONNX weights, batch norms calibrated on "
+             f"{len(items[::step])} training utterances)")
+    return net
 
 
 def load_trained(arch: str, out: Path) -> FaceNet:

@@ -188,3 +188,35 @@ def test_fit_probe_reports_the_contrasts_of_its_fit(tmp_path):
     corpus.generate(cdir, sentences_per_emotion=1, actors=[0], silences=1, progress=lambda m: None)
     r = train.fit_probe(cdir, utterances=2, steps=2, progress=lambda m: None)
     assert r["utterances"] == 2 and {"closure_fraction", "jaw_fraction", "rounding_fraction"} <= set(r)
+
+
+def test_a_shipped_model_folder_is_read_back_exactly_and_fine_tuned(tmp_path):
+    """`train --init models/default`: the ONNX weights come back as a FaceNet equal to
+    onnxruntime's, batch norms calibrated so training mode starts where eval mode is; a
+    fine-tune runs from it; a folder with another look-ahead is refused."""
+    import torch
+    from pathlib import Path
+    from facestream_train import from_onnx
+    shipped = Path(__file__).resolve().parents[2] / "models" / "default"
+    specs = [torch.rand(1, 1, 128, 120, generator=torch.Generator().manual_seed(k)) for k in range(3)]
+    net, manifest = from_onnx.load(shipped, specs)
+    assert manifest["name"] == "default"
+    assert from_onnx.max_difference(net, shipped) <= from_onnx.TOLERANCE
+    # Uncalibrated, the batch norms in training mode would renormalise each layer's input.
+    raw, _ = from_onnx.read_window(shipped)
+    x = torch.cat([s[..., :32] for s in specs])
+    with torch.no_grad():
+        net.eval()
+        want = net.frame(net.column(x))[1]
+        net.train()
+        raw.train()
+        calibrated = (net.frame(net.column(x))[1] - want).abs().max().item()
+        uncalibrated = (raw.frame(raw.column(x))[1] - want).abs().max().item()
+    assert calibrated < uncalibrated / 3, (calibrated, uncalibrated)
+
+    _, out = fake_ravdess(tmp_path)
+    quiet = dict(batch_size=2, progress=lambda m: None)
+    run = train.train("gru", out, tmp_path / "run", epochs=1, init=shipped, **quiet)
+    assert run["state"]["epoch"] == 1
+    with pytest.raises(ValueError, match="look-ahead 4352 samples, not 0"):
+        train.train("gru", out, tmp_path / "run2", epochs=1, init=shipped.parent / "lookahead", **quiet)

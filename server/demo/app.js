@@ -4,22 +4,6 @@ import * as THREE from "/demo/vendor/three.min.js";
 
 const FPS = 30;
 const CHUNK_MS = 20;
-// FaceWarehouse-46 names to ARKit's, for models that serve only their own rig.
-const FW46_TO_ARKIT = {
-  EyeBlink_L: "eyeBlinkLeft", EyeBlink_R: "eyeBlinkRight", EyeSquint_L: "eyeSquintLeft", EyeSquint_R: "eyeSquintRight",
-  EyeDown_L: "eyeLookDownLeft", EyeDown_R: "eyeLookDownRight", EyeIn_L: "eyeLookInLeft", EyeIn_R: "eyeLookInRight",
-  EyeOpen_L: "eyeWideLeft", EyeOpen_R: "eyeWideRight", EyeOut_L: "eyeLookOutLeft", EyeOut_R: "eyeLookOutRight",
-  EyeUp_L: "eyeLookUpLeft", EyeUp_R: "eyeLookUpRight", BrowsD_L: "browDownLeft", BrowsD_R: "browDownRight",
-  BrowsU_C: "browInnerUp", BrowsU_L: "browOuterUpLeft", BrowsU_R: "browOuterUpRight", JawOpen: "jawOpen",
-  LipsTogether: "mouthClose", JawLeft: "jawLeft", JawRight: "jawRight", JawFwd: "jawForward",
-  LipsUpperUp_L: "mouthUpperUpLeft", LipsUpperUp_R: "mouthUpperUpRight", LipsLowerDown_L: "mouthLowerDownLeft",
-  LipsLowerDown_R: "mouthLowerDownRight", LipsUpperClose: "mouthRollUpper", LipsLowerClose: "mouthRollLower",
-  MouthSmile_L: "mouthSmileLeft", MouthSmile_R: "mouthSmileRight", MouthDimple_L: "mouthDimpleLeft",
-  MouthDimple_R: "mouthDimpleRight", LipsStretch_L: "mouthStretchLeft", LipsStretch_R: "mouthStretchRight",
-  MouthFrown_L: "mouthFrownLeft", MouthFrown_R: "mouthFrownRight", MouthPress_L: "mouthPressLeft",
-  MouthPress_R: "mouthPressRight", LipsPucker: "mouthPucker", LipsFunnel: "mouthFunnel", MouthLeft: "mouthLeft",
-  MouthRight: "mouthRight", ChinLowerRaise: "mouthShrugLower", ChinUpperRaise: "mouthShrugUpper",
-};
 // What to tell a person, by the `reason` of the server's error message (PROTOCOL.md,
 // "Reasons"); a close without one falls back on its code.
 const REASONS = {
@@ -397,7 +381,9 @@ async function start(fromFile) {
     if (typeof ev.data !== "string") return;
     const m = JSON.parse(ev.data);
     if (m.type === "started") {
-      s.channels = m.channels.map((c) => (arkit ? c : FW46_TO_ARKIT[c] || c));
+      // The server's ARKit map (server/rigs/arkit52.map) makes the ARKit channels; a
+      // model without one is shown by its own channel names, as far as the head knows them.
+      s.channels = m.channels;
       s.lookAhead = m.look_ahead_ms / 1000;
       s.delay = m.resampler_delay_ms / 1000;
       $("look-ahead").textContent = `${m.look_ahead_ms.toFixed(1)} ms`;

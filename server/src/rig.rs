@@ -6,17 +6,31 @@
 //! ```text
 //! # comments and blank lines are ignored
 //! jawOpen = JawOpen                          one to one
-//! mouthClose = 0.8 * LipsTogether            a weighted channel
+//! mouthPucker = 1.5 * LipsPucker             a gain
 //! browInnerUp = 0.5 * BrowsU_C + 0.5 * BrowsU_L   a weighted sum
 //! cheekPuff = 0.1                            a constant
+//! mouthClose = min(LipsTogether, jawOpen)    at most what an earlier line made
+//! mouthRollLower = LipsLowerClose * (1 - JawOpen)   a product
 //! ```
 //!
-//! Weights and constants lie in [0, 1]; a sum is clamped to [0, 1]. An ARKit channel no
-//! line names is 0 and listed as unmapped. The map is checked when the server starts: an
-//! unknown name on either side, a channel named twice, a weight outside [0, 1] or a line
-//! that does not parse stops the server with the file and line. The map shipped in the
-//! binary (`server/rigs/arkit52.map`) serves any FaceWarehouse-46 model; a model folder's
-//! own `rigs/arkit52.map` replaces it for that model.
+//! The formula after `=`:
+//!
+//! ```text
+//! formula := product (('+' | '-') product)*
+//! product := factor ('*' factor)*
+//! factor  := number | name | '(' formula ')' | ('min' | 'max') '(' formula (',' formula)* ')'
+//! name    := a channel of the model, or an ARKit channel an earlier line made
+//! ```
+//!
+//! Numbers are written without a sign and lie in [0, [`MAX_NUMBER`]]. Lines are computed
+//! in the file's order, each clamped to [0, 1] before a later line reads it; so ARKit's
+//! correctives (`mouthClose` at most `jawOpen`) are written as what they are. An ARKit
+//! channel no line names is 0 and listed as unmapped. The map is checked when the server
+//! starts: an unknown name on either side, a name that is both, a channel used before
+//! its line or named twice, a number out of range or a line that does not parse stops
+//! the server with the file and line. The map shipped in the binary
+//! (`server/rigs/arkit52.map`) serves any FaceWarehouse-46 model; a model folder's own
+//! `rigs/arkit52.map` replaces it for that model.
 //!
 //! After the rig, a session's [`OutputControls`] scale, offset and clamp each output
 //! channel, as Audio2Face-3D clients expect to set them.
@@ -108,12 +122,158 @@ impl Rig {
     }
 }
 
-/// One output channel of a map: a clamped sum of weighted model channels and a constant.
+/// Largest number a map may write: a gain past it would saturate the channel on a
+/// quarter of its input's range, which is a typo more often than a wish.
+pub const MAX_NUMBER: f32 = 4.0;
+
+/// One output channel's formula, as parsed.
 #[derive(Debug, Clone, PartialEq)]
-struct Target {
-    /// (model channel index, weight)
-    terms: Vec<(usize, f32)>,
-    constant: f32,
+enum Expr {
+    Number(f32),
+    /// A model channel, by index.
+    Model(usize),
+    /// An ARKit channel an earlier line made, by its slot in [`ARKIT_52`].
+    Output(usize),
+    Add(Box<Expr>, Box<Expr>),
+    Sub(Box<Expr>, Box<Expr>),
+    Mul(Box<Expr>, Box<Expr>),
+    Min(Vec<Expr>),
+    Max(Vec<Expr>),
+}
+
+impl Expr {
+    fn eval(&self, model: &[f32], out: &[f32]) -> f32 {
+        match self {
+            Expr::Number(x) => *x,
+            Expr::Model(i) => model[*i],
+            Expr::Output(i) => out[*i],
+            Expr::Add(a, b) => a.eval(model, out) + b.eval(model, out),
+            Expr::Sub(a, b) => a.eval(model, out) - b.eval(model, out),
+            Expr::Mul(a, b) => a.eval(model, out) * b.eval(model, out),
+            Expr::Min(v) => v
+                .iter()
+                .map(|e| e.eval(model, out))
+                .fold(f32::INFINITY, f32::min),
+            Expr::Max(v) => v
+                .iter()
+                .map(|e| e.eval(model, out))
+                .fold(f32::NEG_INFINITY, f32::max),
+        }
+    }
+}
+
+/// A recursive-descent reader of one line's right-hand side (grammar in the module docs).
+struct Reader<'a> {
+    text: &'a str,
+    at: usize,
+    /// Model channel name -> index.
+    model: &'a HashMap<&'a str, usize>,
+    /// ARKit slots earlier lines have made.
+    made: &'a [bool],
+}
+
+impl Reader<'_> {
+    fn skip_space(&mut self) {
+        while self.text[self.at..].starts_with(' ') || self.text[self.at..].starts_with('\t') {
+            self.at += 1;
+        }
+    }
+
+    fn peek(&mut self) -> Option<char> {
+        self.skip_space();
+        self.text[self.at..].chars().next()
+    }
+
+    fn eat(&mut self, c: char) -> bool {
+        if self.peek() == Some(c) {
+            self.at += c.len_utf8();
+            true
+        } else {
+            false
+        }
+    }
+
+    fn sum(&mut self) -> Result<Expr, String> {
+        let mut e = self.product()?;
+        loop {
+            if self.eat('+') {
+                e = Expr::Add(Box::new(e), Box::new(self.product()?));
+            } else if self.eat('-') {
+                e = Expr::Sub(Box::new(e), Box::new(self.product()?));
+            } else {
+                return Ok(e);
+            }
+        }
+    }
+
+    fn product(&mut self) -> Result<Expr, String> {
+        let mut e = self.factor()?;
+        while self.eat('*') {
+            e = Expr::Mul(Box::new(e), Box::new(self.factor()?));
+        }
+        Ok(e)
+    }
+
+    fn factor(&mut self) -> Result<Expr, String> {
+        match self.peek() {
+            None => Err("the formula ends where a term should be".into()),
+            Some('(') => {
+                self.at += 1;
+                let e = self.sum()?;
+                if !self.eat(')') {
+                    return Err("a '(' is not closed".into());
+                }
+                Ok(e)
+            }
+            Some(c) if c.is_ascii_digit() || c == '.' => {
+                let len = self.text[self.at..]
+                    .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+                    .unwrap_or(self.text.len() - self.at);
+                let word = &self.text[self.at..self.at + len];
+                self.at += len;
+                let x: f32 = word
+                    .parse()
+                    .map_err(|_| format!("{word:?} is not a number"))?;
+                if x > MAX_NUMBER {
+                    return Err(format!("the number {x} is past {MAX_NUMBER}"));
+                }
+                Ok(Expr::Number(x))
+            }
+            Some(c) if c.is_ascii_alphabetic() || c == '_' => {
+                let len = self.text[self.at..]
+                    .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+                    .unwrap_or(self.text.len() - self.at);
+                let word = &self.text[self.at..self.at + len];
+                self.at += len;
+                if (word == "min" || word == "max") && self.eat('(') {
+                    let mut args = vec![self.sum()?];
+                    while self.eat(',') {
+                        args.push(self.sum()?);
+                    }
+                    if !self.eat(')') {
+                        return Err(format!("{word}( is not closed"));
+                    }
+                    return Ok(if word == "min" {
+                        Expr::Min(args)
+                    } else {
+                        Expr::Max(args)
+                    });
+                }
+                let model = self.model.get(word).copied();
+                let output = ARKIT_52.iter().position(|a| *a == word);
+                match (model, output) {
+                    (Some(_), Some(_)) => Err(format!(
+                        "{word:?} is both a channel of the model and an ARKit channel"
+                    )),
+                    (Some(i), None) => Ok(Expr::Model(i)),
+                    (None, Some(i)) if self.made[i] => Ok(Expr::Output(i)),
+                    (None, Some(_)) => Err(format!("{word} is used before the line that makes it")),
+                    (None, None) => Err(format!("{word:?} is not a channel of the model")),
+                }
+            }
+            Some(c) => Err(format!("{c:?} cannot start a term")),
+        }
+    }
 }
 
 /// A checked retarget from a model's channels to ARKit's 52.
@@ -123,8 +283,9 @@ pub struct RigMap {
     pub channels: Arc<[String]>,
     /// Output channels no line of the map names: always 0.
     pub unmapped: Vec<String>,
-    /// One per output channel, in order.
-    targets: Vec<Target>,
+    /// (output slot, formula) in the file's order, so a line may use what an earlier
+    /// line made.
+    formulas: Vec<(usize, Expr)>,
 }
 
 impl RigMap {
@@ -136,7 +297,8 @@ impl RigMap {
             .enumerate()
             .map(|(i, n)| (n.as_str(), i))
             .collect();
-        let mut targets: Vec<Option<Target>> = vec![None; ARKIT_52.len()];
+        let mut made = vec![false; ARKIT_52.len()];
+        let mut formulas = Vec::new();
         for (n, raw) in text.lines().enumerate() {
             let at = |msg: String| format!("{origin}:{}: {msg}", n + 1);
             let line = raw.split('#').next().unwrap_or("").trim();
@@ -145,81 +307,54 @@ impl RigMap {
             }
             let (name, expr) = line
                 .split_once('=')
-                .ok_or_else(|| at(format!("{line:?} is not `arkitName = expression`")))?;
+                .ok_or_else(|| at(format!("{line:?} is not `arkitName = formula`")))?;
             let name = name.trim();
             let slot = ARKIT_52
                 .iter()
                 .position(|a| *a == name)
                 .ok_or_else(|| at(format!("{name:?} is not one of ARKit's 52 blendshapes")))?;
-            if targets[slot].is_some() {
+            if made[slot] {
                 return Err(at(format!("{name} is mapped a second time")));
             }
-            let mut target = Target {
-                terms: Vec::new(),
-                constant: 0.0,
+            let mut reader = Reader {
+                text: expr,
+                at: 0,
+                model: &index,
+                made: &made,
             };
-            for term in expr.split('+') {
-                let term = term.trim();
-                if term.is_empty() {
-                    return Err(at(format!("{name}: an empty term in {:?}", expr.trim())));
-                }
-                let unit = |v: &str, what: &str| -> Result<f32, String> {
-                    let x: f32 = v.trim().parse().map_err(|_| {
-                        at(format!("{name}: {what} {:?} is not a number", v.trim()))
-                    })?;
-                    if !(0.0..=1.0).contains(&x) {
-                        return Err(at(format!("{name}: {what} {x} is outside [0, 1]")));
-                    }
-                    Ok(x)
-                };
-                let (weight, channel) = match term.split_once('*') {
-                    Some((w, c)) => (unit(w, "weight")?, Some(c.trim())),
-                    None if term.starts_with(|c: char| c.is_ascii_digit() || c == '.') => {
-                        target.constant += unit(term, "constant")?;
-                        (0.0, None)
-                    }
-                    None => (1.0, Some(term)),
-                };
-                if let Some(channel) = channel {
-                    let i = *index.get(channel).ok_or_else(|| {
-                        at(format!("{name}: {channel:?} is not a channel of the model"))
-                    })?;
-                    target.terms.push((i, weight));
-                }
+            let formula = reader.sum().map_err(|e| at(format!("{name}: {e}")))?;
+            if let Some(c) = reader.peek() {
+                return Err(at(format!(
+                    "{name}: {c:?} where the formula should end, in {:?}",
+                    expr.trim()
+                )));
             }
-            if target.constant > 1.0 {
-                return Err(at(format!("{name}: the constants add up past 1")));
-            }
-            targets[slot] = Some(target);
+            made[slot] = true;
+            formulas.push((slot, formula));
         }
         let unmapped = ARKIT_52
             .iter()
-            .zip(&targets)
-            .filter(|(_, t)| t.is_none())
+            .zip(&made)
+            .filter(|(_, m)| !**m)
             .map(|(n, _)| (*n).to_owned())
             .collect();
         Ok(Self {
             channels: ARKIT_52.iter().map(|n| (*n).to_owned()).collect(),
             unmapped,
-            targets: targets
-                .into_iter()
-                .map(|t| {
-                    t.unwrap_or(Target {
-                        terms: Vec::new(),
-                        constant: 0.0,
-                    })
-                })
-                .collect(),
+            formulas,
         })
     }
 
-    /// The output weights of one frame of model weights, into `out` (cleared first).
+    /// The output weights of one frame of model weights, into `out` (zeros first: an
+    /// unmapped channel stays 0). Each formula's value is clamped to [0, 1] before a
+    /// later line reads it.
     pub fn apply(&self, model: &[f32], out: &mut Vec<f32>) {
         out.clear();
-        out.extend(self.targets.iter().map(|t| {
-            let sum = t.constant + t.terms.iter().map(|&(i, w)| w * model[i]).sum::<f32>();
-            sum.clamp(0.0, 1.0)
-        }));
+        out.resize(ARKIT_52.len(), 0.0);
+        for (slot, formula) in &self.formulas {
+            let v = formula.eval(model, out);
+            out[*slot] = if v.is_nan() { 0.0 } else { v.clamp(0.0, 1.0) };
+        }
     }
 }
 
@@ -403,10 +538,55 @@ mod tests {
     }
 
     #[test]
-    fn sums_weights_and_constants_and_clamps() {
+    fn the_built_in_map_keeps_arkits_mouth_correctives() {
+        let source = fw46();
+        let map = RigMap::parse(BUILTIN_ARKIT_MAP, BUILTIN_ARKIT_MAP_NAME, &source).unwrap();
+        let ch = |n: &str| source.iter().position(|c| c == n).unwrap();
+        let at = |out: &[f32], n: &str| out[ARKIT_52.iter().position(|a| *a == n).unwrap()];
+        let mut out = Vec::new();
+        // A closure posed from the neutral face: the jaw shuts, the lips close over what is left.
+        let mut model = vec![0.0; source.len()];
+        model[ch("LipsTogether")] = 1.0;
+        model[ch("JawOpen")] = 0.2;
+        model[ch("MouthPress_L")] = 0.35;
+        map.apply(&model, &mut out);
+        assert!(at(&out, "jawOpen") < 0.1, "{}", at(&out, "jawOpen"));
+        assert_eq!(at(&out, "mouthClose"), at(&out, "jawOpen"));
+        assert_eq!(at(&out, "mouthPressLeft"), 0.35);
+        // An open vowel: lips apart, no closure and no press over the open jaw.
+        let mut model = vec![0.0; source.len()];
+        model[ch("JawOpen")] = 0.7;
+        model[ch("LipsTogether")] = 0.03;
+        model[ch("MouthPress_L")] = 0.2;
+        model[ch("LipsLowerClose")] = 0.2;
+        map.apply(&model, &mut out);
+        assert!(at(&out, "jawOpen") > 0.65);
+        assert!(at(&out, "mouthClose") < 0.03);
+        assert!(at(&out, "mouthPressLeft") <= 0.03);
+        assert!(at(&out, "mouthRollLower") < 0.07);
+        // Whatever the model says, mouthClose never exceeds jawOpen.
+        let mut x = 0x2545_f491_u32;
+        for _ in 0..2000 {
+            for w in model.iter_mut() {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                *w = (x % 1001) as f32 / 1000.0;
+            }
+            map.apply(&model, &mut out);
+            assert!(at(&out, "mouthClose") <= at(&out, "jawOpen"));
+            assert!(out.iter().all(|w| (0.0..=1.0).contains(w)));
+        }
+    }
+
+    #[test]
+    fn sums_products_minima_and_earlier_lines_are_computed_and_clamped() {
         let src: Vec<String> = ["A", "B"].iter().map(|s| s.to_string()).collect();
         let map = RigMap::parse(
-            "jawOpen = 0.5 * A + 0.5*B # both\nmouthClose = A + B\ncheekPuff = 0.25\n\ntongueOut = 0.5 * A + 0.1",
+            "jawOpen = 0.5 * A + 0.5*B # both\nmouthClose = A + B\ncheekPuff = 0.25\n\n\
+             tongueOut = 0.5 * A + 0.1\nmouthFunnel = min(A, jawOpen) - 0.1\n\
+             mouthPucker = A * (1 - B)\nmouthRollLower = max(B - A, 0.05, 0.5 * B)\n\
+             mouthLeft = B - A\nmouthRight = 4 * B",
             "t.map",
             &src,
         )
@@ -418,12 +598,31 @@ mod tests {
         assert_eq!(at("mouthClose"), 1.0, "a sum past 1 is clamped");
         assert_eq!(at("cheekPuff"), 0.25);
         assert!((at("tongueOut") - 0.5).abs() < 1e-6);
-        assert_eq!(map.unmapped.len(), 48);
+        assert!(
+            (at("mouthFunnel") - 0.5).abs() < 1e-6,
+            "min(0.8, jawOpen 0.6) - 0.1"
+        );
+        assert!((at("mouthPucker") - 0.48).abs() < 1e-6, "0.8 * (1 - 0.4)");
+        assert!(
+            (at("mouthRollLower") - 0.2).abs() < 1e-6,
+            "max(-0.4, 0.05, 0.2)"
+        );
+        assert_eq!(at("mouthLeft"), 0.0, "below 0 is clamped");
+        assert_eq!(at("mouthRight"), 1.0);
+        assert_eq!(map.unmapped.len(), 43);
+        // A later line reads an earlier one after its clamp.
+        let map = RigMap::parse("jawOpen = A + B\nmouthClose = jawOpen", "t.map", &src).unwrap();
+        let mut later = Vec::new();
+        map.apply(&[0.8, 0.4], &mut later);
+        assert_eq!(
+            later[ARKIT_52.iter().position(|a| *a == "mouthClose").unwrap()],
+            1.0
+        );
     }
 
     #[test]
     fn a_bad_map_is_refused_with_its_line() {
-        let src: Vec<String> = ["A"].iter().map(|s| s.to_string()).collect();
+        let src: Vec<String> = ["A", "jawLeft"].iter().map(|s| s.to_string()).collect();
         for (text, want) in [
             (
                 "jawOpen = A\njawOpne = A",
@@ -434,12 +633,12 @@ mod tests {
                 "t.map:3: jawOpen: \"Z\" is not a channel of the model",
             ),
             (
-                "jawOpen = 1.5 * A",
-                "t.map:1: jawOpen: weight 1.5 is outside [0, 1]",
+                "jawOpen = 4.5 * A",
+                "t.map:1: jawOpen: the number 4.5 is past 4",
             ),
             (
                 "jawOpen = -0.5 * A",
-                "t.map:1: jawOpen: weight -0.5 is outside [0, 1]",
+                "t.map:1: jawOpen: '-' cannot start a term",
             ),
             (
                 "jawOpen = A\njawOpen = A",
@@ -447,16 +646,39 @@ mod tests {
             ),
             (
                 "jawOpen A",
-                "t.map:1: \"jawOpen A\" is not `arkitName = expression`",
+                "t.map:1: \"jawOpen A\" is not `arkitName = formula`",
             ),
-            ("jawOpen = A +", "t.map:1: jawOpen: an empty term"),
+            (
+                "jawOpen = A +",
+                "t.map:1: jawOpen: the formula ends where a term should be",
+            ),
             (
                 "jawOpen = x * A",
-                "t.map:1: jawOpen: weight \"x\" is not a number",
+                "t.map:1: jawOpen: \"x\" is not a channel of the model",
             ),
             (
-                "jawOpen = 0.7 + 0.6",
-                "t.map:1: jawOpen: the constants add up past 1",
+                "jawOpen = 1..2",
+                "t.map:1: jawOpen: \"1..2\" is not a number",
+            ),
+            (
+                "jawOpen = A A",
+                "t.map:1: jawOpen: 'A' where the formula should end",
+            ),
+            (
+                "jawOpen = min(A, 0.5",
+                "t.map:1: jawOpen: min( is not closed",
+            ),
+            (
+                "jawOpen = (A",
+                "t.map:1: jawOpen: a '(' is not closed",
+            ),
+            (
+                "mouthClose = min(A, jawOpen)\njawOpen = A",
+                "t.map:1: mouthClose: jawOpen is used before the line that makes it",
+            ),
+            (
+                "mouthClose = jawLeft",
+                "t.map:1: mouthClose: \"jawLeft\" is both a channel of the model and an ARKit channel",
             ),
         ] {
             let err = RigMap::parse(text, "t.map", &src).unwrap_err();

@@ -68,9 +68,44 @@ def contrasts(weights: np.ndarray, classes: np.ndarray) -> dict[str, float]:
     }
 
 
-def score(predict: Predictor, items: list[dict]) -> dict:
+def arkit_contrasts(face: dict[str, np.ndarray], classes: np.ndarray) -> dict[str, float]:
+    """What an ARKit head shows, from a map's output ({name: [T]}): the lip gap (jawOpen
+    less mouthClose, which closes the lips over the open jaw) on open vowels minus on
+    p/b/m; the jaw (jawOpen) the same way; rounding (mouthPucker + mouthFunnel) on o/u/w
+    minus on open vowels; and mouthClose on open vowels, where the lips are apart."""
+    zero = np.zeros(len(classes), np.float32)
+    get = lambda n: face.get(n, zero)  # noqa: E731
+
+    def mean(w, group):
+        sel = np.isin(classes, CLASSES[group])
+        return float(w[sel].mean()) if sel.any() else float("nan")
+    gap = get("jawOpen") - get("mouthClose")
+    rounding = get("mouthPucker") + get("mouthFunnel")
+    return {
+        "closure": mean(gap, "open") - mean(gap, "bilabial"),
+        "jaw": mean(get("jawOpen"), "open") - mean(get("jawOpen"), "bilabial"),
+        "rounding": mean(rounding, "rounded") - mean(rounding, "open"),
+        "mouth_close_open": mean(get("mouthClose"), "open"),
+        "mouth_close_bilabial": mean(get("mouthClose"), "bilabial"),
+    }
+
+
+def arkit_score(pred: np.ndarray, teacher: np.ndarray, classes: np.ndarray, maps) -> dict:
+    """The ARKit-space contrasts of a model (through its own map, `maps[0]`) as fractions
+    of the teacher's (through the reference map, `maps[1]`), and where mouthClose sits."""
+    mine, ref = arkit_contrasts(maps[0].apply(pred), classes), arkit_contrasts(maps[1].apply(teacher), classes)
+    out = {f"{k}_fraction": mine[k] / ref[k] for k in ("closure", "jaw", "rounding")}
+    out.update({k: mine[k] for k in mine})
+    out.update({f"teacher_{k}": ref[k] for k in ref})
+    face = maps[0].apply(pred)
+    out["mouth_close_over_jaw_frames"] = int((face["mouthClose"] > face["jawOpen"] + 1e-6).sum())
+    return out
+
+
+def score(predict: Predictor, items: list[dict], arkit=None) -> dict:
     """`items`: {"audio", "targets" [T,49], "phones"} each; the contrasts pooled over all
-    frames of all items."""
+    frames of all items. `arkit`: (the model's map, the reference map) to score the ARKit
+    output too (`arkit_score`)."""
     preds, teach, classes, jit, tjit = [], [], [], [], []
     for it in items:
         n = len(it["targets"])
@@ -92,6 +127,8 @@ def score(predict: Predictor, items: list[dict]) -> dict:
             m, r = contrasts(p[sel], c[sel]), contrasts(t[sel], c[sel])
             by_speaker[spk] = {f"{k}_fraction": m[k] / r[k] for k in m}
             by_speaker[spk]["utterances"] = sum(1 for it in items if it.get("speaker", "") == spk)
+            if arkit is not None:
+                by_speaker[spk]["arkit"] = arkit_score(p[sel], t[sel], c[sel], arkit)
     out = {f"{k}_fraction": mine[k] / ref[k] for k in mine}
     out.update({k: mine[k] for k in mine})
     out.update({f"teacher_{k}": ref[k] for k in ref})
@@ -104,6 +141,8 @@ def score(predict: Predictor, items: list[dict]) -> dict:
     out["frames_by_class"] = {k: int(np.isin(c, v).sum()) for k, v in CLASSES.items()}
     if by_speaker:
         out["by_speaker"] = by_speaker
+    if arkit is not None:
+        out["arkit"] = arkit_score(p, t, c, arkit)
     return out
 
 
@@ -171,8 +210,8 @@ def noisy_sets(sets: dict[str, list[dict]], snr_db: float = 10.0, seed: int = 11
     return {f"pink {snr_db:g} dB": pink, f"babble {snr_db:g} dB": babble}
 
 
-def evaluate(predict: Predictor, sets: dict[str, list[dict]]) -> dict:
-    result = {name: score(predict, items) for name, items in sets.items() if items}
+def evaluate(predict: Predictor, sets: dict[str, list[dict]], arkit=None) -> dict:
+    result = {name: score(predict, items, arkit) for name, items in sets.items() if items}
     result["quiet_jaw_open"] = quiet_jaw(predict)
     return result
 
@@ -360,4 +399,27 @@ def table(results: dict[str, dict]) -> str:
                 for spk, v in r.get("by_speaker", {}).items():
                     lines.append(f"| {model} | {spk} ({v['utterances']} utt.) | {v['closure_fraction']:.2f} | {v['jaw_fraction']:.2f} | "
                                  f"{v['rounding_fraction']:.2f} | | | |")
+    return "\n".join(lines)
+
+
+def arkit_table(results: dict[str, dict]) -> str:
+    """Markdown: the ARKit output of each model and set (`arkit_score`), where scored."""
+    lines = ["| model | set | lip closure (gap) | jaw | rounding | mouthClose on open vowels | mouthClose on p/b/m | frames mouthClose > jawOpen |",
+             "|---|---|---|---|---|---|---|---|"]
+    label = {"synthetic": "synthetic", "real": "Allison vm-* + ARCTIC slt", "speakers": "held-out speakers, pooled",
+             "yours": "your recordings, pooled"}
+    for model, res in results.items():
+        for name in label:
+            a = res.get(name, {}).get("arkit")
+            if a is None:
+                continue
+            lines.append(f"| {model} | {label[name]} | {a['closure_fraction']:.2f} | {a['jaw_fraction']:.2f} | "
+                         f"{a['rounding_fraction']:.2f} | {a['mouth_close_open']:.3f} | {a['mouth_close_bilabial']:.3f} | "
+                         f"{a['mouth_close_over_jaw_frames']} |")
+            if name in ("speakers", "yours"):
+                for spk, v in res[name].get("by_speaker", {}).items():
+                    b = v.get("arkit")
+                    if b is not None:
+                        lines.append(f"| {model} | {spk} | {b['closure_fraction']:.2f} | {b['jaw_fraction']:.2f} | "
+                                     f"{b['rounding_fraction']:.2f} | {b['mouth_close_open']:.3f} | | |")
     return "\n".join(lines)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import articulation, corpus, evaluate, export, features, realspeech, vectors
+from . import articulation, corpus, evaluate, export, features, realspeech, retarget, vectors
 from .train import fit_probe, load_trained, train
 
 
@@ -256,11 +256,16 @@ def articulation_cmd(args) -> int:
         look = manifest.get("look_ahead_samples", 0)
         label = f"{manifest['name']} (look-ahead {1000 * look / features.SAMPLE_RATE:.0f} ms)"
         log(f"articulation: {label}")
-        results[label] = articulation.evaluate(predict, {**sets, **articulation.noisy_sets(sets)})
+        channels = manifest["outputs"]["expression"]["channels"]
+        maps = (retarget.for_model(folder, channels), retarget.load(None, channels))
+        results[label] = articulation.evaluate(predict, {**sets, **articulation.noisy_sets(sets)}, maps)
         if args.write_manifest:
             manifest.setdefault("evaluation", {})["articulation"] = results[label]
             export.write_manifest(folder, manifest)
     print(articulation.table(results))
+    print("\nThe ARKit output (each model through its map, the teacher through the built-in one; "
+          "fractions of the teacher's):\n")
+    print(articulation.arkit_table(results))
     print("\nThe teacher's own face shown late (closure / jaw / rounding as fractions of the teacher's):")
     for name, items in sets.items():
         late = articulation.delayed_teacher(items)

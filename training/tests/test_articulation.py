@@ -1,8 +1,11 @@
 """The articulation measure and the real-speech preparation it rests on."""
 
-import numpy as np
+import re
 
-from facestream_train import articulation, realspeech
+import numpy as np
+import pytest
+
+from facestream_train import articulation, corpus, realspeech
 from facestream_train.rig import INDEX
 
 
@@ -144,6 +147,11 @@ def test_anyones_recordings_get_the_table_per_speaker(tmp_path, capsys):
     # The same recordings as a call hears them: pink noise and babble at 10 dB SNR.
     assert res["pink 10 dB"]["utterances"] == 3 and res["babble 10 dB"]["utterances"] == 3
     assert "your recordings + babble 10 dB (3 utt.)" in printed.out
+    # The ARKit output through the built-in map, its corrective held on every frame.
+    a = res["yours"]["arkit"]
+    assert a["mouth_close_over_jaw_frames"] == 0 and 0 <= a["mouth_close_open"] <= 1
+    assert {"closure_fraction", "jaw_fraction", "rounding_fraction"} <= set(a)
+    assert "The ARKit output" in printed.out and "| anna |" in printed.out
 
 
 def test_noise_is_mixed_at_the_snr_asked():
@@ -185,3 +193,46 @@ def test_mu_law_keeps_speech_within_its_quantisation():
     y = corpus.mu_law(x)
     assert np.max(np.abs(y - x)) < 0.3 * 0.04
     assert not np.allclose(y, x, atol=1e-6)
+
+
+def test_the_arkit_map_reads_as_the_server_reads_it():
+    from facestream_train import retarget
+    src = ["A", "B"]
+    m = retarget.RigMap("jawOpen = 0.5 * A + 0.5*B # both\nmouthClose = A + B\ncheekPuff = 0.25\n"
+                        "mouthFunnel = min(A, jawOpen) - 0.1\nmouthPucker = A * (1 - B)\n"
+                        "mouthRollLower = max(B - A, 0.05, 0.5 * B)\nmouthLeft = B - A", src)
+    out = m.apply(np.array([[0.8, 0.4]]))
+    want = {"jawOpen": 0.6, "mouthClose": 1.0, "cheekPuff": 0.25, "mouthFunnel": 0.5, "mouthPucker": 0.48,
+            "mouthRollLower": 0.2, "mouthLeft": 0.0}
+    assert {k: round(float(v[0]), 5) for k, v in out.items()} == want
+    for text, msg in (("jawOpen = 4.5 * A", "t:1: jawOpen: the number 4.5 is past 4"),
+                      ("jawOpen = -0.5 * A", "t:1: jawOpen: '-' cannot start a term"),
+                      ("jawOpen = A +", "the formula ends where a term should be"),
+                      ("jawOpen = A A", "'A' where the formula should end"),
+                      ("jawOpen = min(A, 0.5", "min( is not closed"),
+                      ("mouthClose = jawOpen\njawOpen = A", "t:1: mouthClose: 'jawOpen' is not a channel"),
+                      ("jawOpen = A\njawOpen = B", "t:2: jawOpen is mapped a second time")):
+        with pytest.raises(ValueError, match=re.escape(msg)):
+            retarget.RigMap(text, src, "t")
+
+
+def test_the_teachers_face_through_the_built_in_map_closes_with_the_jaw():
+    """The teacher's own faces through the built-in map score 1 in ARKit space; a flat
+    face 0; mouthClose stays under jawOpen and near 0 on open vowels."""
+    from facestream_train import retarget
+    from facestream_train.rig import FACEWAREHOUSE_46
+    rng = np.random.default_rng(3)
+    phones = [("p", 0.0, 0.12), ("aa", 0.12, 0.4), ("m", 0.4, 0.5), ("uw", 0.5, 0.8), ("b", 0.8, 0.9), ("ae", 0.9, 1.2)]
+    audio = np.zeros(int(1.2 * 44100), np.float32)
+    frames = 36
+    targets = corpus.face_targets(phones, audio, 44100, "neutral", 30, frames, rng)
+    builtin = retarget.load(None, FACEWAREHOUSE_46)
+    classes = articulation.frame_classes(phones, frames)
+    own = articulation.arkit_score(targets[:, 3:], targets[:, 3:], classes, (builtin, builtin))
+    assert own["closure_fraction"] == pytest.approx(1.0) and own["rounding_fraction"] == pytest.approx(1.0)
+    # Every vowel here borders a p, b or m: the lips part over the vowel's first frames.
+    assert own["mouth_close_over_jaw_frames"] == 0 and own["mouth_close_open"] <= 0.1
+    assert own["mouth_close_open"] < own["jaw"] / 4
+    flat = np.tile(targets[:, 3:].mean(0), (frames, 1))
+    zero = articulation.arkit_score(flat, targets[:, 3:], classes, (builtin, builtin))
+    assert abs(zero["closure_fraction"]) < 1e-6 and abs(zero["rounding_fraction"]) < 1e-6

@@ -5,7 +5,7 @@ use facestream_client::audio;
 use facestream_client::conn::Frame;
 use facestream_client::session::{self, SessionOptions};
 use facestream_proto::v1 as pb;
-use facestream_server::rig::ARKIT_52;
+use facestream_server::rig::{RigMap, ARKIT_52, BUILTIN_ARKIT_MAP, BUILTIN_ARKIT_MAP_NAME};
 use facestream_tests::*;
 use tokio_tungstenite::tungstenite::Message;
 
@@ -98,6 +98,7 @@ async fn arkit_sessions_get_52_retargeted_weights_and_head_angles_on_both_transp
         );
     }
     let src = fw_channels();
+    let map = RigMap::parse(BUILTIN_ARKIT_MAP, BUILTIN_ARKIT_MAP_NAME, &src).unwrap();
     let s = |n: &str| src.iter().position(|c| c == n).unwrap();
     let a = |n: &str| ARKIT_52.iter().position(|c| *c == n).unwrap();
     let mut jaw_max = 0.0f32;
@@ -114,10 +115,17 @@ async fn arkit_sessions_get_52_retargeted_weights_and_head_angles_on_both_transp
             g.index
         );
         assert!(g.weights.iter().all(|w| (0.0..=1.0).contains(w)));
-        // The shipped map reads one to one.
+        // The served ARKit frame is the built-in map of the served FaceWarehouse frame.
+        let mut want = Vec::new();
+        map.apply(&f.weights, &mut want);
+        assert_eq!(g.weights, want, "frame {}", g.index);
+        assert!(
+            g.weights[a("mouthClose")] <= g.weights[a("jawOpen")],
+            "frame {}: mouthClose closes the lips over the open jaw, so never past it",
+            g.index
+        );
+        // Where ARKit and FaceWarehouse mean the same, the map reads one to one.
         for (arkit, fwname) in [
-            ("jawOpen", "JawOpen"),
-            ("mouthClose", "LipsTogether"),
             ("mouthPucker", "LipsPucker"),
             ("mouthFunnel", "LipsFunnel"),
             ("eyeBlinkLeft", "EyeBlink_L"),
@@ -389,7 +397,7 @@ async fn a_bad_rig_map_in_a_model_folder_stops_the_server_naming_the_line() {
     let map = model.join("rigs").join("arkit52.map");
     std::fs::write(
         &map,
-        "# ours\njawOpen = JawOpen\nmouthClose = 1.5 * LipsTogether\n",
+        "# ours\njawOpen = JawOpen\nmouthClose = 4.5 * LipsTogether\n",
     )
     .unwrap();
     let err = TestServer::start(&["--models", model.to_str().unwrap()])
@@ -398,7 +406,7 @@ async fn a_bad_rig_map_in_a_model_folder_stops_the_server_naming_the_line() {
         .map(|e| format!("{e:#}"))
         .expect("the server refuses to start");
     assert!(
-        err.contains("arkit52.map:3: mouthClose: weight 1.5 is outside [0, 1]"),
+        err.contains("arkit52.map:3: mouthClose: the number 4.5 is past 4"),
         "{err}"
     );
     // A good map of the folder's own replaces the built-in one.

@@ -90,16 +90,58 @@ def arkit_contrasts(face: dict[str, np.ndarray], classes: np.ndarray) -> dict[st
     }
 
 
-def arkit_score(pred: np.ndarray, teacher: np.ndarray, classes: np.ndarray, maps) -> dict:
+ARKIT_MOUTH = ("jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthPressLeft", "mouthPressRight",
+               "mouthRollLower", "mouthRollUpper", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
+               "mouthUpperUpRight", "mouthStretchLeft", "mouthStretchRight")
+
+
+def _arkit_jitter(face: dict[str, np.ndarray], starts: np.ndarray) -> float:
+    """Mean absolute frame-to-frame change of the ARKit mouth channels, within utterances
+    (`starts`: True on each utterance's first frame)."""
+    m = np.stack([face[n] for n in ARKIT_MOUTH if n in face], axis=1)
+    d = np.abs(np.diff(m, axis=0))[~starts[1:]]
+    return float(d.mean()) if len(d) else float("nan")
+
+
+def arkit_score(pred: np.ndarray, teacher: np.ndarray, classes: np.ndarray, maps, starts=None) -> dict:
     """The ARKit-space contrasts of a model (through its own map, `maps[0]`) as fractions
-    of the teacher's (through the reference map, `maps[1]`), and where mouthClose sits."""
-    mine, ref = arkit_contrasts(maps[0].apply(pred), classes), arkit_contrasts(maps[1].apply(teacher), classes)
+    of the teacher's (through the reference map, `maps[1]`), where mouthClose sits, and
+    the mouth's jitter against the teacher's (`starts` marks each utterance's first frame)."""
+    face, teach = maps[0].apply(pred), maps[1].apply(teacher)
+    mine, ref = arkit_contrasts(face, classes), arkit_contrasts(teach, classes)
     out = {f"{k}_fraction": mine[k] / ref[k] for k in ("closure", "jaw", "rounding")}
     out.update({k: mine[k] for k in mine})
     out.update({f"teacher_{k}": ref[k] for k in ref})
-    face = maps[0].apply(pred)
     out["mouth_close_over_jaw_frames"] = int((face["mouthClose"] > face["jawOpen"] + 1e-6).sum())
+    if starts is None:
+        starts = np.zeros(len(pred), bool)
+        starts[:1] = True
+    out["jitter_ratio"] = _arkit_jitter(face, starts) / _arkit_jitter(teach, starts)
     return out
+
+
+def fit_arkit_map(predict: Predictor, items: list[dict], channels: list[str], model_name: str,
+                  set_name: str) -> tuple[str, dict]:
+    """A model's own ARKit map: the built-in map with each articulator (retarget.FITTED)
+    read through the gain and offset that give the model's contrast on `items` the
+    teacher's. `items` must not be the set the map is then judged on."""
+    from . import retarget
+    preds, teach, classes = [], [], []
+    for it in items:
+        n = len(it["targets"])
+        preds.append(predict(it["audio"], n))
+        teach.append(it["targets"][:, 3:])
+        classes.append(frame_classes(it["phones"], n))
+    p, t, c = np.concatenate(preds), np.concatenate(teach), np.concatenate(classes)
+    gains = retarget.fit_gains(p, t, c, channels, CLASSES)
+    said = ", ".join(f"{k} {a:g} x {'-' if b < 0 else '+'} {abs(b):g}" for k, (a, b) in gains.items())
+    header = (f"# {model_name}'s own ARKit map, written by `python3 -m facestream_train articulation --write-map`:\n"
+              f"# the built-in map (server/rigs/arkit52.map) with each articulator read through the gain and\n"
+              f"# offset that carry this model's mean on the frames where it is low and where it is high onto\n"
+              f"# the teacher's, measured on {set_name} ({len(items)} utterances, {len(p)} frames):\n"
+              f"# {said}.\n#\n")
+    text = retarget.BUILTIN.read_text()
+    return header + retarget.with_gains(text, gains), gains
 
 
 def score(predict: Predictor, items: list[dict], arkit=None) -> dict:
@@ -117,6 +159,7 @@ def score(predict: Predictor, items: list[dict], arkit=None) -> dict:
             jit.append(np.abs(np.diff(w, axis=0)).mean())
             tjit.append(np.abs(np.diff(it["targets"][:, 3:], axis=0)).mean())
     p, t, c = np.concatenate(preds), np.concatenate(teach), np.concatenate(classes)
+    starts = np.concatenate([np.arange(len(w)) == 0 for w in preds])
     mine, ref = contrasts(p, c), contrasts(t, c)
     who = np.concatenate([[it.get("speaker", "")] * len(w) for it, w in zip(items, preds)])
     speakers = sorted(set(who))
@@ -128,7 +171,7 @@ def score(predict: Predictor, items: list[dict], arkit=None) -> dict:
             by_speaker[spk] = {f"{k}_fraction": m[k] / r[k] for k in m}
             by_speaker[spk]["utterances"] = sum(1 for it in items if it.get("speaker", "") == spk)
             if arkit is not None:
-                by_speaker[spk]["arkit"] = arkit_score(p[sel], t[sel], c[sel], arkit)
+                by_speaker[spk]["arkit"] = arkit_score(p[sel], t[sel], c[sel], arkit, starts[sel])
     out = {f"{k}_fraction": mine[k] / ref[k] for k in mine}
     out.update({k: mine[k] for k in mine})
     out.update({f"teacher_{k}": ref[k] for k in ref})
@@ -142,7 +185,7 @@ def score(predict: Predictor, items: list[dict], arkit=None) -> dict:
     if by_speaker:
         out["by_speaker"] = by_speaker
     if arkit is not None:
-        out["arkit"] = arkit_score(p, t, c, arkit)
+        out["arkit"] = arkit_score(p, t, c, arkit, starts)
     return out
 
 
@@ -404,8 +447,8 @@ def table(results: dict[str, dict]) -> str:
 
 def arkit_table(results: dict[str, dict]) -> str:
     """Markdown: the ARKit output of each model and set (`arkit_score`), where scored."""
-    lines = ["| model | set | lip closure (gap) | jaw | rounding | mouthClose on open vowels | mouthClose on p/b/m | frames mouthClose > jawOpen |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| model | set | lip closure (gap) | jaw | rounding | mouth jitter ÷ teacher's | mouthClose on open vowels | mouthClose on p/b/m | frames mouthClose > jawOpen |",
+             "|---|---|---|---|---|---|---|---|---|"]
     label = {"synthetic": "synthetic", "real": "Allison vm-* + ARCTIC slt", "speakers": "held-out speakers, pooled",
              "yours": "your recordings, pooled"}
     for model, res in results.items():
@@ -414,12 +457,12 @@ def arkit_table(results: dict[str, dict]) -> str:
             if a is None:
                 continue
             lines.append(f"| {model} | {label[name]} | {a['closure_fraction']:.2f} | {a['jaw_fraction']:.2f} | "
-                         f"{a['rounding_fraction']:.2f} | {a['mouth_close_open']:.3f} | {a['mouth_close_bilabial']:.3f} | "
-                         f"{a['mouth_close_over_jaw_frames']} |")
+                         f"{a['rounding_fraction']:.2f} | {a['jitter_ratio']:.2f} | {a['mouth_close_open']:.3f} | "
+                         f"{a['mouth_close_bilabial']:.3f} | {a['mouth_close_over_jaw_frames']} |")
             if name in ("speakers", "yours"):
                 for spk, v in res[name].get("by_speaker", {}).items():
                     b = v.get("arkit")
                     if b is not None:
                         lines.append(f"| {model} | {spk} | {b['closure_fraction']:.2f} | {b['jaw_fraction']:.2f} | "
-                                     f"{b['rounding_fraction']:.2f} | {b['mouth_close_open']:.3f} | | |")
+                                     f"{b['rounding_fraction']:.2f} | {b['jitter_ratio']:.2f} | {b['mouth_close_open']:.3f} | | |")
     return "\n".join(lines)

@@ -257,6 +257,15 @@ def articulation_cmd(args) -> int:
         label = f"{manifest['name']} (look-ahead {1000 * look / features.SAMPLE_RATE:.0f} ms)"
         log(f"articulation: {label}")
         channels = manifest["outputs"]["expression"]["channels"]
+        if args.write_map:
+            if not sets.get("real"):
+                raise SystemExit("articulation --write-map: the gains are measured on the in-speaker real set "
+                                 "(Allison vm-* + ARCTIC slt), which this run has not got")
+            text, gains = articulation.fit_arkit_map(predict, sets["real"], channels, manifest["name"],
+                                                     "the in-speaker real set (Allison vm-* + ARCTIC slt)")
+            (folder / "rigs").mkdir(exist_ok=True)
+            (folder / "rigs" / "arkit52.map").write_text(text)
+            log(f"articulation: wrote {folder / 'rigs' / 'arkit52.map'}: " + ", ".join(f"{k} {a:g}x{b:+g}" for k, (a, b) in gains.items()))
         maps = (retarget.for_model(folder, channels), retarget.load(None, channels))
         results[label] = articulation.evaluate(predict, {**sets, **articulation.noisy_sets(sets)}, maps)
         if args.write_manifest:
@@ -303,7 +312,7 @@ def train_cmd(args) -> int:
           look_ahead_samples=look, max_minutes=args.minutes, on_epoch=on_epoch, progress=log,
           expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
           smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None,
-          normalise=args.normalise)
+          normalise=args.normalise, spread_weight=args.spread_weight)
     return 0
 
 
@@ -363,6 +372,9 @@ def main(argv=None) -> int:
     pa.add_argument("--work", default="training/work", help="the corpus, alignments and downloads live here")
     pa.add_argument("--json", help="also write the figures here")
     pa.add_argument("--write-manifest", action="store_true", help="store the figures in each model's manifest")
+    pa.add_argument("--write-map", action="store_true",
+                    help="write each model folder's own rigs/arkit52.map: the built-in map with the model's "
+                         "articulators read through gains measured on the in-speaker real set")
     pa.add_argument("--audio", metavar="DIR",
                     help="score these recordings instead of the corpus's held-out sets: WAV/FLAC files, each with "
                          "NAME.txt (its transcript, aligned here) or NAME.phones (`start end phone` lines, ARPAbet); "
@@ -385,6 +397,9 @@ def main(argv=None) -> int:
     pt.add_argument("--expression-loss", choices=["mse", "bce"], default="mse",
                     help="mse: squared error (paper eq. 3); bce: cross-entropy on the sigmoid weights")
     pt.add_argument("--synthetic-only", action="store_true", help="train without the real prompts")
+    pt.add_argument("--spread-weight", type=float, default=0.0,
+                    help="weight of the spread term: each crop's mouth channels asked to vary over time as much "
+                         "as the teacher's (train.spread), against the mean face a per-frame loss settles on")
     pt.add_argument("--init", help="start from this run folder's weights, or from an exported model folder's "
                     "(e.g. models/default: same architecture, features and look-ahead)")
     for q in (pp, pt):

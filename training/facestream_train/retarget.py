@@ -147,3 +147,54 @@ def for_model(folder: Path, channels: list[str]) -> RigMap:
     """The map a server uses for the model in `folder`: its own rigs/arkit52.map, else the built-in."""
     own = Path(folder) / "rigs" / "arkit52.map"
     return load(own if own.exists() else None, channels)
+
+
+# The articulators a model's own map reads through a measured gain: each channel, the
+# class of frames where it is high and the one where it is low (articulation.CLASSES).
+FITTED = {"JawOpen": ("open", "bilabial"), "LipsTogether": ("bilabial", "open"),
+          "LipsPucker": ("rounded", "open"), "LipsFunnel": ("rounded", "open")}
+
+
+def fit_gains(pred: np.ndarray, teacher: np.ndarray, classes: np.ndarray, channels: list[str],
+              groups: dict[str, tuple]) -> dict[str, tuple[float, float]]:
+    """Per articulator, the gain a and offset b that carry the model's mean on its low and
+    high classes of frames onto the teacher's (a x + b), gains within (0, MAX_NUMBER].
+    `groups`: class name -> the visemes it holds. A channel whose contrast the model does
+    not have (flat or reversed) keeps 1 and 0."""
+    out = {}
+    for name, (hi, lo) in FITTED.items():
+        i = channels.index(name)
+        sel_hi, sel_lo = np.isin(classes, groups[hi]), np.isin(classes, groups[lo])
+        if not sel_hi.any() or not sel_lo.any():
+            out[name] = (1.0, 0.0)
+            continue
+        m_hi, m_lo = pred[sel_hi, i].mean(), pred[sel_lo, i].mean()
+        t_hi, t_lo = teacher[sel_hi, i].mean(), teacher[sel_lo, i].mean()
+        if m_hi - m_lo <= 1e-3 or t_hi - t_lo <= 0:
+            out[name] = (1.0, 0.0)
+            continue
+        a = float(min((t_hi - t_lo) / (m_hi - m_lo), MAX_NUMBER))
+        out[name] = (round(a, 3), round(float(t_lo - a * m_lo), 3))
+    return out
+
+
+def with_gains(text: str, gains: dict[str, tuple[float, float]]) -> str:
+    """`text` (a map) with every use of each fitted channel on a right-hand side read as
+    a * channel + b, within [0, 1]."""
+    def term(name):
+        a, b = gains[name]
+        if a == 1.0 and b == 0.0:
+            return name
+        sign = "-" if b < 0 else "+"
+        scaled = f"{a:g} * {name} {sign} {abs(b):g}" if b != 0 else f"{a:g} * {name}"
+        # kept to a channel's range, so products and ARKit's mouthClose <= jawOpen still hold
+        return f"min(max({scaled}, 0), 1)"
+    pattern = re.compile(r"\b(" + "|".join(map(re.escape, gains)) + r")\b")
+    lines = []
+    for raw in text.splitlines():
+        code, hash_, comment = raw.partition("#")
+        if "=" in code:
+            left, right = code.split("=", 1)
+            code = left + "=" + pattern.sub(lambda m: term(m.group(1)), right)
+        lines.append(code + hash_ + comment)
+    return "\n".join(lines) + "\n"

@@ -196,9 +196,27 @@ def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: flo
     return se
 
 
+def spread(expr: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared difference between the predicted and the teacher's standard deviation
+    over time of each mouth channel (articulation.MOUTH), per crop.
+
+    Against a voice it is unsure of, a per-frame loss is won by the mean face: the mouth
+    barely moves, which is what the held-out speakers get. This term asks each crop's
+    mouth to move as much as the teacher's does over it, without saying on which frame;
+    the per-frame loss still places the movement."""
+    from .articulation import MOUTH
+    m = mask.unsqueeze(2)
+    n = m.sum(dim=1).clamp_min(2.0)
+    p, t = expr[:, :, MOUTH], targets[:, :, [3 + c for c in MOUTH]]
+    def std(x):
+        mean = (x * m).sum(dim=1, keepdim=True) / n.unsqueeze(1)
+        return torch.sqrt(((x - mean) ** 2 * m).sum(dim=1) / n + 1e-8)
+    return ((std(p) - std(t)) ** 2).mean()
+
+
 def step(net: FaceNet, opt, batch, tbptt: int, velocity_weight: float = 0.0, smooth_weight: float = 0.0,
          steady: torch.Tensor | None = None, weights: torch.Tensor | None = None, expression_loss: str = "mse",
-         saturation_weight: float = 0.0) -> float:
+         saturation_weight: float = 0.0, spread_weight: float = 0.0) -> float:
     """One optimiser step on a `collate`d batch; returns the loss."""
     cols, idx, targets, mask = batch
     net.frame.preactivations = [] if saturation_weight > 0 else None
@@ -207,6 +225,8 @@ def step(net: FaceNet, opt, batch, tbptt: int, velocity_weight: float = 0.0, smo
         loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss)
         if saturation_weight > 0:
             loss = loss + saturation_weight * saturation(net.frame.preactivations)
+        if spread_weight > 0:
+            loss = loss + spread_weight * spread(expr, targets, mask)
     finally:
         net.frame.preactivations = None
     opt.zero_grad()
@@ -221,7 +241,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           max_utterances: int | None = None, crop_frames: int = 64, max_minutes: float | None = None,
           smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
-          saturation_weight: float = 0.0, normalise: bool = False, on_epoch=None, progress=print) -> dict:
+          saturation_weight: float = 0.0, normalise: bool = False, spread_weight: float = 0.0,
+          on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder, or of the exported model in that
     folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
@@ -262,6 +283,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
               "expression_loss": expression_loss, "saturation_weight": saturation_weight}
     if normalise:
         recipe["normalise"] = True
+    if spread_weight > 0:
+        recipe["spread_weight"] = spread_weight
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():
@@ -298,7 +321,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
             steady = steadiness(batch[0], batch[1], sigma) if sigma is not None else None
             loss = step(net, opt, batch, tbptt if arch != "static" else 0, velocity_weight=velocity_weight,
                         smooth_weight=smooth_weight, steady=steady, weights=weights,
-                        expression_loss=expression_loss, saturation_weight=saturation_weight)
+                        expression_loss=expression_loss, saturation_weight=saturation_weight,
+                        spread_weight=spread_weight)
             total += loss * len(bidx)
             count += len(bidx)
             if (k + 1) % 50 == 0:

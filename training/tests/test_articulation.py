@@ -236,3 +236,32 @@ def test_the_teachers_face_through_the_built_in_map_closes_with_the_jaw():
     flat = np.tile(targets[:, 3:].mean(0), (frames, 1))
     zero = articulation.arkit_score(flat, targets[:, 3:], classes, (builtin, builtin))
     assert abs(zero["closure_fraction"]) < 1e-6 and abs(zero["rounding_fraction"]) < 1e-6
+
+
+def test_a_model_s_own_map_carries_its_weaker_contrasts_onto_the_teacher_s():
+    """Gains measured on one set: a face that does half the teacher's articulation on a
+    raised floor, through its fitted map, shows the teacher's ARKit face."""
+    from facestream_train import retarget
+    from facestream_train.rig import FACEWAREHOUSE_46
+    rng = np.random.default_rng(5)
+    phones = [("p", 0.0, 0.15), ("aa", 0.15, 0.6), ("m", 0.6, 0.75), ("uw", 0.75, 1.2), ("b", 1.2, 1.35),
+              ("ae", 1.35, 1.8)]
+    frames = 54
+    teacher = corpus.face_targets(phones, np.zeros(int(1.8 * 44100), np.float32), 44100, "neutral", 30, frames, rng)[:, 3:]
+    weak = 0.5 * teacher + 0.1
+    classes = articulation.frame_classes(phones, frames)
+    gains = retarget.fit_gains(weak, teacher, classes, FACEWAREHOUSE_46, articulation.CLASSES)
+    for name in retarget.FITTED:
+        assert gains[name] == pytest.approx((2.0, -0.2), abs=2e-3), name
+    text = retarget.with_gains(retarget.BUILTIN.read_text(), gains)
+    assert "jawOpen = min(max(2 * JawOpen - 0.2, 0), 1) * (1 - 0.7 * min(max(2 * LipsTogether - 0.2, 0), 1))" in text
+    own, builtin = retarget.RigMap(text, FACEWAREHOUSE_46), retarget.load(None, FACEWAREHOUSE_46)
+    a = articulation.arkit_score(weak, teacher, classes, (own, builtin))
+    assert a["closure_fraction"] == pytest.approx(1.0, abs=0.02) and a["rounding_fraction"] == pytest.approx(1.0, abs=0.02)
+    assert a["mouth_close_over_jaw_frames"] == 0
+    before = articulation.arkit_score(weak, teacher, classes, (builtin, builtin))
+    assert before["rounding_fraction"] == pytest.approx(0.5, abs=0.02)
+    # A channel the model does not move keeps the built-in reading.
+    flat = weak.copy()
+    flat[:, FACEWAREHOUSE_46.index("LipsPucker")] = 0.2
+    assert retarget.fit_gains(flat, teacher, classes, FACEWAREHOUSE_46, articulation.CLASSES)["LipsPucker"] == (1.0, 0.0)

@@ -220,3 +220,23 @@ def test_a_shipped_model_folder_is_read_back_exactly_and_fine_tuned(tmp_path):
     assert run["state"]["epoch"] == 1
     with pytest.raises(ValueError, match="look-ahead 4352 samples, not 0"):
         train.train("gru", out, tmp_path / "run2", epochs=1, init=shipped.parent / "lookahead", **quiet)
+
+
+def test_spread_asks_the_mouth_to_move_as_much_as_the_teachers_without_placing_it():
+    import torch
+    from facestream_train.articulation import MOUTH
+    g = torch.Generator().manual_seed(0)
+    targets = torch.rand(2, 20, 49, generator=g)
+    mask = torch.ones(2, 20)
+    mask[1, 15:] = 0
+    same = targets[:, :, 3:].clone()
+    assert train.spread(same, targets, mask).item() < 1e-6
+    # Moving as much at other times costs nothing: the term does not place the movement.
+    shuffled = same[:, torch.randperm(20, generator=g)]
+    shuffled[1] = same[1]
+    assert train.spread(shuffled[:1], targets[:1], mask[:1]).item() < 1e-6
+    flat = same.mean(dim=1, keepdim=True).expand_as(same).clone().requires_grad_(True)
+    loss = train.spread(flat + 0.01 * torch.rand(flat.shape, generator=g), targets, mask)
+    assert loss.item() > 0.01
+    loss.backward()
+    assert flat.grad[:, :, [c for c in range(46) if c not in MOUTH]].abs().max() == 0, "only the mouth channels"

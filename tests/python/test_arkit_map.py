@@ -57,7 +57,7 @@ def test_animate_applies_the_map_the_training_package_reads(speech, tmp_path):
     ak = animate(wav, "arkit52", tmp_path / "ak.json")
     channels = json.loads((ROOT / "models" / "default" / "manifest.json").read_text())["outputs"]["expression"]["channels"]
     import numpy as np
-    mine = retarget.load(None, channels).apply(np.array([f["weights"] for f in fw["frames"]]))
+    mine = retarget.for_model(ROOT / "models" / "default", channels).apply(np.array([f["weights"] for f in fw["frames"]]))
     names = ak["channels"]
     assert len(fw["frames"]) == len(ak["frames"]) > 200
     for k, f in enumerate(ak["frames"]):

@@ -5,7 +5,7 @@ use facestream_client::audio;
 use facestream_client::conn::Frame;
 use facestream_client::session::{self, SessionOptions};
 use facestream_proto::v1 as pb;
-use facestream_server::rig::{RigMap, ARKIT_52, BUILTIN_ARKIT_MAP, BUILTIN_ARKIT_MAP_NAME};
+use facestream_server::rig::{RigMap, ARKIT_52};
 use facestream_tests::*;
 use tokio_tungstenite::tungstenite::Message;
 
@@ -98,7 +98,14 @@ async fn arkit_sessions_get_52_retargeted_weights_and_head_angles_on_both_transp
         );
     }
     let src = fw_channels();
-    let map = RigMap::parse(BUILTIN_ARKIT_MAP, BUILTIN_ARKIT_MAP_NAME, &src).unwrap();
+    // The default model's own map (its articulators' gains), as the server loads it.
+    let own = default_model_dir().join("rigs").join("arkit52.map");
+    let map = RigMap::parse(
+        &std::fs::read_to_string(&own).unwrap(),
+        &own.display().to_string(),
+        &src,
+    )
+    .unwrap();
     let s = |n: &str| src.iter().position(|c| c == n).unwrap();
     let a = |n: &str| ARKIT_52.iter().position(|c| *c == n).unwrap();
     let mut jaw_max = 0.0f32;
@@ -115,7 +122,7 @@ async fn arkit_sessions_get_52_retargeted_weights_and_head_angles_on_both_transp
             g.index
         );
         assert!(g.weights.iter().all(|w| (0.0..=1.0).contains(w)));
-        // The served ARKit frame is the built-in map of the served FaceWarehouse frame.
+        // The served ARKit frame is the model's map of the served FaceWarehouse frame.
         let mut want = Vec::new();
         map.apply(&f.weights, &mut want);
         assert_eq!(g.weights, want, "frame {}", g.index);
@@ -126,8 +133,6 @@ async fn arkit_sessions_get_52_retargeted_weights_and_head_angles_on_both_transp
         );
         // Where ARKit and FaceWarehouse mean the same, the map reads one to one.
         for (arkit, fwname) in [
-            ("mouthPucker", "LipsPucker"),
-            ("mouthFunnel", "LipsFunnel"),
             ("eyeBlinkLeft", "EyeBlink_L"),
             ("eyeBlinkRight", "EyeBlink_R"),
             ("mouthSmileRight", "MouthSmile_R"),

@@ -146,6 +146,11 @@ class Session:
         if self._closed:
             return
         self._closed = True
+        if not self._ended_audio and self._live.is_set():
+            try:
+                await asyncio.wait_for(self.end(), 5)
+            except Exception:
+                pass  # the connection is going anyway
         if self._pump is not None:
             self._pump.cancel()
             try:

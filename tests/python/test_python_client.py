@@ -204,3 +204,17 @@ def test_the_readme_examples_run(server, tmp_path, monkeypatch):
     scope = {"pcm": pcm}
     exec(compile(second, "README second example", "exec"), scope)
     assert len(scope["frames"]) == expected_frames(len(pcm) // 2)
+
+
+def test_the_load_script_counts_every_frame_and_reports_its_cpu(server):
+    r = subprocess.run([sys.executable, "-m", "facestream.load", f"grpc://{server['grpc']}", "--sessions", "4",
+                        "--seconds", "1", "--json"], capture_output=True, text=True, timeout=120,
+                       cwd=ROOT / "clients" / "python")
+    assert r.returncode == 0, r.stderr
+    import json
+    res = json.loads(r.stdout)
+    assert res["failed"] == 0 and res["missing"] == 0 and res["frames"] == 4 * 30
+    assert 0 <= res["late_fraction"] <= 1 and res["client_cpu_seconds"] > 0 and res["e2e_ms_p99"] >= res["e2e_ms_p50"]
+    bad = subprocess.run([sys.executable, "-m", "facestream.load", f"grpc://{server['grpc']}", "--sessions", "0"],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT / "clients" / "python")
+    assert bad.returncode == 2 and "--sessions must be at least 1" in bad.stderr

@@ -218,3 +218,26 @@ def test_the_load_script_counts_every_frame_and_reports_its_cpu(server):
     bad = subprocess.run([sys.executable, "-m", "facestream.load", f"grpc://{server['grpc']}", "--sessions", "0"],
                          capture_output=True, text=True, timeout=60, cwd=ROOT / "clients" / "python")
     assert bad.returncode == 2 and "--sessions must be at least 1" in bad.stderr
+
+
+def test_tls_with_a_client_certificate_on_both_transports(tmp_path):
+    from test_tls import PKI_BIN
+    d = tmp_path / "pki"
+    d.mkdir()
+    subprocess.run([str(PKI_BIN), str(d)], check=True, capture_output=True, timeout=30)
+    pem = {name: str(d / f"{name}.pem") for name in ("ca", "server", "server-key", "client", "client-key")}
+    proc, found = spawn_server(["--tls-cert", pem["server"], "--tls-key", pem["server-key"],
+                                "--tls-client-ca", pem["ca"]])
+    try:
+        pcm = b"\x00\x10" * 16000
+        for target in (f"grpcs://{found['grpc']}", f"wss://{found['http']}"):
+            _, frames = asyncio.run(stream(target, pcm, ca=pem["ca"], cert=pem["client"], key=pem["client-key"]))
+            assert [f.index for f in frames] == list(range(30)), target
+
+            async def without_cert():
+                async with facestream.connect(target, sample_rate=16000, ca=pem["ca"], resume=False):
+                    pass
+            with pytest.raises(facestream.FacestreamError):
+                asyncio.run(asyncio.wait_for(without_cert(), 30))
+    finally:
+        stop_server(proc)

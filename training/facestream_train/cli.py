@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from . import articulation, corpus, evaluate, export, features, realspeech, retarget, vectors
+from .model import FaceNet
 from .train import fit_probe, load_trained, train
 
 
@@ -316,6 +317,55 @@ def train_cmd(args) -> int:
     return 0
 
 
+def export_cmd(args) -> int:
+    """A finished `train` run exported as a model folder, as `pipeline` exports its own:
+    graphs, manifest (its recipe and history, held-out errors, parity, articulation),
+    test vectors."""
+    torch.set_num_threads(args.threads)
+    run = Path(args.run)
+    saved = torch.load(run / "checkpoint.pt", weights_only=False)
+    state = saved["state"]
+    recipe = state.get("recipe", {})
+    la = int(recipe.get("look_ahead_samples", 0))
+    cfg = features.FeatureConfig.from_manifest(state["features"])
+    net = FaceNet("gru")
+    net.load_state_dict(saved["model"])
+    net.eval()
+    # The corpus the run trained on, as it is (never rebuilt here: the held-out errors are
+    # of the run's own held-out actors).
+    cdir = Path(args.work) / "corpus"
+    if not (cdir / "index.json").exists():
+        raise SystemExit(f"export: no corpus in {cdir}: pass the --work the run trained with")
+    index, _ = corpus.load(cdir)
+    held = evaluate.evaluate({"gru": net}, cdir, "test", look_ahead_samples=la, cfg=cfg)
+    out = Path(args.out)
+    own_map = (out / "rigs" / "arkit52.map").read_text() if (out / "rigs" / "arkit52.map").exists() else None
+    if out.exists():
+        shutil.rmtree(out)
+    extra = {
+        "look_ahead_samples": la,
+        "training": {
+            "data": "synthetic RAVDESS-shaped corpus + real recorded speech (Allison prompts but vm-*, LibriSpeech "
+                    "readers but the held-out ten; teacher targets from pocketsphinx-aligned phones); see training/README.md",
+            "real_speech": index.get("real"), "recipe": recipe, "epochs": state["epoch"],
+            "train_seconds": round(state["seconds"], 1),
+            "history": [{k: v for k, v in h.items() if k != "articulation"} for h in state["history"]],
+            "machine": f"{os.cpu_count()} cores ({platform.machine()}), {args.threads} torch threads, torch {torch.__version__}",
+            "command": args.train_command or f"see {run}",
+        },
+        "evaluation": {"held_out": held["gru"], "teacher_jitter": held["teacher_jitter"]},
+    }
+    export.export(net, out, args.name, extra, cfg)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["evaluation"]["parity"] = export.check(net, out)
+    export.write_manifest(out, manifest)
+    vectors.write(out, speech_sample())
+    if own_map is not None:
+        log(f"export: {out}'s own ARKit map was from the model it replaces; write it anew with articulation --write-map")
+    log(f"exported {run} to {out}: parity {manifest['evaluation']['parity']}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="facestream_train", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -407,6 +457,13 @@ def main(argv=None) -> int:
                        help="per-session normalisation of the log spectrum: a causal running mean of each bin over "
                             "the session's speech, moved onto the training set's mean (features.Normalisation); "
                             "the manifest carries it and the server applies it")
+    pe = sub.add_parser("export", help="export a finished train run as a model folder (graphs, manifest, test vectors)")
+    pe.add_argument("run", help="the run folder (checkpoint.pt)")
+    pe.add_argument("--out", required=True, help="the model folder to write (replaced)")
+    pe.add_argument("--name", required=True, help="the model's name")
+    pe.add_argument("--work", default="training/work", help="the corpus it trained on (for the held-out errors)")
+    pe.add_argument("--train-command", help="the train command, recorded in the manifest")
+    pe.add_argument("--threads", type=int, default=2)
     pf = sub.add_parser("fit-probe", help="can the network fit a few training utterances' articulation at all?")
     pf.add_argument("--work", default="training/work")
     pf.add_argument("--utterances", type=int, default=8)
@@ -427,6 +484,8 @@ def main(argv=None) -> int:
         q.add_argument("--sentences-per-emotion", type=int, default=4)
         q.add_argument("--real-copies", type=int, default=2, help="augmented copies of each real training prompt")
     args = p.parse_args(argv)
+    if args.cmd == "export":
+        return export_cmd(args)
     if args.cmd == "articulation":
         return articulation_cmd(args)
     if args.cmd == "train":

@@ -240,3 +240,20 @@ def test_spread_asks_the_mouth_to_move_as_much_as_the_teachers_without_placing_i
     assert loss.item() > 0.01
     loss.backward()
     assert flat.grad[:, :, [c for c in range(46) if c not in MOUTH]].abs().max() == 0, "only the mouth channels"
+
+
+def test_a_finished_run_exports_as_a_model_folder_the_server_can_load(tmp_path):
+    recs, out = fake_ravdess(tmp_path)
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "corpus").symlink_to(out)
+    train.train("gru", out, tmp_path / "run", epochs=1, batch_size=2, spread_weight=1.0, progress=lambda m: None)
+    assert cli.main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "m"), "--name", "mine",
+                     "--work", str(work), "--threads", "1"]) == 0
+    m = json.loads((tmp_path / "m" / "manifest.json").read_text())
+    assert m["name"] == "mine" and m["look_ahead_samples"] == 0
+    assert m["training"]["recipe"]["spread_weight"] == 1.0 and m["training"]["epochs"] == 1
+    assert m["evaluation"]["parity"]["onnxruntime_vs_torch_max_abs"] <= 1e-4
+    assert (tmp_path / "m" / "test_vectors.json").exists()
+    with pytest.raises(SystemExit, match="no corpus"):
+        cli.main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "m2"), "--name", "x", "--work", str(tmp_path)])

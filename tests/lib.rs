@@ -474,12 +474,21 @@ pub fn metric_sum(page: &str, name: &str, labels: &[&str]) -> f64 {
 /// needs (frames sent, snapshots made) instead of a sleep. Not for an in-process server:
 /// its metrics are the whole test process's.
 pub async fn wait_for_metric(addr: &str, name: &str, at_least: f64) {
+    wait_for_metric_to(addr, name, &format!("reaching {at_least}"), |v| {
+        v >= at_least
+    })
+    .await
+}
+
+/// [`wait_for_metric`] with any condition on the sum (`what` says it in the failure):
+/// `|v| v <= 0.0` waits for a gauge to come down, as when sessions have ended.
+pub async fn wait_for_metric_to(addr: &str, name: &str, what: &str, ok: impl Fn(f64) -> bool) {
     let addr: std::net::SocketAddr = addr.parse().expect("an address");
-    let what = format!("{name} reaching {at_least}");
+    let what = format!("{name} {what}");
     poll_until(&what, Duration::from_secs(20), || async {
         match http_get(addr, "/metrics").await {
             Ok((200, page)) => match metric_sum(&page, name, &[]) {
-                v if v >= at_least => Ok(()),
+                v if ok(v) => Ok(()),
                 v => Err(format!("{v}")),
             },
             other => Err(format!("/metrics gave {other:?}")),

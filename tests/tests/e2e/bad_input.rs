@@ -481,29 +481,29 @@ async fn a_client_that_vanishes_frees_its_session_at_once() {
         drop(client);
     }
     let begin = Instant::now();
-    loop {
-        let (_, status) = grpc_raw(
-            server.grpc,
-            vec![
-                config_request(16_000, pb::AudioEncoding::PcmS16le),
-                end_request(),
-            ],
-        )
-        .await
-        .unwrap();
-        if status.is_none() {
-            break;
-        }
-        assert_eq!(
-            status.as_ref().unwrap().code(),
-            tonic::Code::ResourceExhausted
-        );
-        assert!(
-            begin.elapsed() < Duration::from_secs(2),
-            "the vanished client's session still holds its place"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    poll_until(
+        "the vanished client's place freed",
+        Duration::from_secs(2),
+        || async {
+            let (_, status) = grpc_raw(
+                server.grpc,
+                vec![
+                    config_request(16_000, pb::AudioEncoding::PcmS16le),
+                    end_request(),
+                ],
+            )
+            .await
+            .unwrap();
+            match status {
+                None => Ok(()),
+                Some(s) => {
+                    assert_eq!(s.code(), tonic::Code::ResourceExhausted, "{s:?}");
+                    Err(s.code())
+                }
+            }
+        },
+    )
+    .await;
     eprintln!(
         "place freed {:.0} ms after the client vanished",
         begin.elapsed().as_secs_f64() * 1e3
@@ -675,18 +675,21 @@ async fn a_client_that_stops_reading_loses_its_slot() {
         .await
         .unwrap();
     let t0 = Instant::now();
-    loop {
-        let r = good_session(server.grpc_target()).await;
-        if r.error.is_none() {
-            break;
-        }
-        assert!(r.refused, "{:?}", r.error);
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "the stalled session kept its slot"
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
+    poll_until(
+        "the stalled session's slot freed",
+        Duration::from_secs(20),
+        || async {
+            let r = good_session(server.grpc_target()).await;
+            match r.error {
+                None => Ok(()),
+                Some(e) => {
+                    assert!(r.refused, "{e}");
+                    Err(e)
+                }
+            }
+        },
+    )
+    .await;
     eprintln!(
         "slot freed {:.1} s after the stalled session began",
         t0.elapsed().as_secs_f64()

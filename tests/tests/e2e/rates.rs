@@ -6,6 +6,7 @@
 use std::time::Duration;
 
 use facestream_proto::v1 as pb;
+use facestream_server::metrics::ACTIVE_SESSIONS;
 use facestream_tests::*;
 
 const ODD_RATES: [u32; 5] = [8_001, 16_001, 44_099, 60_013, 95_999];
@@ -72,10 +73,17 @@ async fn hold_at(
 )> {
     let mut held = Vec::new();
     for rate in rates {
-        let (tx, rx) = held_session_at(addr, None, rate).await;
+        let (tx, mut rx) = held_session_at(addr, None, rate).await;
         tx.send(audio_request(s16_bytes(&tone(rate as usize / 10, rate))))
             .await
             .unwrap();
+        // Held once it runs: its first frame has come.
+        loop {
+            let msg = rx.message().await.unwrap().expect("a frame before the end");
+            if matches!(msg.kind, Some(pb::animate_response::Kind::Frame(_))) {
+                break;
+            }
+        }
         held.push((tx, rx));
     }
     held
@@ -94,13 +102,16 @@ async fn a_hundred_distinct_odd_rates_cost_little_and_give_it_back() {
     .unwrap();
     let addr: std::net::SocketAddr = server.grpc.parse().unwrap();
     let pid = server.child.id();
+    let http = server.http.as_str();
+    // Memory is read once every held session runs (`hold_at` waits for a frame of each),
+    // and after a set ends once its sessions are gone (the gauge at 0).
+    let gone = || wait_for_metric_to(http, ACTIVE_SESSIONS, "at 0", |v| v <= 0.0);
     // Warm the process first: one session at an odd rate brings in the code and the
     // allocator's first arenas.
     drop(hold_at(addr, [12_345].into_iter()).await);
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    gone().await;
     let base = rss_kib(pid);
     let first = hold_at(addr, (0..100).map(|k| 16_001 + 2 * k)).await;
-    tokio::time::sleep(Duration::from_millis(300)).await;
     let grown = rss_kib(pid).saturating_sub(base);
     eprintln!("100 sessions at 100 distinct odd rates: +{grown} KiB");
     assert!(
@@ -108,11 +119,10 @@ async fn a_hundred_distinct_odd_rates_cost_little_and_give_it_back() {
         "100 sessions at distinct odd rates took {grown} KiB"
     );
     drop(first);
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    gone().await;
     // A hundred other rates after those ended: what the first ones held was given back
     // and reused, so memory does not climb rate after rate.
     let second = hold_at(addr, (0..100).map(|k| 50_001 + 2 * k)).await;
-    tokio::time::sleep(Duration::from_millis(300)).await;
     let total = rss_kib(pid).saturating_sub(base);
     eprintln!("then 100 sessions at 100 other rates: +{total} KiB in all");
     assert!(

@@ -54,7 +54,8 @@ def kustomize(path, tmp_path):
 
 @pytest.mark.skipif(shutil.which("kubectl") is None or shutil.which("kubernetes-validate") is None,
                     reason="kubectl (kustomize) and kubernetes-validate")
-@pytest.mark.parametrize("overlay", [K8S, K8S / "overlays" / "secure"], ids=["plain", "secure"])
+@pytest.mark.parametrize("overlay", [K8S, K8S / "overlays" / "secure", K8S / "overlays" / "ingress"],
+                         ids=["plain", "secure", "ingress"])
 def test_kustomizations_build_and_validate(overlay, tmp_path):
     built = kustomize(overlay, tmp_path)
     out = subprocess.run(["kubernetes-validate", "--strict", str(built)], capture_output=True, text=True, timeout=120)

@@ -267,6 +267,7 @@ impl Server {
         let default = default_model_index(&models, config.models.default_model.as_deref())?;
         let engine = Engine::start(models, engine_options(&config.engine)?)?;
         let limits = limits(&config.limits)?;
+        crate::metrics::set_session_limits(limits.max_sessions, limits.ready_max_sessions);
         let resume_key = config
             .resume_key
             .as_deref()

@@ -28,6 +28,7 @@ pub const ACCEPT_ERRORS_TOTAL: &str = "facestream_accept_errors_total";
 pub const RESUMES_TOTAL: &str = "facestream_resumes_total";
 pub const PARKED_SESSIONS: &str = "facestream_parked_sessions";
 pub const SNAPSHOTS_TOTAL: &str = "facestream_snapshots_total";
+pub const SESSION_LIMIT: &str = "facestream_session_limit";
 
 const LATENCY_BUCKETS: &[f64] = &[
     0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0,
@@ -115,6 +116,10 @@ fn describe() {
         PARKED_SESSIONS,
         "Sessions whose connection failed, kept for --resume-window-secs to be resumed by token"
     );
+    describe_gauge!(
+        SESSION_LIMIT,
+        "The session limits this server runs with, by kind: max (--max-sessions: refused past it), ready (--ready-max-sessions: readiness false at it; absent without it). Alerts and autoscalers divide facestream_active_sessions by them"
+    );
     describe_counter!(
         SNAPSHOTS_TOTAL,
         "State snapshots sent (with --resume-key), by cause: drain (a drained session's last) or interval (a config's snapshot_interval_ms)"
@@ -144,4 +149,12 @@ pub fn render(handle: &PrometheusHandle) -> String {
         ));
     }
     out
+}
+
+/// Publishes the session limits ([`SESSION_LIMIT`]) once, when a server is built.
+pub fn set_session_limits(max_sessions: usize, ready_max_sessions: Option<usize>) {
+    ::metrics::gauge!(SESSION_LIMIT, "kind" => "max").set(max_sessions as f64);
+    if let Some(mark) = ready_max_sessions {
+        ::metrics::gauge!(SESSION_LIMIT, "kind" => "ready").set(mark as f64);
+    }
 }

@@ -406,6 +406,20 @@ fn ws_config(c: &ClientConfig) -> facestream_proto::ws::ClientText {
 }
 
 /// Connects and sends the config; the returned channels carry the rest.
+/// The header (gRPC metadata) a resume by token carries the replica's name in, for a
+/// balancer to route it back to the replica that holds the session (PROTOCOL.md,
+/// "Resuming a session").
+pub const REPLICA_HEADER: &str = "x-facestream-replica";
+
+impl ClientConfig {
+    /// The replica a resume by token goes back to: the name in front of its token
+    /// (`NAME.HEX`), when the server has one.
+    pub fn replica(&self) -> Option<&str> {
+        let token = self.resume.as_ref()?.token.as_deref()?;
+        token.split_once('.').map(|(name, _)| name)
+    }
+}
+
 pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn> {
     let (tx, mut out_rx) = mpsc::channel::<Outgoing>(64);
     let (ev_tx, rx) = mpsc::channel::<(Instant, Event)>(1024);
@@ -480,6 +494,11 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                     .metadata_mut()
                     .insert("authorization", format!("Bearer {key}").parse()?);
             }
+            if let Some(replica) = config.replica() {
+                request
+                    .metadata_mut()
+                    .insert(REPLICA_HEADER, replica.parse()?);
+            }
             let response = client.animate(request).await;
             tokio::spawn(async move {
                 let mut stream = match response {
@@ -531,6 +550,11 @@ pub async fn open(target: &Target, config: &ClientConfig) -> anyhow::Result<Conn
                 request
                     .headers_mut()
                     .insert("authorization", format!("Bearer {key}").parse()?);
+            }
+            if let Some(replica) = config.replica() {
+                request
+                    .headers_mut()
+                    .insert(REPLICA_HEADER, replica.parse()?);
             }
             let connector = tls
                 .as_ref()

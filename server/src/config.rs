@@ -56,6 +56,12 @@ pub struct ServeConfig {
     /// sessions get no snapshot and flush their last frames instead.
     #[arg(long, env = "FACESTREAM_RESUME_KEY", hide_env_values = true)]
     pub resume_key: Option<String>,
+    /// This replica's name (letters, digits and `-`, at most 63), put at the front of the
+    /// resume tokens it issues (`NAME.HEX`) so that a balancer can send a resume back to
+    /// it: clients send the name as `x-facestream-replica` (deploy/nginx/facestream.conf
+    /// routes on it). In Kubernetes, the pod's name.
+    #[arg(long, env = "FACESTREAM_REPLICA_ID", value_parser = replica_name)]
+    pub replica_id: Option<String>,
     /// Serve `/metrics` on this address instead of the HTTP address (keep it off the
     /// public port).
     #[arg(long, env = "FACESTREAM_METRICS_ADDR")]
@@ -336,4 +342,18 @@ pub struct AnimateArgs {
     pub models: ModelConfig,
     #[command(flatten)]
     pub engine: EngineConfig,
+}
+
+/// A replica name as it may stand in a resume token and an HTTP header.
+fn replica_name(v: &str) -> Result<String, String> {
+    let ok =
+        !v.is_empty() && v.len() <= 63 && v.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-');
+    if ok {
+        Ok(v.to_owned())
+    } else {
+        Err(format!(
+            "{:?} is not a replica name: letters, digits and '-', 1 to 63 of them",
+            crate::error::truncate(v)
+        ))
+    }
 }

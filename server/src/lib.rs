@@ -296,6 +296,10 @@ impl Server {
             }
             None => service,
         };
+        let service = match &config.replica_id {
+            Some(name) => Service::with_replica(service, name.clone()),
+            None => service,
+        };
         Ok(Self {
             service,
             engine,

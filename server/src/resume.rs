@@ -143,6 +143,15 @@ pub fn check_age(issued_ms: u64, window: Duration) -> Result<(), SnapshotError> 
     Ok(())
 }
 
+/// A new resume token of the replica named `replica` (`--replica-id`): `NAME.` and 128
+/// random bits as 32 hex digits, or the hex digits alone without a name.
+pub fn new_token_of(replica: Option<&str>) -> String {
+    match replica {
+        Some(name) => format!("{name}.{}", new_token()),
+        None => new_token(),
+    }
+}
+
 /// A new resume token: 128 random bits, as 32 hex digits.
 pub fn new_token() -> String {
     let mut bytes = [0u8; 16];
@@ -542,6 +551,15 @@ mod tests {
             (take(&q, "x"), take(&q, "y"), take(&q, "z")),
             (Some(1), Some(2), None)
         );
+    }
+
+    #[test]
+    fn a_named_replicas_tokens_begin_with_its_name() {
+        let t = new_token_of(Some("facestream-2"));
+        let (name, hex) = t.split_once('.').unwrap();
+        assert_eq!(name, "facestream-2");
+        assert!(hex.len() == 32 && hex.bytes().all(|b| b.is_ascii_hexdigit()));
+        assert!(!new_token_of(None).contains('.'));
     }
 
     #[test]

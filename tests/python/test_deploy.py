@@ -89,6 +89,11 @@ def test_the_secure_overlay_runs_the_server_with_keys_and_tls(tmp_path):
         (root / path.lstrip("/")).write_text(text)
     env = {}
     for e in container["env"]:
+        if "fieldRef" in e.get("valueFrom", {}):
+            # The pod's name, as the downward API would give it.
+            assert e["valueFrom"]["fieldRef"]["fieldPath"] == "metadata.name"
+            env[e["name"]] = "facestream-7d9f-abcde"
+            continue
         if "valueFrom" in e:
             # The resume key's Secret, optional: given here as the Secret would give it.
             ref = e["valueFrom"]["secretKeyRef"]

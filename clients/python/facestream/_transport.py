@@ -147,10 +147,20 @@ def status_reason(trailing) -> Optional[str]:
     return None
 
 
+REPLICA_HEADER = "x-facestream-replica"
+
+
+def route_headers(resume_token: str) -> Tuple[Tuple[str, str], ...]:
+    """What a resume by token carries for a balancer to route it back to its replica: the
+    replica's name in front of the token (`NAME.HEX`; PROTOCOL.md, "Resuming a session")."""
+    name, dot, _ = resume_token.partition(".")
+    return ((REPLICA_HEADER, name),) if dot else ()
+
+
 class GrpcConnection:
     """One Animate call."""
 
-    def __init__(self, target: Target, creds: Credentials) -> None:
+    def __init__(self, target: Target, creds: Credentials, headers: Tuple[Tuple[str, str], ...] = ()) -> None:
         import grpc
         self._grpc = grpc
         addr = f"{target.host}:{target.port}"
@@ -160,9 +170,9 @@ class GrpcConnection:
             self._channel = grpc.aio.secure_channel(addr, cc, options=options)
         else:
             self._channel = grpc.aio.insecure_channel(addr, options=options)
-        metadata = (("authorization", f"Bearer {creds.api_key}"),) if creds.api_key else None
+        metadata = ((("authorization", f"Bearer {creds.api_key}"),) if creds.api_key else ()) + tuple(headers)
         self._call = self._channel.stream_stream(m.ANIMATE, request_serializer=m.AnimateRequest.SerializeToString,
-                                                 response_deserializer=m.AnimateResponse.FromString)(metadata=metadata)
+                                                 response_deserializer=m.AnimateResponse.FromString)(metadata=metadata or None)
         self._channels: Tuple[str, ...] = ()
         self._aborted = False
 
@@ -216,17 +226,19 @@ class GrpcConnection:
 class WsConnection:
     """One /v1/animate WebSocket; frames asked for as binary protobuf."""
 
-    def __init__(self, target: Target, creds: Credentials) -> None:
-        self._target, self._creds = target, creds
+    def __init__(self, target: Target, creds: Credentials, headers: Tuple[Tuple[str, str], ...] = ()) -> None:
+        self._target, self._creds, self._headers = target, creds, headers
         self._ws = None
         self._channels: Tuple[str, ...] = ()
 
     async def send_config(self, config) -> None:
         from websockets.asyncio.client import connect
         scheme = "wss" if self._target.tls else "ws"
-        headers = {"Authorization": f"Bearer {self._creds.api_key}"} if self._creds.api_key else None
+        headers = dict(self._headers)
+        if self._creds.api_key:
+            headers["Authorization"] = f"Bearer {self._creds.api_key}"
         self._ws = await connect(f"{scheme}://{self._target.host}:{self._target.port}/v1/animate",
-                                 additional_headers=headers, ssl=self._creds.ssl_context() if self._target.tls else None,
+                                 additional_headers=headers or None, ssl=self._creds.ssl_context() if self._target.tls else None,
                                  max_size=None, open_timeout=10)
         from websockets.exceptions import ConnectionClosed
         try:
@@ -307,8 +319,8 @@ def config_json(c) -> dict:
     return out
 
 
-def open_connection(target: Target, creds: Credentials):
-    return WsConnection(target, creds) if target.websocket else GrpcConnection(target, creds)
+def open_connection(target: Target, creds: Credentials, headers: Tuple[Tuple[str, str], ...] = ()):
+    return WsConnection(target, creds, headers) if target.websocket else GrpcConnection(target, creds, headers)
 
 
 async def list_models(target: Target, creds: Credentials):

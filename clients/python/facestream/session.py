@@ -19,7 +19,7 @@ import asyncio
 from typing import AsyncIterator, Dict, List, Optional, Sequence
 
 from . import _messages as m
-from ._transport import Credentials, Target, open_connection
+from ._transport import Credentials, Target, open_connection, route_headers
 from .errors import ConnectionLost, FacestreamError
 from .types import Ended, Frame, Snapshot, Started
 
@@ -182,7 +182,7 @@ class Session:
         while True:
             tries += 1
             target = self._targets[self._at % len(self._targets)]
-            conn = open_connection(target, self._creds)
+            conn = open_connection(target, self._creds, route_headers(resume_token))
             try:
                 await conn.send_config(config)
                 events = conn.events().__aiter__()

@@ -40,6 +40,12 @@ spec:
             - name: http
               containerPort: 8080
           env:
+            # The pod's name in front of its resume tokens, for a balancer that routes a
+            # resume back to its pod (deploy/nginx/facestream.conf).
+            - name: FACESTREAM_REPLICA_ID
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.name
             - name: FACESTREAM_MAX_SESSIONS
               value: "150"
             # Readiness goes false at this many sessions, so the Service's endpoints stop

@@ -255,7 +255,7 @@ where
     } else {
         0
     });
-    let token = resumable.then(resume::new_token);
+    let token = resumable.then(|| resume::new_token_of(service.replica()));
     let span = tracing::info_span!("session", %id, transport = transport.label(), model = %model.name, %tenant);
     let _enter = span.enter();
     tracing::info!(rate = session.settings.sample_rate, fps = session.settings.fps, label = ?session.settings.label, resumed, "session started");

@@ -92,6 +92,9 @@ pub struct Service {
     parked: Parked<ParkedSession>,
     /// Seals drained sessions' snapshots and opens presented ones; `None`: no snapshots.
     resume_key: Option<ResumeKey>,
+    /// `--replica-id`: written at the front of this replica's resume tokens, so that a
+    /// balancer can route a resume back here.
+    replica: Option<String>,
     /// Sessions at the same input rate share resampler instances (a channel each).
     resamplers: ResamplerBank,
     /// The API keys sessions need; `None`: the server is open. Swapped whole on reload.
@@ -140,6 +143,7 @@ impl Service {
             stopping: CancellationToken::new(),
             drain: CancellationToken::new(),
             resume_key: None,
+            replica: None,
             resamplers: ResamplerBank::new(),
             keys: RwLock::new(None),
             keys_file: None,
@@ -168,6 +172,18 @@ impl Service {
         let mut s = Arc::into_inner(service).expect("set before the service is shared");
         s.resume_key = Some(key);
         Arc::new(s)
+    }
+
+    /// The same, naming its resume tokens after `replica` (`--replica-id`).
+    pub fn with_replica(service: Arc<Self>, replica: String) -> Arc<Self> {
+        let mut s = Arc::into_inner(service).expect("set before the service is shared");
+        s.replica = Some(replica);
+        Arc::new(s)
+    }
+
+    /// This replica's name, when it has one: the front of its resume tokens.
+    pub fn replica(&self) -> Option<&str> {
+        self.replica.as_deref()
     }
 
     /// The replicas' snapshot key, when snapshots are on.

@@ -192,14 +192,17 @@ fn animate_writes_every_frame_of_a_file() {
         la["frames"][expected / 2]["weights"],
         v["frames"][expected / 2]["weights"]
     );
-    // ARKit's 52 from the same run: the one-to-one map carries the jaw over.
+    // ARKit's 52 from the same run: the model's map of its own channels (smile reads one
+    // to one), the head as it was.
     let ar = animate_json(&["--rig", "arkit52"]);
     assert_eq!(ar["channels"].as_array().unwrap().len(), 52);
     assert_eq!(ar["channels"][17], "jawOpen");
+    assert_eq!(ar["channels"][23], "mouthSmileLeft");
+    assert_eq!(v["channels"][30], "MouthSmile_L");
     assert_eq!(ar["frames"].as_array().unwrap().len(), expected);
     for t in [0, expected / 2, expected - 1] {
         assert_eq!(
-            ar["frames"][t]["weights"][17], v["frames"][t]["weights"][19],
+            ar["frames"][t]["weights"][23], v["frames"][t]["weights"][30],
             "frame {t}"
         );
         assert_eq!(

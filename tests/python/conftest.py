@@ -62,8 +62,15 @@ def pb(tmp_path_factory):
     rc = protoc.main(["protoc", f"-I{proto_dir}", f"--python_out={out}", f"--grpc_python_out={out}",
                       str(proto_dir / "facestream" / "v1" / "facestream.proto")])
     assert rc == 0
-    sys.path.insert(0, str(out))
-    from facestream.v1 import facestream_pb2, facestream_pb2_grpc
+    # Imported as top-level modules: the name `facestream` is the Python client package's
+    # (clients/python), which would shadow a generated `facestream/v1/` folder.
+    gen = out / "facestream" / "v1"
+    grpc_stub = gen / "facestream_pb2_grpc.py"
+    grpc_stub.write_text(grpc_stub.read_text().replace("from facestream.v1 import facestream_pb2",
+                                                       "import facestream_pb2"))
+    sys.path.insert(0, str(gen))
+    import facestream_pb2
+    import facestream_pb2_grpc
     return facestream_pb2, facestream_pb2_grpc
 
 

@@ -158,7 +158,9 @@ def route_headers(resume_token: str) -> Tuple[Tuple[str, str], ...]:
 
 
 class GrpcConnection:
-    """One Animate call."""
+    """One Animate call. Requests go through a queue that the call's own request iterator
+    drains, so a call the server has already ended (a refusal) shows its status on the
+    read side instead of failing a write."""
 
     def __init__(self, target: Target, creds: Credentials, headers: Tuple[Tuple[str, str], ...] = ()) -> None:
         import grpc
@@ -170,24 +172,40 @@ class GrpcConnection:
             self._channel = grpc.aio.secure_channel(addr, cc, options=options)
         else:
             self._channel = grpc.aio.insecure_channel(addr, options=options)
-        metadata = ((("authorization", f"Bearer {creds.api_key}"),) if creds.api_key else ()) + tuple(headers)
-        self._call = self._channel.stream_stream(m.ANIMATE, request_serializer=m.AnimateRequest.SerializeToString,
-                                                 response_deserializer=m.AnimateResponse.FromString)(metadata=metadata or None)
+        self._metadata = ((("authorization", f"Bearer {creds.api_key}"),) if creds.api_key else ()) + tuple(headers)
+        self._out: "asyncio.Queue" = asyncio.Queue()
+        self._call = None
         self._channels: Tuple[str, ...] = ()
         self._aborted = False
+        self._over = False
+
+    async def _requests(self):
+        while True:
+            item = await self._out.get()
+            if item is None:
+                return  # the half-close: the end of the audio
+            yield item
+
+    def _put(self, request) -> None:
+        if self._over:
+            raise ConnectionError("the call has ended")
+        self._out.put_nowait(request)
 
     async def send_config(self, config) -> None:
-        await self._call.write(m.AnimateRequest(config=config))
+        self._call = self._channel.stream_stream(
+            m.ANIMATE, request_serializer=m.AnimateRequest.SerializeToString,
+            response_deserializer=m.AnimateResponse.FromString)(self._requests(), metadata=self._metadata or None)
+        self._put(m.AnimateRequest(config=config))
 
     async def send_audio(self, pcm: bytes) -> None:
-        await self._call.write(m.AnimateRequest(audio={"pcm": pcm}))
+        self._put(m.AnimateRequest(audio={"pcm": pcm}))
 
     async def send_update(self, update) -> None:
-        await self._call.write(m.AnimateRequest(update=update))
+        self._put(m.AnimateRequest(update=update))
 
     async def send_end(self) -> None:
-        await self._call.write(m.AnimateRequest(end={}))
-        await self._call.done_writing()
+        self._put(m.AnimateRequest(end={}))
+        self._put(None)
 
     async def events(self) -> AsyncIterator[Event]:
         grpc = self._grpc
@@ -195,16 +213,19 @@ class GrpcConnection:
             while True:
                 resp = await self._call.read()
                 if resp is grpc.aio.EOF:
+                    self._over = True
                     return
                 ev = event_from(resp, self._channels)
                 if ev[0] == "started":
                     self._channels = ev[1].channels
                 yield ev
         except asyncio.CancelledError:
+            self._over = True
             if not self._aborted:
                 raise
             yield "closed", None
         except grpc.aio.AioRpcError as e:
+            self._over = True
             if self._aborted:
                 yield "closed", None
                 return

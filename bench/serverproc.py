@@ -19,11 +19,13 @@ def rss_kib(pid: int) -> int:
 
 
 def start(binary, extra: list[str], listeners=("grpc", "http"),
-          env: dict[str, str] | None = None) -> tuple[subprocess.Popen, dict[str, str]]:
-    """The server on 127.0.0.1 port 0 with `extra` flags (and `env` added to the
-    environment); the process and the addresses its `listeners` logged
-    ({"grpc": ..., "http": ...}). SystemExit when it does not start within a minute."""
-    proc = subprocess.Popen([str(binary), "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", *extra],
+          env: dict[str, str] | None = None, grpc: str = "127.0.0.1:0",
+          http: str = "127.0.0.1:0") -> tuple[subprocess.Popen, dict[str, str]]:
+    """The server on 127.0.0.1 port 0 (or the `grpc` and `http` addresses given, to start
+    a replica again where it was) with `extra` flags (and `env` added to the environment);
+    the process and the addresses its `listeners` logged ({"grpc": ..., "http": ...}).
+    SystemExit when it does not start within a minute."""
+    proc = subprocess.Popen([str(binary), "--grpc-addr", grpc, "--http-addr", http, *extra],
                             stderr=subprocess.PIPE, text=True, env={**os.environ, **(env or {})})
     found: dict[str, str] = {}
 

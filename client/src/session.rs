@@ -296,12 +296,13 @@ pub async fn run_source(
 }
 
 /// Error codes that mean the connection failed rather than the session: worth a resume
-/// by token.
-fn connection_failed(code: &str) -> bool {
+/// by token. An INTERNAL without facestream's reason came from a proxy between (nginx
+/// resets the stream so when its upstream dies), not from the server.
+fn connection_failed(code: &str, reason: Option<&str>) -> bool {
     matches!(
         code,
         "DROPPED" | "TRANSPORT" | "Unknown" | "Cancelled" | "Unavailable" | "close 1006"
-    )
+    ) || (code == "Internal" && reason.is_none())
 }
 
 /// A resume by token can reach the server before it has seen the old connection fail;
@@ -354,7 +355,7 @@ async fn connection(
                 // be dying (its socket still takes a connection, then resets it).
                 let retry = config.resume.as_ref().is_some_and(|r| r.token.is_some())
                     && (reason.as_deref() == Some("RESUME_TOKEN_UNKNOWN")
-                        || connection_failed(&code));
+                        || connection_failed(&code, reason.as_deref()));
                 if retry && tries < TOKEN_TRIES {
                     tokio::time::sleep(RETRY_GAP).await;
                     continue;
@@ -534,7 +535,7 @@ async fn connection(
                             from_frame,
                         },
                     };
-                } else if !drained && connection_failed(&code) {
+                } else if !drained && connection_failed(&code, reason.as_deref()) {
                     outcome = by_token(g.next_frame);
                 }
                 break;

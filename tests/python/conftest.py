@@ -27,13 +27,13 @@ def grpc_reason(error):
     return None
 
 
-def spawn_server(extra, listeners=("grpc", "http"), env=None):
-    """The server binary on port 0 with `extra` flags (and `env` added to the environment);
-    (process, {listener: address})."""
+def spawn_server(extra, listeners=("grpc", "http"), env=None, at=None):
+    """The server binary on port 0 (or at the {"grpc", "http"} addresses `at`) with `extra`
+    flags (and `env` added to the environment); (process, {listener: address})."""
     # Tests stop servers often: no drain grace (the wait a load balancer needs) unless asked.
     env = {"FACESTREAM_DRAIN_GRACE_SECS": "0", **(env or {})}
     try:
-        return serverproc.start(BIN, extra, listeners, env)
+        return serverproc.start(BIN, extra, listeners, env, **({"grpc": at["grpc"], "http": at["http"]} if at else {}))
     except SystemExit as e:
         pytest.fail(str(e))
 

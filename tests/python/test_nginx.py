@@ -2,11 +2,13 @@
 127.0.0.1: sessions opened over a few HTTP/2 connections and over WebSocket spread across
 the replicas (each within 25% of the mean), every session's frames exact; the dropped
 connections of 30 live sessions all resume by token through the balancer, each straight
-on the replica that holds it."""
+on the replica that holds it; a rolling restart loses no frame, and a kill -9 loses none
+for sessions with snapshots."""
 
 import asyncio
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -37,45 +39,69 @@ def sessions_total(http_addr: str) -> float:
                if re.match(r"facestream_sessions_total[ {]", line))
 
 
+class Fleet:
+    """Three replicas started with `flags` and nginx in front of them, running the shipped
+    config; a replica can be restarted where it was, or killed."""
+
+    def __init__(self, d: Path, flags) -> None:
+        assert Path(NGINX).exists(), "nginx is not installed: run scripts/install-test-deps (Debian's nginx-light)"
+        self.flags = flags
+        self.procs, self.replicas = [], []
+        for k in range(3):
+            proc, found = spawn_server([*flags, "--replica-id", f"facestream-{k}"])
+            self.procs.append(proc)
+            self.replicas.append(found)
+        grpc_port, http_port = free_port(), free_port()
+        conf = (ROOT / "deploy" / "nginx" / "facestream.conf").read_text()
+        # The shipped file, pointed at these replicas and ports.
+        for k, found in enumerate(self.replicas):
+            conf = conf.replace(f"server facestream-{k}:50051", f"server {found['grpc']}")
+            conf = conf.replace(f"server facestream-{k}:8080", f"server {found['http']}")
+        conf = conf.replace("listen 50051 http2;", f"listen 127.0.0.1:{grpc_port} http2;")
+        conf = conf.replace("listen 8080;", f"listen 127.0.0.1:{http_port};")
+        assert "server facestream-" not in conf
+        (d / "facestream.conf").write_text(conf)
+        (d / "nginx.conf").write_text(
+            f"daemon off;\nworker_processes 1;\npid {d}/nginx.pid;\nerror_log {d}/error.log warn;\n"
+            f"events {{ worker_connections 1024; }}\n"
+            f"http {{\n log_format route '$http_x_facestream_replica $upstream_addr';\n"
+            f" access_log {d}/access.log route;\n client_body_temp_path {d}/body;\n proxy_temp_path {d}/proxy;\n"
+            f" fastcgi_temp_path {d}/fcgi;\n uwsgi_temp_path {d}/uwsgi;\n scgi_temp_path {d}/scgi;\n"
+            f" include {d}/facestream.conf;\n}}\n")
+        self.nginx = subprocess.Popen([NGINX, "-p", str(d), "-c", str(d / "nginx.conf")], stderr=subprocess.DEVNULL,
+                                      text=True)
+        deadline = time.time() + 20
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", http_port), timeout=1).close()
+                socket.create_connection(("127.0.0.1", grpc_port), timeout=1).close()
+                break
+            except OSError:
+                assert self.nginx.poll() is None, (d / "error.log").read_text()
+                assert time.time() < deadline, "nginx did not listen within 20 s"
+                time.sleep(0.05)
+        self.grpc, self.http = f"127.0.0.1:{grpc_port}", f"127.0.0.1:{http_port}"
+        self.access_log = d / "access.log"
+
+    def __getitem__(self, key):
+        return getattr(self, key)
+
+    def start(self, k: int) -> None:
+        """Replica k again, on its addresses (after it has exited)."""
+        self.procs[k], _ = spawn_server([*self.flags, "--replica-id", f"facestream-{k}"], at=self.replicas[k])
+
+    def stop(self) -> None:
+        self.nginx.terminate()
+        self.nginx.wait(timeout=20)
+        for proc in self.procs:
+            stop_server(proc)
+
+
 @pytest.fixture(scope="module")
 def balanced(tmp_path_factory):
-    assert Path(NGINX).exists(), "nginx is not installed: run scripts/install-test-deps (Debian's nginx-light)"
-    replicas = [spawn_server(["--max-sessions", "64", "--replica-id", f"facestream-{k}"]) for k in range(3)]
-    d = tmp_path_factory.mktemp("nginx")
-    grpc_port, http_port = free_port(), free_port()
-    conf = (ROOT / "deploy" / "nginx" / "facestream.conf").read_text()
-    # The shipped file, pointed at these replicas and ports.
-    for k, (_, found) in enumerate(replicas):
-        conf = conf.replace(f"server facestream-{k}:50051;", f"server {found['grpc']};")
-        conf = conf.replace(f"server facestream-{k}:8080;", f"server {found['http']};")
-    conf = conf.replace("listen 50051 http2;", f"listen 127.0.0.1:{grpc_port} http2;")
-    conf = conf.replace("listen 8080;", f"listen 127.0.0.1:{http_port};")
-    assert "server facestream-" not in conf
-    (d / "facestream.conf").write_text(conf)
-    (d / "nginx.conf").write_text(
-        f"daemon off;\nworker_processes 1;\npid {d}/nginx.pid;\nerror_log stderr warn;\n"
-        f"events {{ worker_connections 1024; }}\n"
-        f"http {{\n log_format route '$http_x_facestream_replica $upstream_addr';\n"
-        f" access_log {d}/access.log route;\n client_body_temp_path {d}/body;\n proxy_temp_path {d}/proxy;\n"
-        f" fastcgi_temp_path {d}/fcgi;\n uwsgi_temp_path {d}/uwsgi;\n scgi_temp_path {d}/scgi;\n"
-        f" include {d}/facestream.conf;\n}}\n")
-    nginx = subprocess.Popen([NGINX, "-p", str(d), "-c", str(d / "nginx.conf")], stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 20
-    while True:
-        try:
-            socket.create_connection(("127.0.0.1", http_port), timeout=1).close()
-            socket.create_connection(("127.0.0.1", grpc_port), timeout=1).close()
-            break
-        except OSError:
-            assert nginx.poll() is None, nginx.stderr.read()
-            assert time.time() < deadline, "nginx did not listen within 20 s"
-            time.sleep(0.05)
-    yield {"grpc": f"127.0.0.1:{grpc_port}", "http": f"127.0.0.1:{http_port}",
-           "replicas": [found for _, found in replicas], "access_log": d / "access.log"}
-    nginx.terminate()
-    nginx.wait(timeout=20)
-    for proc, _ in replicas:
-        stop_server(proc)
+    fleet = Fleet(tmp_path_factory.mktemp("nginx"), ["--max-sessions", "64"])
+    yield fleet
+    fleet.stop()
 
 
 def client_connections(port: int) -> int:
@@ -196,3 +222,100 @@ def test_the_bundled_clients_resumes_reach_their_replica_through_the_balancer(ba
     assert len(requests) >= 12, requests
     for name, upstream in requests:
         assert upstream == grpc_of[name], f"a resume of {name}'s session went to {upstream}"
+
+
+KEY = "6a0f3c1d2e4b5a69788796a5b4c3d2e1"
+
+
+@pytest.fixture()
+def fleet(tmp_path):
+    f = Fleet(tmp_path, ["--max-sessions", "64", "--resume-key", KEY, "--shutdown-timeout-secs", "0.5"])
+    yield f
+    f.stop()
+
+
+def voice(seconds: float) -> bytes:
+    return b"".join(int(3000 * ((i // 40) % 2 * 2 - 1)).to_bytes(2, "little", signed=True)
+                    for i in range(int(16000 * seconds)))
+
+
+async def realtime(target: str, pcm: bytes, started: asyncio.Event, count: list, **options):
+    """One real-time session; (frames' indices, the error it ended with or None)."""
+    indices = []
+    try:
+        async with facestream.connect(target, sample_rate=16000, **options) as s:
+            count.append(1)
+            if len(count) == SESSIONS:
+                started.set()
+
+            async def sender():
+                t0 = time.monotonic()
+                for k, i in enumerate(range(0, len(pcm), 640)):
+                    await asyncio.sleep(max(0.0, t0 + k * 0.02 - time.monotonic()))
+                    await s.send(pcm[i:i + 640])
+                await s.end()
+            task = asyncio.ensure_future(sender())
+            try:
+                async for f in s:
+                    indices.append(f.index)
+            finally:
+                task.cancel()
+            return indices, None, s.reconnects
+    except facestream.FacestreamError as e:
+        return indices, e, None
+
+
+@pytest.mark.parametrize("transport", ["grpc", "ws"])
+def test_a_rolling_restart_behind_the_balancer_loses_no_frame(fleet, transport):
+    """Each replica in turn drained (SIGTERM) and started again where it was, while 30
+    real-time sessions stream through nginx: the drained sessions resume from their
+    snapshots on the others, and every session gets every frame once."""
+    pcm = voice(6.0)
+
+    async def run():
+        started, count = asyncio.Event(), []
+        target = f"grpc://{fleet.grpc}" if transport == "grpc" else f"ws://{fleet.http}"
+        sessions = [asyncio.ensure_future(realtime(target, pcm, started, count)) for _ in range(SESSIONS)]
+        await asyncio.wait_for(started.wait(), 30)
+        loop = asyncio.get_running_loop()
+        for k in range(3):
+            await asyncio.sleep(0.8)  # streaming on between restarts, as a rollout paces them
+            fleet.procs[k].send_signal(signal.SIGTERM)
+            await loop.run_in_executor(None, fleet.procs[k].wait, 30)
+            await loop.run_in_executor(None, fleet.start, k)
+        return await asyncio.gather(*sessions)
+    results = asyncio.run(asyncio.wait_for(run(), 120))
+    for indices, error, _ in results:
+        assert error is None and indices == list(range(180)), (error, indices[:5], len(indices))
+    assert sum(r[2] for r in results) >= SESSIONS, "every session was drained once at least"
+
+
+@pytest.mark.parametrize("transport", ["grpc", "ws"])
+def test_kill_9_loses_nothing_with_snapshots_and_says_what_was_lost_without(fleet, transport):
+    """Replica 0 killed mid-stream: the sessions that asked for snapshots go on elsewhere
+    with every frame; of those that did not, the ones on replica 0 fail (ConnectionLost)
+    with the frames they got so far, a prefix, and the rest are whole."""
+    pcm = voice(5.0)
+
+    async def run():
+        started, count = asyncio.Event(), []
+        target = f"grpc://{fleet.grpc}" if transport == "grpc" else f"ws://{fleet.http}"
+        sessions = [asyncio.ensure_future(realtime(target, pcm, started, count,
+                                                   **({"snapshot_interval_ms": 500} if n % 2 else {})))
+                    for n in range(SESSIONS)]
+        await asyncio.wait_for(started.wait(), 30)
+        await asyncio.sleep(2.0)  # past a few snapshots
+        fleet.procs[0].kill()
+        return await asyncio.gather(*sessions)
+    results = asyncio.run(asyncio.wait_for(run(), 120))
+    with_snapshots, without = results[1::2], results[0::2]
+    for indices, error, _ in with_snapshots:
+        assert error is None and indices == list(range(150)), (error, len(indices))
+    lost = [r for r in without if r[1] is not None]
+    assert 0 < len(lost) < len(without), f"{len(lost)} of {len(without)} failed"
+    for indices, error, _ in lost:
+        assert isinstance(error, facestream.FacestreamError) and indices == list(range(len(indices)))
+        assert len(indices) < 150
+    for indices, error, _ in without:
+        if error is None:
+            assert indices == list(range(150))

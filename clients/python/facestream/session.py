@@ -27,6 +27,14 @@ TOKEN_TRIES = 10
 RETRY_GAP = 0.2
 # gRPC codes that mean the connection failed rather than the session.
 CONNECTION_FAILED = ("UNKNOWN", "CANCELLED", "UNAVAILABLE")
+
+
+def connection_failed(err: FacestreamError) -> bool:
+    """Whether `err` is the connection's failure, not the session's: a lost connection, a
+    code above, or an INTERNAL without facestream's reason (a proxy between resets the
+    stream so when its upstream dies; the server's own INTERNAL carries its reason)."""
+    return isinstance(err, ConnectionLost) or err.code in CONNECTION_FAILED \
+        or (err.code == "INTERNAL" and err.reason is None)
 ENCODINGS = {"pcm_s16le": (1, 2), "pcm_f32le": (2, 4)}
 RIGS = {"facewarehouse_46": 1, "arkit_52": 2}
 
@@ -196,12 +204,15 @@ class Session:
                 return value
             await conn.close()
             err = value if isinstance(value, FacestreamError) else ConnectionLost(f"{target}: closed before the session started")
-            retry = bool(resume_token) and (err.reason == "RESUME_TOKEN_UNKNOWN" or isinstance(err, ConnectionLost)
-                                            or err.code in CONNECTION_FAILED)
+            # A resume (by token or snapshot) may meet a replica going away, or a token's
+            # server that has not yet seen the old connection fail: both are tried again.
+            failed = connection_failed(err)
+            retry = (bool(resume_token) and err.reason == "RESUME_TOKEN_UNKNOWN") \
+                or ((bool(resume_token) or snapshot is not None) and failed)
             if retry and tries < TOKEN_TRIES:
                 await asyncio.sleep(RETRY_GAP)
                 continue
-            if retry and self._snapshot is not None:
+            if retry and resume_token and self._snapshot is not None:
                 self._at += 1
                 return await self._open(snapshot=self._snapshot)
             raise err
@@ -264,7 +275,7 @@ class Session:
                         self.ended, drained = None, False
                         await self._resume(snapshot=self._snapshot)
                         continue
-                    if can and not drained and self._token and (kind == "closed" or err.code in CONNECTION_FAILED):
+                    if can and not drained and self._token and (kind == "closed" or connection_failed(err)):
                         await self._resume(token=self._token)
                         continue
                     self._queue.put_nowait(("error", err))

@@ -422,12 +422,16 @@ def delayed_teacher(items: list[dict], lags=(1, 2, 3, 4)) -> dict[int, dict[str,
     return out
 
 
+# How the tables name each scored set.
+SET_LABELS = {"synthetic": "synthetic", "real": "Allison vm-* + ARCTIC slt", "speakers": "held-out speakers, pooled",
+              "yours": "your recordings, pooled"}
+
+
 def table(results: dict[str, dict]) -> str:
     """Markdown: one row per model and set."""
     lines = ["| model | set | closure | jaw | rounding | mouth MSE | jitter ÷ teacher's | quiet JawOpen (worst clip) |",
              "|---|---|---|---|---|---|---|---|"]
-    label = {"synthetic": "synthetic", "real": "Allison vm-* + ARCTIC slt", "speakers": "held-out speakers, pooled",
-             "yours": "your recordings, pooled"}
+    label = dict(SET_LABELS)
     for model, res in results.items():
         for extra in res:
             if extra.startswith(("pink ", "babble ")):
@@ -449,8 +453,7 @@ def arkit_table(results: dict[str, dict]) -> str:
     """Markdown: the ARKit output of each model and set (`arkit_score`), where scored."""
     lines = ["| model | set | lip closure (gap) | jaw | rounding | mouth jitter ÷ teacher's | mouthClose on open vowels | mouthClose on p/b/m | frames mouthClose > jawOpen |",
              "|---|---|---|---|---|---|---|---|---|"]
-    label = {"synthetic": "synthetic", "real": "Allison vm-* + ARCTIC slt", "speakers": "held-out speakers, pooled",
-             "yours": "your recordings, pooled"}
+    label = SET_LABELS
     for model, res in results.items():
         for name in label:
             a = res.get(name, {}).get("arkit")

@@ -27,11 +27,12 @@ PROMPTS = ["vm-intro", "vm-mailboxfull", "vm-youhave", "vm-message", "vm-press",
 JAW, CLOSE = 17, 18  # jawOpen, mouthClose in ARKit's order (Unreal's EARFaceBlendShape)
 
 
-def real_speech(d: Path, rate: int) -> Path:
-    missing = [p for p in PROMPTS if not (ALLISON / f"{p}.wav").exists()]
+def real_speech(d: Path, rate: int, prompts: list[str] = PROMPTS) -> Path:
+    """These Allison prompts one after the other, at `rate`, 16-bit mono."""
+    missing = [p for p in prompts if not (ALLISON / f"{p}.wav").exists()]
     assert not missing, f"{missing} not in {ALLISON}: run scripts/install-test-deps (asterisk-core-sounds-en-wav)"
-    out = d / f"allison{rate}.wav"
-    subprocess.run(["sox", *[str(ALLISON / f"{p}.wav") for p in PROMPTS], "-r", str(rate), "-c", "1", "-b", "16",
+    out = d / f"allison{rate}-{len(prompts)}.wav"
+    subprocess.run(["sox", *[str(ALLISON / f"{p}.wav") for p in prompts], "-r", str(rate), "-c", "1", "-b", "16",
                     str(out)], check=True)
     return out
 

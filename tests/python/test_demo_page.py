@@ -128,3 +128,107 @@ def test_a_file_plays_and_a_refused_microphone_is_said_in_words(server, speech_w
         assert page.inner_text("#look-ahead") == "98.7 ms"
         b.close()
     assert not errors, errors
+
+
+# Allison prompts (held out of training) with closures, open and rounded vowels in them.
+FACE_PROMPTS = ["vm-mailboxfull", "vm-msgforwarded", "vm-nobodyavail", "vm-newpassword", "vm-forward",
+                "vm-goodbye", "vm-mismatch"]
+
+
+def mouth_measures(png: bytes) -> dict:
+    """What a person sees of the mouth in a screenshot of its region: the open area (the
+    dark cavity, teeth and tongue between the lips, in pixels) and the lips' width (the
+    widest row of lip-coloured pixels)."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    cavity = (r + g + b) < 180
+    teeth = (r > 200) & (g > 200) & (b > 190)
+    lips = (r - g > 70) & (r - b > 45) & (r > 120)
+    rows = lips.sum(axis=1)
+    return {"open": int((cavity | teeth).sum()), "lip_width": int(rows.max()) if rows.size else 0}
+
+
+def test_the_face_closes_opens_and_rounds_its_mouth_with_the_speech(server, tmp_path):
+    """Real recorded speech (Allison's prompts, phone times by pocketsphinx) played as a
+    file; then the page shows again the frames at the middles of the longest closures
+    (p/b/m), open vowels and rounded vowels (`facestreamDemo.show`), and the mouth in
+    each screenshot must read as what was said: more open on the open vowels than on the
+    closures, narrower lips on the rounded vowels than on the open ones. The screenshots
+    are kept (target/demo-face-*.png; docs/demo-page.png is demo-face-open-bars.png)."""
+    import numpy as np
+
+    from facestream_train import articulation, realspeech
+    from test_arkit_map import real_speech
+    wav = real_speech(tmp_path, 48000, FACE_PROMPTS)
+    by_name = {p.name: p for p in realspeech.allison_prompts()}
+    # A prompt the aligner cannot follow keeps its place in the file, with no phones.
+    phones, offset, aligned = [], 0.0, 0
+    for name in FACE_PROMPTS:
+        prompt = by_name[name]
+        doc = realspeech.align(prompt, tmp_path / "align")
+        if "phones" in doc:
+            phones += [(ph, offset + s, offset + e) for ph, s, e in doc["phones"]]
+            aligned += 1
+        x, rate = realspeech.read_audio(prompt.path)
+        offset += len(x) / rate
+    assert aligned >= 5, f"only {aligned} of {len(FACE_PROMPTS)} prompts aligned"
+    out_dir = Path(__file__).resolve().parents[2] / "target"
+    errors = []
+    with sync_playwright() as p:
+        b = browser(p, wav)
+        page = b.new_page(viewport={"width": 1100, "height": 1000})
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"http://{server['http']}/")
+        page.wait_for_function("document.querySelectorAll('#model option').length > 0", timeout=30000)
+        page.set_input_files("#file", str(wav))
+        page.wait_for_function("window.facestreamDemo.state === 'ended'", timeout=120000)
+        kept = page.evaluate("window.facestreamDemo.keptFrames()")
+        frames = max(kept) + 1
+        assert frames >= int(offset * 30) - 1, f"{frames} frames for {offset:.1f} s"
+        class_of = {v: label for label, visemes in articulation.CLASSES.items() for v in visemes}
+        classes = [class_of.get(v, "other") for v in articulation.frame_classes(phones, frames)]
+
+        def middles(label: str, count: int = 5) -> list[int]:
+            runs, k = [], 0
+            while k < frames:
+                j = k
+                while j < frames and classes[j] == label:
+                    j += 1
+                if j > k:
+                    runs.append((j - k, (k + j - 1) // 2))
+                k = max(j, k + 1)
+            return [m for _, m in sorted(runs, reverse=True)[:count]]
+
+        seen = {}
+        for label in ("bilabial", "open", "rounded"):
+            picks = middles(label)
+            assert len(picks) >= 3, f"only {len(picks)} {label} stretches in the prompts"
+            seen[label] = []
+            for k, index in enumerate(picks):
+                assert page.evaluate("i => window.facestreamDemo.show(i)", index), f"frame {index} not kept"
+                box = page.evaluate("window.facestreamDemo.mouthBox()")
+                shot = page.screenshot(clip=box)
+                (out_dir / f"demo-face-{label}-{k}.png").write_bytes(shot)
+                if k == 0:
+                    page.screenshot(path=str(out_dir / f"demo-face-{label}.png"))
+                seen[label].append(mouth_measures(shot))
+        # The bars: one per ARKit channel, following the frame shown.
+        page.check("#show-bars")
+        page.evaluate("i => window.facestreamDemo.show(i)", middles("open")[0])
+        page.screenshot(path=str(out_dir / "demo-face-open-bars.png"))
+        bars = page.eval_on_selector_all("#bars .bar", "bs => bs.map(b => [b.dataset.channel, "
+                                         "parseFloat(b.querySelector('.fill').style.width)])")
+        shown = page.evaluate("i => window.facestreamDemo.frameWeights(i)", middles("open")[0])
+        b.close()
+    assert not errors, errors
+    median = {label: {key: float(np.median([m[key] for m in ms])) for key in ("open", "lip_width")}
+              for label, ms in seen.items()}
+    assert median["open"]["open"] > 1.5 * median["bilabial"]["open"] + 20, median
+    assert median["rounded"]["lip_width"] < 0.92 * median["open"]["lip_width"], median
+    assert len(bars) == 52 and bars[0][0] == "eyeBlinkLeft", bars[:3]
+    for name, width in bars:
+        assert abs(width - 100 * min(1.0, max(0.0, shown[name]))) < 0.06, (name, width, shown[name])

@@ -153,13 +153,28 @@ def saturation(preactivations: list) -> torch.Tensor:
     return sum((torch.relu(p.abs() - SATURATION_KNEE) ** 2).mean() for p in preactivations) / max(len(preactivations), 1)
 
 
+def gesture_weights(targets: torch.Tensor, gesture_weight: float) -> torch.Tensor:
+    """[B,T]: each frame's weight in the per-frame error, 1 + `gesture_weight` times the
+    teacher's lip closure or rounding on it (the larger of LipsTogether and LipsPucker).
+
+    Bilabials are a few percent of the frames and rounded vowels a few more: in a
+    per-frame mean, a face that never quite closes its lips loses little, so on a voice
+    it is unsure of it does not close them. Weighting the frames where the teacher
+    closes or rounds makes a missed closure cost what it costs the viewer."""
+    from .articulation import CLOSE, PUCKER
+    gesture = torch.maximum(targets[:, :, 3 + CLOSE], targets[:, :, 3 + PUCKER]).clamp(0.0, 1.0)
+    return 1.0 + gesture_weight * gesture
+
+
 def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0,
             steady: torch.Tensor | None = None, weights: torch.Tensor | None = None,
-            expression_loss: str = "mse"):
+            expression_loss: str = "mse", frame_weights: torch.Tensor | None = None):
     """`steady` [B,T-1] (from `steadiness`) weights the smoothness term per frame pair;
     None weights every pair alike. The term is normalised by the pair count either way,
     so a weight means the same thing on audio that never changes. `weights` [49] weight
-    the outputs (`output_weights`); None weights them alike.
+    the outputs (`output_weights`); None weights them alike. `frame_weights` [B,T]
+    (`gesture_weights`) weight the frames' squared error; None weights them alike (the
+    normalisation stays the frame count, so a weight above 1 adds to the loss).
 
     `expression_loss`:
     - "mse": squared error on all 49 outputs (paper eq. 3);
@@ -182,7 +197,8 @@ def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: flo
         per = (torch.cat([rot, expr], dim=2) - targets) ** 2
     else:
         raise ValueError(f"expression_loss must be 'mse' or 'bce', not {expression_loss!r}")
-    se = (per * m * w).sum() / (m.sum() * 49)
+    fm = m if frame_weights is None else m * frame_weights.unsqueeze(2)
+    se = (per * fm * w).sum() / (m.sum() * 49)
     pred = torch.cat([rot, expr], dim=2)
     dp = pred[:, 1:] - pred[:, :-1]
     pairs = mask[:, 1:] * mask[:, :-1]
@@ -216,13 +232,14 @@ def spread(expr: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> tor
 
 def step(net: FaceNet, opt, batch, tbptt: int, velocity_weight: float = 0.0, smooth_weight: float = 0.0,
          steady: torch.Tensor | None = None, weights: torch.Tensor | None = None, expression_loss: str = "mse",
-         saturation_weight: float = 0.0, spread_weight: float = 0.0) -> float:
+         saturation_weight: float = 0.0, spread_weight: float = 0.0, gesture_weight: float = 0.0) -> float:
     """One optimiser step on a `collate`d batch; returns the loss."""
     cols, idx, targets, mask = batch
     net.frame.preactivations = [] if saturation_weight > 0 else None
     try:
         rot, expr = net.sequence(cols, idx, tbptt=tbptt)
-        loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss)
+        fw = gesture_weights(targets, gesture_weight) if gesture_weight > 0 else None
+        loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss, fw)
         if saturation_weight > 0:
             loss = loss + saturation_weight * saturation(net.frame.preactivations)
         if spread_weight > 0:
@@ -242,7 +259,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
           saturation_weight: float = 0.0, normalise: bool = False, spread_weight: float = 0.0,
-          on_epoch=None, progress=print) -> dict:
+          gesture_weight: float = 0.0, on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder, or of the exported model in that
     folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
@@ -285,6 +302,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         recipe["normalise"] = True
     if spread_weight > 0:
         recipe["spread_weight"] = spread_weight
+    if gesture_weight > 0:
+        recipe["gesture_weight"] = gesture_weight
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():
@@ -322,7 +341,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
             loss = step(net, opt, batch, tbptt if arch != "static" else 0, velocity_weight=velocity_weight,
                         smooth_weight=smooth_weight, steady=steady, weights=weights,
                         expression_loss=expression_loss, saturation_weight=saturation_weight,
-                        spread_weight=spread_weight)
+                        spread_weight=spread_weight, gesture_weight=gesture_weight)
             total += loss * len(bidx)
             count += len(bidx)
             if (k + 1) % 50 == 0:

@@ -242,17 +242,39 @@ def test_spread_asks_the_mouth_to_move_as_much_as_the_teachers_without_placing_i
     assert flat.grad[:, :, [c for c in range(46) if c not in MOUTH]].abs().max() == 0, "only the mouth channels"
 
 
+def test_gesture_weights_make_a_missed_closure_cost_more_than_a_missed_rest():
+    import torch
+    from facestream_train.articulation import CLOSE, PUCKER
+    targets = torch.zeros(1, 4, 49)
+    targets[0, 1, 3 + CLOSE] = 1.0  # a closure
+    targets[0, 2, 3 + PUCKER] = 0.5  # a half-rounded vowel
+    w = train.gesture_weights(targets, 4.0)
+    assert w.tolist() == [[1.0, 5.0, 3.0, 1.0]]
+    mask = torch.ones(1, 4)
+    rot = targets[:, :, :3].clone()
+    # The same error on a closure frame and on a resting frame: the closure's costs 5 times.
+    on_closure, at_rest = targets[:, :, 3:].clone(), targets[:, :, 3:].clone()
+    on_closure[0, 1, CLOSE] -= 0.5
+    at_rest[0, 0, CLOSE] += 0.5
+    lc = train.loss_fn(rot, on_closure, targets, mask, 0.0, frame_weights=w)
+    lr = train.loss_fn(rot, at_rest, targets, mask, 0.0, frame_weights=w)
+    assert abs(lc.item() / lr.item() - 5.0) < 1e-5
+    assert train.loss_fn(rot, at_rest, targets, mask, 0.0).item() == pytest.approx(lr.item())
+
+
 def test_a_finished_run_exports_as_a_model_folder_the_server_can_load(tmp_path):
     recs, out = fake_ravdess(tmp_path)
     work = tmp_path / "work"
     work.mkdir()
     (work / "corpus").symlink_to(out)
-    train.train("gru", out, tmp_path / "run", epochs=1, batch_size=2, spread_weight=1.0, progress=lambda m: None)
+    train.train("gru", out, tmp_path / "run", epochs=1, batch_size=2, spread_weight=1.0, gesture_weight=2.0,
+                progress=lambda m: None)
     assert cli.main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "m"), "--name", "mine",
                      "--work", str(work), "--threads", "1"]) == 0
     m = json.loads((tmp_path / "m" / "manifest.json").read_text())
     assert m["name"] == "mine" and m["look_ahead_samples"] == 0
     assert m["training"]["recipe"]["spread_weight"] == 1.0 and m["training"]["epochs"] == 1
+    assert m["training"]["recipe"]["gesture_weight"] == 2.0
     assert m["evaluation"]["parity"]["onnxruntime_vs_torch_max_abs"] <= 1e-4
     assert (tmp_path / "m" / "test_vectors.json").exists()
     with pytest.raises(SystemExit, match="no corpus"):

@@ -115,34 +115,9 @@ pub enum Outgoing {
     Drop,
 }
 
-/// One received frame.
-#[derive(Debug, Clone)]
-pub struct Frame {
-    pub index: u64,
-    pub timestamp: f64,
-    pub rotation: [f64; 4],
-    /// The same rotation as (yaw, pitch, roll), radians, as the server sent it.
-    pub head_angles: [f64; 3],
-    pub weights: Vec<f32>,
-    /// The server's own latency for this frame, seconds.
-    pub server_latency: f64,
-}
-
-impl Frame {
-    /// The frame as the wire and the frame files carry it (`facestream_proto::output`).
-    pub fn wire(&self) -> facestream_proto::ws::Frame<'_> {
-        let [w, x, y, z] = self.rotation;
-        let [yaw, pitch, roll] = self.head_angles;
-        facestream_proto::ws::Frame {
-            index: self.index,
-            timestamp: self.timestamp,
-            rotation: facestream_proto::ws::Rotation { w, x, y, z },
-            weights: std::borrow::Cow::Borrowed(&self.weights),
-            head_angles: facestream_proto::ws::HeadAngles { yaw, pitch, roll },
-            latency: self.server_latency,
-        }
-    }
-}
+/// One received frame: the WebSocket schema's own type, whichever transport brought it
+/// (the frame files write it as it is, `facestream_proto::output`).
+pub type Frame = facestream_proto::ws::Frame<'static>;
 
 #[derive(Debug, Clone)]
 pub enum Event {
@@ -284,16 +259,23 @@ fn from_pb(r: pb::AnimateResponse) -> Option<Event> {
         },
         Kind::Frame(f) => {
             let q = f.rotation.unwrap_or_default();
+            let a = f.head_angles.unwrap_or_default();
             Event::Frame(Frame {
                 index: f.index,
                 timestamp: f.timestamp,
-                rotation: [q.w, q.x, q.y, q.z],
-                head_angles: f
-                    .head_angles
-                    .map(|a| [a.yaw, a.pitch, a.roll])
-                    .unwrap_or_default(),
-                weights: f.weights,
-                server_latency: f.latency,
+                rotation: facestream_proto::ws::Rotation {
+                    w: q.w,
+                    x: q.x,
+                    y: q.y,
+                    z: q.z,
+                },
+                head_angles: facestream_proto::ws::HeadAngles {
+                    yaw: a.yaw,
+                    pitch: a.pitch,
+                    roll: a.roll,
+                },
+                weights: std::borrow::Cow::Owned(f.weights),
+                latency: f.latency,
             })
         }
         Kind::Ended(e) => Event::Ended {
@@ -341,18 +323,7 @@ fn from_json(text: &str) -> anyhow::Result<Event> {
                 audio_samples: s.audio_samples,
             }
         }
-        ServerText::Frame(f) => {
-            let r = f.rotation;
-            let a = f.head_angles;
-            Event::Frame(Frame {
-                index: f.index,
-                timestamp: f.timestamp,
-                rotation: [r.w, r.x, r.y, r.z],
-                head_angles: [a.yaw, a.pitch, a.roll],
-                weights: f.weights.into_owned(),
-                server_latency: f.latency,
-            })
-        }
+        ServerText::Frame(f) => Event::Frame(f.into_owned()),
         ServerText::Ended(e) => Event::Ended {
             frames: e.frames,
             audio_seconds: e.audio_seconds,

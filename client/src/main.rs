@@ -304,7 +304,6 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
             l.send(f);
         }
         let Some(w) = out.as_mut() else { return };
-        let frame = f.wire();
         let res = if csv {
             let header = if header_done {
                 Ok(())
@@ -312,9 +311,9 @@ async fn stream(c: &Common, a: &StreamArgs) -> anyhow::Result<bool> {
                 header_done = true;
                 writeln!(w, "{}", output::csv_header(channels))
             };
-            header.and_then(|()| writeln!(w, "{}", output::csv_row(&frame)))
+            header.and_then(|()| writeln!(w, "{}", output::csv_row(f)))
         } else {
-            writeln!(w, "{}", output::json(&frame))
+            writeln!(w, "{}", output::json(f))
         };
         if let Err(e) = res {
             write_err.get_or_insert(e);

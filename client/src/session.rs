@@ -498,7 +498,7 @@ async fn connection(
             Event::Frame(f) => {
                 on_frame(&f, &g.result.channels);
                 g.next_frame = g.next_frame.max(f.index + 1);
-                g.received.push((f.index, at, f.server_latency));
+                g.received.push((f.index, at, f.latency));
             }
             Event::Snapshot {
                 data, next_frame, ..

@@ -158,6 +158,34 @@ pub struct Rotation {
     pub z: f64,
 }
 
+impl Rotation {
+    /// `[w, x, y, z]`.
+    pub fn to_array(self) -> [f64; 4] {
+        [self.w, self.x, self.y, self.z]
+    }
+}
+
+impl HeadAngles {
+    /// `[yaw, pitch, roll]`.
+    pub fn to_array(self) -> [f64; 3] {
+        [self.yaw, self.pitch, self.roll]
+    }
+}
+
+impl Frame<'_> {
+    /// The same frame, owning its weights: what a client keeps.
+    pub fn into_owned(self) -> Frame<'static> {
+        Frame {
+            index: self.index,
+            timestamp: self.timestamp,
+            rotation: self.rotation,
+            weights: Cow::Owned(self.weights.into_owned()),
+            head_angles: self.head_angles,
+            latency: self.latency,
+        }
+    }
+}
+
 /// The frame's rotation as yaw, pitch, roll, radians.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct HeadAngles {

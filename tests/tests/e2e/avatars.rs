@@ -154,8 +154,8 @@ async fn arkit_sessions_get_52_retargeted_weights_and_head_angles_on_both_transp
         for fr in [g, j, p] {
             for v in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] {
                 let (x, y) = (
-                    rotate_by_angles(fr.head_angles, v),
-                    rotate_by_quaternion(fr.rotation, v),
+                    rotate_by_angles(fr.head_angles.to_array(), v),
+                    rotate_by_quaternion(fr.rotation.to_array(), v),
                 );
                 for i in 0..3 {
                     assert!(

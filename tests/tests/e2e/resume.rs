@@ -55,7 +55,7 @@ fn assert_continuous(r: &SessionResult, frames: &[Frame], reference: &[Frame], w
             f.weights.iter().map(|&w| f64::from(w)),
             g.weights.iter().map(|&w| f64::from(w)),
         );
-        let rot = max_difference(f.rotation, g.rotation);
+        let rot = max_difference(f.rotation.to_array(), g.rotation.to_array());
         assert!(
             worst <= 1e-5 && rot <= 1e-5,
             "{what}: frame {i} differs from the unbroken session by {worst} (weights), {rot} (rotation)"

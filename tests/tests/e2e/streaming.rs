@@ -54,9 +54,9 @@ fn check_frames(r: &session::SessionResult, frames: &[Frame], pcm: &audio::Pcm) 
             (f.timestamp - i as f64 / 30.0).abs() < 1e-9,
             "timestamp of frame {i}"
         );
-        let n: f64 = f.rotation.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let n: f64 = f.rotation.to_array().iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!(
-            (n - 1.0).abs() < 1e-9 && f.rotation[0] >= 0.0,
+            (n - 1.0).abs() < 1e-9 && f.rotation.w >= 0.0,
             "unit quaternion with w >= 0: {:?}",
             f.rotation
         );
@@ -66,9 +66,9 @@ fn check_frames(r: &session::SessionResult, frames: &[Frame], pcm: &audio::Pcm) 
             "weights in [0, 1]"
         );
         assert!(
-            f.server_latency > 0.0 && f.server_latency < 5.0,
+            f.latency > 0.0 && f.latency < 5.0,
             "server latency is reported: {}",
-            f.server_latency
+            f.latency
         );
     }
 }
@@ -239,7 +239,7 @@ async fn frames_match_the_training_test_vectors() {
                 for (got, want) in f.weights.iter().zip(&e.expression) {
                     worst = worst.max(f64::from((got - want).abs()));
                 }
-                for (got, want) in f.rotation[1..].iter().zip(&e.rotation) {
+                for (got, want) in f.rotation.to_array()[1..].iter().zip(&e.rotation) {
                     worst = worst.max((got - f64::from(*want)).abs());
                 }
             }
@@ -272,7 +272,7 @@ async fn split_and_window_models_give_the_same_frames() {
     check_frames(&rb, &fb, &pcm);
     let mut worst = 0.0f32;
     for (a, b) in fa.iter().zip(&fb) {
-        for (x, y) in a.weights.iter().zip(&b.weights) {
+        for (x, y) in a.weights.iter().zip(b.weights.iter()) {
             worst = worst.max((x - y).abs());
         }
     }
@@ -319,7 +319,7 @@ async fn a_look_ahead_model_is_chosen_by_name_and_keeps_the_frame_count() {
         .filter(|(a, b)| {
             a.weights
                 .iter()
-                .zip(&b.weights)
+                .zip(b.weights.iter())
                 .any(|(x, y)| (x - y).abs() > 1e-3)
         })
         .count();
@@ -467,16 +467,16 @@ async fn smoothing_is_an_exponential_average_of_the_raw_frames() {
     let smooth = run(0.8).await;
     assert_eq!(raw.len(), smooth.len());
     // y0 = x0; y_t = a y_(t-1) + (1 - a) x_t: no look-ahead, nothing but the past.
-    let mut y = raw[0].weights.clone();
-    assert_eq!(smooth[0].weights, y);
+    let mut y = raw[0].weights.to_vec();
+    assert_eq!(smooth[0].weights.as_ref(), y.as_slice());
     for (r, s) in raw.iter().zip(&smooth).skip(1) {
-        for (yi, xi) in y.iter_mut().zip(&r.weights) {
+        for (yi, xi) in y.iter_mut().zip(r.weights.iter()) {
             *yi = 0.8 * *yi + 0.2 * xi;
         }
         for (a, b) in s.weights.iter().zip(&y) {
             assert!((a - b).abs() < 1e-6, "frame {}: {a} vs {b}", s.index);
         }
-        let n: f64 = s.rotation.iter().map(|v| v * v).sum::<f64>();
+        let n: f64 = s.rotation.to_array().iter().map(|v| v * v).sum::<f64>();
         assert!((n - 1.0).abs() < 1e-9);
     }
     server.stop().await.unwrap();
@@ -509,10 +509,10 @@ async fn onnxruntime_and_tract_without_the_kernel_give_the_kernels_frames() {
         check_frames(&rb, &fb, &pcm);
         let mut worst = 0.0f64;
         for (a, b) in fa.iter().zip(&fb) {
-            for (x, y) in a.weights.iter().zip(&b.weights) {
+            for (x, y) in a.weights.iter().zip(b.weights.iter()) {
                 worst = worst.max(f64::from((x - y).abs()));
             }
-            for (x, y) in a.rotation.iter().zip(&b.rotation) {
+            for (x, y) in a.rotation.to_array().iter().zip(&b.rotation.to_array()) {
                 worst = worst.max((x - y).abs());
             }
         }

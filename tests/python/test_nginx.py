@@ -2,8 +2,9 @@
 127.0.0.1: sessions opened over a few HTTP/2 connections and over WebSocket spread across
 the replicas (each within 25% of the mean), every session's frames exact; the dropped
 connections of 30 live sessions all resume by token through the balancer, each straight
-on the replica that holds it; a rolling restart loses no frame, and a kill -9 loses none
-for sessions with snapshots."""
+on the replica that holds it; a rolling restart loses no frame, a kill -9 loses none
+for sessions with snapshots, and a replica added under load (nginx reloaded) takes new
+sessions while the others' go on."""
 
 import asyncio
 import re
@@ -40,27 +41,20 @@ def sessions_total(http_addr: str) -> float:
 
 
 class Fleet:
-    """Three replicas started with `flags` and nginx in front of them, running the shipped
-    config; a replica can be restarted where it was, or killed."""
+    """`replicas` replicas (at most three) started with `flags` and nginx in front of them,
+    running the shipped config (its lines for the replicas not started left out); a
+    replica can be restarted where it was, killed, or added."""
 
-    def __init__(self, d: Path, flags) -> None:
+    def __init__(self, d: Path, flags, replicas: int = 3) -> None:
         assert Path(NGINX).exists(), "nginx is not installed: run scripts/install-test-deps (Debian's nginx-light)"
-        self.flags = flags
+        self.flags, self.dir = flags, d
         self.procs, self.replicas = [], []
-        for k in range(3):
+        for k in range(replicas):
             proc, found = spawn_server([*flags, "--replica-id", f"facestream-{k}"])
             self.procs.append(proc)
             self.replicas.append(found)
-        grpc_port, http_port = free_port(), free_port()
-        conf = (ROOT / "deploy" / "nginx" / "facestream.conf").read_text()
-        # The shipped file, pointed at these replicas and ports.
-        for k, found in enumerate(self.replicas):
-            conf = conf.replace(f"server facestream-{k}:50051", f"server {found['grpc']}")
-            conf = conf.replace(f"server facestream-{k}:8080", f"server {found['http']}")
-        conf = conf.replace("listen 50051 http2;", f"listen 127.0.0.1:{grpc_port} http2;")
-        conf = conf.replace("listen 8080;", f"listen 127.0.0.1:{http_port};")
-        assert "server facestream-" not in conf
-        (d / "facestream.conf").write_text(conf)
+        self.grpc_port, self.http_port = free_port(), free_port()
+        self.write_config()
         (d / "nginx.conf").write_text(
             f"daemon off;\nworker_processes 1;\npid {d}/nginx.pid;\nerror_log {d}/error.log warn;\n"
             f"events {{ worker_connections 1024; }}\n"
@@ -70,6 +64,7 @@ class Fleet:
             f" include {d}/facestream.conf;\n}}\n")
         self.nginx = subprocess.Popen([NGINX, "-p", str(d), "-c", str(d / "nginx.conf")], stderr=subprocess.DEVNULL,
                                       text=True)
+        grpc_port, http_port = self.grpc_port, self.http_port
         deadline = time.time() + 20
         while True:
             try:
@@ -82,6 +77,45 @@ class Fleet:
                 time.sleep(0.05)
         self.grpc, self.http = f"127.0.0.1:{grpc_port}", f"127.0.0.1:{http_port}"
         self.access_log = d / "access.log"
+
+    def write_config(self) -> None:
+        """The shipped file, pointed at the running replicas and this fleet's ports."""
+        conf = (ROOT / "deploy" / "nginx" / "facestream.conf").read_text()
+        for k, found in enumerate(self.replicas):
+            conf = conf.replace(f"server facestream-{k}:50051", f"server {found['grpc']}")
+            conf = conf.replace(f"server facestream-{k}:8080", f"server {found['http']}")
+        # A replica not (yet) started: its lines out, as an operator leaves them out.
+        conf = "\n".join(line for line in conf.splitlines()
+                         if not re.search(r"facestream[-_](grpc_|http_)?[0-9]\b", line)
+                         or any(f"facestream-{k}" in line or re.search(rf"_(grpc|http)_{k}\b", line)
+                                for k in range(len(self.replicas)))) + "\n"
+        conf = conf.replace("listen 50051 http2;", f"listen 127.0.0.1:{self.grpc_port} http2;")
+        conf = conf.replace("listen 8080;", f"listen 127.0.0.1:{self.http_port};")
+        assert "server facestream-" not in conf
+        (self.dir / "facestream.conf").write_text(conf)
+
+    def add(self) -> int:
+        """One more replica, started and then written into nginx's config, which is
+        reloaded (SIGHUP, as `nginx -s reload` does); returns once nginx routes to it."""
+        import urllib.request
+        k = len(self.replicas)
+        proc, found = spawn_server([*self.flags, "--replica-id", f"facestream-{k}"])
+        self.procs.append(proc)
+        self.replicas.append(found)
+        self.write_config()
+        self.nginx.send_signal(signal.SIGHUP)
+        # The new config's route for the new replica's name is the event: until the reload
+        # has taken, that name goes to the balanced upstream like any other.
+        deadline = time.time() + 30
+        while True:
+            since = self.access_log.stat().st_size
+            req = urllib.request.Request(f"http://{self.http}/v1/models", headers={"x-facestream-replica": f"facestream-{k}"})
+            urllib.request.urlopen(req, timeout=10).read()
+            lines = self.access_log.read_bytes()[since:].decode().splitlines()
+            if any(line == f"facestream-{k} {found['http']}" for line in lines):
+                return k
+            assert self.nginx.poll() is None and time.time() < deadline, "nginx did not take the new replica"
+            time.sleep(0.05)
 
     def __getitem__(self, key):
         return getattr(self, key)
@@ -319,3 +353,35 @@ def test_kill_9_loses_nothing_with_snapshots_and_says_what_was_lost_without(flee
     for indices, error, _ in without:
         if error is None:
             assert indices == list(range(150))
+
+
+@pytest.mark.parametrize("transport", ["grpc", "ws"])
+def test_a_replica_added_under_load_takes_new_sessions(tmp_path, transport):
+    """Two replicas carry 20 real-time sessions through nginx; a third is started and
+    written into the config, nginx reloaded: the 20 go on with every frame, and of 12 new
+    sessions opened after the reload the new replica takes its share (nginx's workers of
+    the new config count connections afresh: a third, round the three)."""
+    fleet = Fleet(tmp_path, ["--max-sessions", "64"], replicas=2)
+    try:
+        pcm = voice(6.0)
+        target = f"grpc://{fleet.grpc}" if transport == "grpc" else f"ws://{fleet.http}"
+
+        async def run():
+            started, count = asyncio.Event(), []
+            load = [asyncio.ensure_future(realtime(target, pcm, started, count)) for _ in range(20)]
+            while len(count) < 20:
+                await asyncio.sleep(0.02)
+            loop = asyncio.get_running_loop()
+            added = await loop.run_in_executor(None, fleet.add)
+            before = sessions_total(fleet.replicas[added]["http"])
+            fresh = await many(target, voice(1.0), 12)
+            taken = sessions_total(fleet.replicas[added]["http"]) - before
+            return await asyncio.gather(*load), fresh, taken
+        old, fresh, taken = asyncio.run(asyncio.wait_for(run(), 120))
+    finally:
+        fleet.stop()
+    for indices, error, _ in old:
+        assert error is None and indices == list(range(180)), (error, len(indices))
+    for frames in fresh:
+        assert [f.index for f in frames] == list(range(30))
+    assert taken >= 3, f"the added replica took {taken:.0f} of 12 new sessions"

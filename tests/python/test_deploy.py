@@ -7,6 +7,7 @@ import json
 import shutil
 import ssl
 import subprocess
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -54,8 +55,9 @@ def kustomize(path, tmp_path):
 
 @pytest.mark.skipif(shutil.which("kubectl") is None or shutil.which("kubernetes-validate") is None,
                     reason="kubectl (kustomize) and kubernetes-validate")
-@pytest.mark.parametrize("overlay", [K8S, K8S / "overlays" / "secure", K8S / "overlays" / "ingress"],
-                         ids=["plain", "secure", "ingress"])
+@pytest.mark.parametrize("overlay", [K8S, K8S / "overlays" / "secure", K8S / "overlays" / "ingress",
+                                     K8S / "overlays" / "scale-on-sessions"],
+                         ids=["plain", "secure", "ingress", "scale-on-sessions"])
 def test_kustomizations_build_and_validate(overlay, tmp_path):
     built = kustomize(overlay, tmp_path)
     out = subprocess.run(["kubernetes-validate", "--strict", str(built)], capture_output=True, text=True, timeout=120)
@@ -192,3 +194,87 @@ def test_the_deployments_shutdown_settings_keep_readiness_served_and_fit_the_gra
     asyncio.run(scenario())
     proc.wait(timeout=pod["terminationGracePeriodSeconds"])
     assert proc.returncode == 0
+
+
+def test_the_autoscaler_scales_on_the_sessions_per_pod_the_adapter_rule_computes(tmp_path):
+    """overlays/scale-on-sessions' HPA asks for the metric the Prometheus adapter's rule
+    (deploy/prometheus-adapter/values.yaml) serves, at a target below the pods' high-water
+    mark; and that rule's query, run by a real Prometheus scraping a live server (its
+    series labelled with namespace and pod, as a Kubernetes scrape labels them), gives
+    the sessions the pod holds."""
+    import asyncio
+    import re
+    import socket
+    import sys
+    import time
+    import yaml
+    assert shutil.which("prometheus"), "prometheus is not installed: run scripts/install-test-deps (Debian's prometheus)"
+    built = list(yaml.safe_load_all(kustomize(K8S / "overlays" / "scale-on-sessions", tmp_path).read_text()))
+    hpa = next(d for d in built if d["kind"] == "HorizontalPodAutoscaler")
+    [metric] = hpa["spec"]["metrics"]
+    assert metric["type"] == "Pods"
+    deployment = next(d for d in built if d["kind"] == "Deployment")
+    env = {e["name"]: e.get("value") for e in deployment["spec"]["template"]["spec"]["containers"][0]["env"]}
+    target = float(metric["pods"]["target"]["averageValue"])
+    assert 0 < target < float(env["FACESTREAM_READY_MAX_SESSIONS"]) < float(env["FACESTREAM_MAX_SESSIONS"])
+    values = yaml.safe_load((ROOT / "deploy" / "prometheus-adapter" / "values.yaml").read_text())
+    [rule] = [r for r in values["rules"]["custom"] if r["name"]["as"] == metric["pods"]["metric"]["name"]]
+    series = re.match(r"(\w+)\{", rule["seriesQuery"]).group(1)
+    assert re.fullmatch(rule["name"]["matches"], series)
+    assert rule["resources"]["overrides"]["pod"]["resource"] == "pod"
+    # The adapter's template filled in as it fills it for one pod of the HPA.
+    query = (rule["metricsQuery"].replace("<<.Series>>", series)
+             .replace("<<.LabelMatchers>>", 'namespace="facestream",pod=~"facestream-0"').replace("<<.GroupBy>>", "pod"))
+
+    def free_port():
+        with socket.socket() as s_:
+            s_.bind(("127.0.0.1", 0))
+            return s_.getsockname()[1]
+    proc, found = spawn_server(["--max-sessions", "8"])
+    port = free_port()
+    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump({
+        "global": {"scrape_interval": "1s"},
+        "scrape_configs": [{"job_name": "facestream", "static_configs": [
+            {"targets": [found["http"]], "labels": {"namespace": "facestream", "pod": "facestream-0"}}]}]}))
+    prom = subprocess.Popen(["prometheus", f"--config.file={tmp_path / 'prometheus.yml'}",
+                             f"--storage.tsdb.path={tmp_path / 'tsdb'}", f"--web.listen-address=127.0.0.1:{port}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sys.path.insert(0, str(ROOT / "clients" / "python"))
+    import facestream
+
+    def value() -> float | None:
+        url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": query})
+        try:
+            body = json.loads(urllib.request.urlopen(url, timeout=5).read())
+        except OSError:
+            return None
+        result = body["data"]["result"]
+        return float(result[0]["value"][1]) if result else None
+
+    def wait_for(want: float) -> float | None:
+        deadline, got = time.time() + 60, None
+        while time.time() < deadline:
+            got = value()
+            if got == want:
+                return got
+            time.sleep(0.2)
+        return got
+
+    async def hold(n: int):
+        opened = [facestream.connect(f"grpc://{found['grpc']}", sample_rate=16000) for _ in range(n)]
+        live = [await c.__aenter__() for c in opened]
+        for s_ in live:
+            await s_.send(b"\x00\x00" * 1600)
+        loop = asyncio.get_running_loop()
+        try:
+            return await loop.run_in_executor(None, wait_for, float(n))
+        finally:
+            for c in opened:
+                await c.__aexit__(None, None, None)
+    try:
+        assert asyncio.run(hold(3)) == 3.0, "the rule's query did not give the 3 sessions held"
+        assert wait_for(0.0) == 0.0, "nor 0 once they ended"
+    finally:
+        prom.terminate()
+        prom.wait(timeout=20)
+        stop_server(proc)

@@ -14,7 +14,6 @@ use crate::config::{AnimateArgs, OutputFormat};
 use crate::dsp::pcm::Encoding;
 use facestream_proto::output;
 
-use crate::engine::Engine;
 use crate::session::{self, ClientMessage, ServerMessage, SessionConfig, Transport};
 use crate::session::{Limits, Service};
 
@@ -49,20 +48,8 @@ pub async fn run(args: AnimateArgs) -> anyhow::Result<()> {
             ),
         },
     };
-    let models = crate::load_models(&args.models, &args.engine)?;
-    let default = crate::default_model_index(&models, args.models.default_model.as_deref())?;
-    let engine = Engine::start(models, crate::engine_options(&args.engine)?)?;
-    let limits = Limits {
-        max_sessions: 1,
-        ready_max_sessions: None,
-        max_chunk_bytes: usize::MAX,
-        config_timeout: Duration::from_secs(3600),
-        idle_timeout: Duration::from_secs(3600),
-        send_timeout: Duration::from_secs(3600),
-        max_session: None,
-        resume_window: Duration::ZERO,
-    };
-    let service = Service::new(engine.handle(), default, limits);
+    let (engine, default) = crate::start_engine(&args.models, &args.engine)?;
+    let service = Service::new(engine.handle(), default, Limits::one_file());
 
     // 100 ms chunks as f32le, exactly as a client would stream them.
     let frame_len = usize::from(channels);

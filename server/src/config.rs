@@ -4,8 +4,67 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// The flags' value parsers: a value is checked where it is read, so a bad one is refused
+/// with the flag's name (`invalid value '0' for '--max-sessions <MAX_SESSIONS>': ...`)
+/// before anything loads, and the builders only convert.
+pub mod parse {
+    use std::time::Duration;
+
+    fn number(s: &str) -> Result<f64, String> {
+        let v: f64 = s
+            .trim()
+            .parse()
+            .map_err(|_| format!("{s:?} is not a number of seconds"))?;
+        if v.is_finite() {
+            Ok(v)
+        } else {
+            Err(format!("{s:?} is not a number of seconds"))
+        }
+    }
+
+    /// Seconds, more than 0.
+    pub fn positive_seconds(s: &str) -> Result<Duration, String> {
+        let v = number(s)?;
+        if v > 0.0 {
+            Ok(Duration::from_secs_f64(v))
+        } else {
+            Err("must be a positive number of seconds".into())
+        }
+    }
+
+    /// Seconds, 0 or more.
+    pub fn seconds(s: &str) -> Result<Duration, String> {
+        let v = number(s)?;
+        if v >= 0.0 {
+            Ok(Duration::from_secs_f64(v))
+        } else {
+            Err("must be 0 or a positive number of seconds".into())
+        }
+    }
+
+    /// A count of at least `MIN`.
+    pub fn at_least<const MIN: usize>(s: &str) -> Result<usize, String> {
+        let v: usize = s
+            .trim()
+            .parse()
+            .map_err(|_| format!("{s:?} is not a whole number"))?;
+        if v >= MIN {
+            Ok(v)
+        } else {
+            Err(format!("must be at least {MIN}"))
+        }
+    }
+
+    /// A count of at least 1, as the 32 bits HTTP/2 settings carry.
+    pub fn at_least_one_u32(s: &str) -> Result<u32, String> {
+        let v = at_least::<1>(s)?;
+        u32::try_from(v).map_err(|_| format!("must be at most {}", u32::MAX))
+    }
+}
 
 /// The repository's shipped models, found from the source tree this binary was built in.
 pub const DEFAULT_MODELS_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../models");
@@ -101,13 +160,13 @@ pub struct ConnectionConfig {
     /// TCP connections open at once over all listeners. One more takes the place of the
     /// connection that has had no open stream for longest; when every one has a stream
     /// open, it is closed as soon as it is accepted.
-    #[arg(long, env = "FACESTREAM_MAX_CONNECTIONS", default_value_t = 4096)]
+    #[arg(long, env = "FACESTREAM_MAX_CONNECTIONS", default_value_t = 4096, value_parser = parse::at_least::<1>)]
     pub max_connections: usize,
     /// Seconds a connection may stay open with no stream (no gRPC call, HTTP request or
     /// WebSocket) before the server closes it, pings answered or not (0: never). Clients
     /// reconnect when they next call.
-    #[arg(long, env = "FACESTREAM_IDLE_CONNECTION_SECS", default_value_t = 30.0)]
-    pub idle_connection_secs: f64,
+    #[arg(long, env = "FACESTREAM_IDLE_CONNECTION_SECS", default_value = "30", value_parser = parse::seconds)]
+    pub idle_connection_secs: Duration,
     /// Kernel send buffer of each HTTP/WebSocket connection, bytes (0: the kernel's own,
     /// which autotunes to megabytes). A WebSocket client that stops reading is found by
     /// `--send-timeout-secs` only once the bytes ahead of it are queued; a small buffer
@@ -123,28 +182,32 @@ pub struct ConnectionConfig {
     #[arg(
         long,
         env = "FACESTREAM_HANDSHAKE_TIMEOUT_SECS",
-        default_value_t = 10.0
+        default_value = "10",
+        value_parser = parse::positive_seconds
     )]
-    pub handshake_timeout_secs: f64,
+    pub handshake_timeout_secs: Duration,
     /// Seconds between HTTP/2 pings on a connection.
     #[arg(
         long,
         env = "FACESTREAM_KEEPALIVE_INTERVAL_SECS",
-        default_value_t = 20.0
+        default_value = "20",
+        value_parser = parse::positive_seconds
     )]
-    pub keepalive_interval_secs: f64,
+    pub keepalive_interval_secs: Duration,
     /// Seconds a ping may go unanswered before its connection is closed.
     #[arg(
         long,
         env = "FACESTREAM_KEEPALIVE_TIMEOUT_SECS",
-        default_value_t = 10.0
+        default_value = "10",
+        value_parser = parse::positive_seconds
     )]
-    pub keepalive_timeout_secs: f64,
+    pub keepalive_timeout_secs: Duration,
     /// HTTP/2 streams (gRPC calls, so sessions) open at once on one connection.
     #[arg(
         long,
         env = "FACESTREAM_MAX_STREAMS_PER_CONNECTION",
-        default_value_t = 128
+        default_value_t = 128,
+        value_parser = parse::at_least_one_u32
     )]
     pub max_streams_per_connection: u32,
 }
@@ -171,7 +234,7 @@ pub struct EngineConfig {
     #[arg(long, env = "FACESTREAM_WORKERS", default_value_t = 0)]
     pub workers: usize,
     /// Most frames in one batch.
-    #[arg(long, env = "FACESTREAM_MAX_BATCH", default_value_t = 64)]
+    #[arg(long, env = "FACESTREAM_MAX_BATCH", default_value_t = 64, value_parser = parse::at_least::<1>)]
     pub max_batch: usize,
     /// Longest a frame waits for companions to fill a batch, in microseconds. 0 runs what
     /// is queued as soon as a worker is free (lowest latency; batches still form under load).
@@ -193,7 +256,7 @@ pub struct EngineConfig {
     #[arg(long, env = "FACESTREAM_KERNEL", value_enum, default_value_t = Kernel::Auto)]
     pub kernel: Kernel,
     /// Frames that may wait for a worker before new ones are refused as overload.
-    #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192)]
+    #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192, value_parser = parse::at_least::<1>)]
     pub queue_capacity: usize,
     /// Column counts that get a dedicated column-graph plan (comma-separated; tract
     /// only, and only where tract runs the column graph: with `--kernel off`, since
@@ -202,7 +265,8 @@ pub struct EngineConfig {
         long,
         env = "FACESTREAM_COLUMN_BUCKETS",
         value_delimiter = ',',
-        default_value = "12,24,48,96,192,384"
+        default_value = "12,24,48,96,192,384",
+        value_parser = parse::at_least::<1>
     )]
     pub column_buckets: Vec<usize>,
     /// Batch sizes that get a dedicated frame-graph plan (comma-separated). Used only where
@@ -212,7 +276,8 @@ pub struct EngineConfig {
         long,
         env = "FACESTREAM_FRAME_BUCKETS",
         value_delimiter = ',',
-        default_value = "1,2,4,8,16,32,64"
+        default_value = "1,2,4,8,16,32,64",
+        value_parser = parse::at_least::<1>
     )]
     pub frame_buckets: Vec<usize>,
 }
@@ -237,46 +302,46 @@ pub enum Backend {
 #[derive(Debug, Clone, Args)]
 pub struct LimitsConfig {
     /// Sessions open at once; one more is refused with RESOURCE_EXHAUSTED.
-    #[arg(long, env = "FACESTREAM_MAX_SESSIONS", default_value_t = 1000)]
+    #[arg(long, env = "FACESTREAM_MAX_SESSIONS", default_value_t = 1000, value_parser = parse::at_least::<1>)]
     pub max_sessions: usize,
     /// Readiness (`/readyz` 503 "full", gRPC health NOT_SERVING) goes false while this many
     /// sessions are open, and true again below it; sessions are still admitted up to
     /// `--max-sessions`. A balancer then sends new sessions to other replicas before
     /// this one is past what its cores sustain. At most `--max-sessions`; unset, readiness
     /// does not look at sessions.
-    #[arg(long, env = "FACESTREAM_READY_MAX_SESSIONS")]
+    #[arg(long, env = "FACESTREAM_READY_MAX_SESSIONS", value_parser = parse::at_least::<1>)]
     pub ready_max_sessions: Option<usize>,
     /// Largest audio chunk accepted, in bytes.
-    #[arg(long, env = "FACESTREAM_MAX_CHUNK_BYTES", default_value_t = 1 << 20)]
+    #[arg(long, env = "FACESTREAM_MAX_CHUNK_BYTES", default_value_t = 1 << 20, value_parser = parse::at_least::<8>)]
     pub max_chunk_bytes: usize,
     /// Seconds a new stream may take to send its config.
-    #[arg(long, env = "FACESTREAM_CONFIG_TIMEOUT_SECS", default_value_t = 10.0)]
-    pub config_timeout_secs: f64,
+    #[arg(long, env = "FACESTREAM_CONFIG_TIMEOUT_SECS", default_value = "10", value_parser = parse::positive_seconds)]
+    pub config_timeout_secs: Duration,
     /// Seconds a session may go without audio before it is ended (other messages and
     /// empty chunks do not keep it alive).
-    #[arg(long, env = "FACESTREAM_IDLE_TIMEOUT_SECS", default_value_t = 60.0)]
-    pub idle_timeout_secs: f64,
+    #[arg(long, env = "FACESTREAM_IDLE_TIMEOUT_SECS", default_value = "60", value_parser = parse::positive_seconds)]
+    pub idle_timeout_secs: Duration,
     /// A session whose client has not taken a frame for this long is ended ("client is
     /// not reading") and its place freed.
-    #[arg(long, env = "FACESTREAM_SEND_TIMEOUT_SECS", default_value_t = 10.0)]
-    pub send_timeout_secs: f64,
+    #[arg(long, env = "FACESTREAM_SEND_TIMEOUT_SECS", default_value = "10", value_parser = parse::positive_seconds)]
+    pub send_timeout_secs: Duration,
     /// Longest a session may last (default: no limit).
-    #[arg(long, env = "FACESTREAM_MAX_SESSION_SECS")]
-    pub max_session_secs: Option<f64>,
+    #[arg(long, env = "FACESTREAM_MAX_SESSION_SECS", value_parser = parse::positive_seconds)]
+    pub max_session_secs: Option<Duration>,
     /// Seconds after SIGTERM that live sessions may go on streaming; then each is ended
     /// with reason draining (with a state snapshot under --resume-key) and the server
     /// exits.
-    #[arg(long, env = "FACESTREAM_SHUTDOWN_TIMEOUT_SECS", default_value_t = 10.0)]
-    pub shutdown_timeout_secs: f64,
+    #[arg(long, env = "FACESTREAM_SHUTDOWN_TIMEOUT_SECS", default_value = "10", value_parser = parse::positive_seconds)]
+    pub shutdown_timeout_secs: Duration,
     /// Seconds after SIGTERM that the listeners stay open, answering /readyz and health
     /// with "not serving" and new sessions with UNAVAILABLE, so a load balancer sees
     /// the pod leave before its connections are refused. 0: close them at once.
-    #[arg(long, env = "FACESTREAM_DRAIN_GRACE_SECS", default_value_t = 5.0)]
-    pub drain_grace_secs: f64,
+    #[arg(long, env = "FACESTREAM_DRAIN_GRACE_SECS", default_value = "5", value_parser = parse::seconds)]
+    pub drain_grace_secs: Duration,
     /// Seconds a session whose connection failed is kept for its client to resume with
     /// SessionStarted.resume_token, and how old a state snapshot may be. 0: no resuming.
-    #[arg(long, env = "FACESTREAM_RESUME_WINDOW_SECS", default_value_t = 30.0)]
-    pub resume_window_secs: f64,
+    #[arg(long, env = "FACESTREAM_RESUME_WINDOW_SECS", default_value = "30", value_parser = parse::seconds)]
+    pub resume_window_secs: Duration,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -355,5 +420,116 @@ fn replica_name(v: &str) -> Result<String, String> {
             "{:?} is not a replica name: letters, digits and '-', 1 to 63 of them",
             crate::error::truncate(v)
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> Result<ServeConfig, String> {
+        let mut all = vec!["facestream-server"];
+        all.extend_from_slice(args);
+        Cli::try_parse_from(all)
+            .map(|c| c.serve)
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn a_bad_value_is_refused_with_its_flag_and_why() {
+        for (args, flag, why) in [
+            (
+                &["--max-sessions", "0"][..],
+                "--max-sessions",
+                "must be at least 1",
+            ),
+            (
+                &["--ready-max-sessions", "0"],
+                "--ready-max-sessions",
+                "must be at least 1",
+            ),
+            (
+                &["--max-chunk-bytes", "7"],
+                "--max-chunk-bytes",
+                "must be at least 8",
+            ),
+            (&["--max-batch", "0"], "--max-batch", "must be at least 1"),
+            (
+                &["--queue-capacity", "0"],
+                "--queue-capacity",
+                "must be at least 1",
+            ),
+            (
+                &["--column-buckets", "12,0"],
+                "--column-buckets",
+                "must be at least 1",
+            ),
+            (
+                &["--frame-buckets", "x"],
+                "--frame-buckets",
+                "is not a whole number",
+            ),
+            (
+                &["--max-connections", "0"],
+                "--max-connections",
+                "must be at least 1",
+            ),
+            (
+                &["--max-streams-per-connection", "0"],
+                "--max-streams-per-connection",
+                "must be at least 1",
+            ),
+            (
+                &["--idle-timeout-secs", "0"],
+                "--idle-timeout-secs",
+                "must be a positive number of seconds",
+            ),
+            (
+                &["--config-timeout-secs", "inf"],
+                "--config-timeout-secs",
+                "is not a number of seconds",
+            ),
+            (
+                &["--max-session-secs=-1"],
+                "--max-session-secs",
+                "must be a positive number of seconds",
+            ),
+            (
+                &["--resume-window-secs=-0.5"],
+                "--resume-window-secs",
+                "must be 0 or a positive number of seconds",
+            ),
+            (
+                &["--idle-connection-secs", "NaN"],
+                "--idle-connection-secs",
+                "is not a number of seconds",
+            ),
+        ] {
+            let e = parse(args).expect_err(flag);
+            assert!(e.contains(flag) && e.contains(why), "{args:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn good_values_arrive_as_durations_and_counts() {
+        let c = parse(&[
+            "--drain-grace-secs",
+            "0",
+            "--send-timeout-secs",
+            "2.5",
+            "--max-session-secs",
+            "90",
+            "--idle-connection-secs",
+            "0",
+        ])
+        .unwrap();
+        assert_eq!(c.limits.drain_grace_secs, Duration::ZERO);
+        assert_eq!(c.limits.send_timeout_secs, Duration::from_millis(2500));
+        assert_eq!(c.limits.max_session_secs, Some(Duration::from_secs(90)));
+        assert_eq!(c.connections.idle_connection_secs, Duration::ZERO);
+        // The defaults, through the same parsers.
+        assert_eq!(c.limits.config_timeout_secs, Duration::from_secs(10));
+        assert_eq!(c.limits.resume_window_secs, Duration::from_secs(30));
+        assert_eq!(c.engine.frame_buckets, vec![1, 2, 4, 8, 16, 32, 64]);
     }
 }

@@ -82,12 +82,12 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         model::kernel::select(isa).map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
     }
     anyhow::ensure!(
-        !options.column_buckets.is_empty() && !options.column_buckets.contains(&0),
-        "--column-buckets needs sizes > 0"
+        !options.column_buckets.is_empty(),
+        "--column-buckets needs a size"
     );
     anyhow::ensure!(
-        !options.frame_buckets.is_empty() && !options.frame_buckets.contains(&0),
-        "--frame-buckets needs sizes > 0"
+        !options.frame_buckets.is_empty(),
+        "--frame-buckets needs a size"
     );
     let mut models = Vec::new();
     for path in &config.models {
@@ -108,6 +108,17 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
     Ok(models)
 }
 
+/// What the server and `animate` both start from: the models the flags name, loaded,
+/// the default among them (its index), and the engine running them.
+pub fn start_engine(
+    models: &ModelConfig,
+    engine: &EngineConfig,
+) -> anyhow::Result<(Engine, usize)> {
+    let loaded = load_models(models, engine)?;
+    let default = default_model_index(&loaded, models.default_model.as_deref())?;
+    Ok((Engine::start(loaded, engine_options(engine)?)?, default))
+}
+
 /// Which model is the default: the named one, else "default", else the first.
 pub fn default_model_index(models: &[Arc<Model>], name: Option<&str>) -> anyhow::Result<usize> {
     match name {
@@ -125,9 +136,8 @@ pub fn default_model_index(models: &[Arc<Model>], name: Option<&str>) -> anyhow:
     }
 }
 
+/// The engine's options from its flags (each already checked by its value parser).
 pub fn engine_options(e: &EngineConfig) -> anyhow::Result<EngineOptions> {
-    anyhow::ensure!(e.max_batch > 0, "--max-batch must be at least 1");
-    anyhow::ensure!(e.queue_capacity > 0, "--queue-capacity must be at least 1");
     let workers = if e.workers == 0 {
         std::thread::available_parallelism()
             .map(|n| n.get())
@@ -145,72 +155,39 @@ pub fn engine_options(e: &EngineConfig) -> anyhow::Result<EngineOptions> {
     })
 }
 
-fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
-    anyhow::ensure!(
-        v.is_finite() && v > 0.0,
-        "--{name} must be a positive number of seconds, not {v}"
-    );
-    Ok(Duration::from_secs_f64(v))
-}
-
+/// The session limits from their flags (each already checked by its value parser; what
+/// is left is what one flag cannot check alone).
 pub fn limits(l: &LimitsConfig) -> anyhow::Result<Limits> {
-    anyhow::ensure!(l.max_sessions > 0, "--max-sessions must be at least 1");
     if let Some(mark) = l.ready_max_sessions {
         anyhow::ensure!(
-            mark > 0 && mark <= l.max_sessions,
+            mark <= l.max_sessions,
             "--ready-max-sessions must be between 1 and --max-sessions ({}), not {mark}",
             l.max_sessions
         );
     }
-    anyhow::ensure!(
-        l.max_chunk_bytes >= 8,
-        "--max-chunk-bytes must be at least 8"
-    );
     Ok(Limits {
         max_sessions: l.max_sessions,
         ready_max_sessions: l.ready_max_sessions,
         max_chunk_bytes: l.max_chunk_bytes,
-        config_timeout: seconds("config-timeout-secs", l.config_timeout_secs)?,
-        idle_timeout: seconds("idle-timeout-secs", l.idle_timeout_secs)?,
-        send_timeout: seconds("send-timeout-secs", l.send_timeout_secs)?,
-        max_session: l
-            .max_session_secs
-            .map(|v| seconds("max-session-secs", v))
-            .transpose()?,
-        resume_window: non_negative_seconds("resume-window-secs", l.resume_window_secs)?,
+        config_timeout: l.config_timeout_secs,
+        idle_timeout: l.idle_timeout_secs,
+        send_timeout: l.send_timeout_secs,
+        max_session: l.max_session_secs,
+        resume_window: l.resume_window_secs,
     })
 }
 
-fn non_negative_seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
-    anyhow::ensure!(
-        v.is_finite() && v >= 0.0,
-        "--{name} must be 0 or a positive number of seconds, not {v}"
-    );
-    Ok(Duration::from_secs_f64(v))
-}
-
-pub fn connection_limits(c: &ConnectionConfig) -> anyhow::Result<ConnectionLimits> {
-    anyhow::ensure!(
-        c.max_connections > 0,
-        "--max-connections must be at least 1"
-    );
-    anyhow::ensure!(
-        c.max_streams_per_connection > 0,
-        "--max-streams-per-connection must be at least 1"
-    );
-    Ok(ConnectionLimits {
+/// The connection limits from their flags (each already checked by its value parser).
+pub fn connection_limits(c: &ConnectionConfig) -> ConnectionLimits {
+    ConnectionLimits {
         max_connections: c.max_connections,
-        idle_after: Some(non_negative_seconds(
-            "idle-connection-secs",
-            c.idle_connection_secs,
-        )?)
-        .filter(|d| !d.is_zero()),
-        handshake_timeout: seconds("handshake-timeout-secs", c.handshake_timeout_secs)?,
-        keepalive_interval: seconds("keepalive-interval-secs", c.keepalive_interval_secs)?,
-        keepalive_timeout: seconds("keepalive-timeout-secs", c.keepalive_timeout_secs)?,
+        idle_after: Some(c.idle_connection_secs).filter(|d| !d.is_zero()),
+        handshake_timeout: c.handshake_timeout_secs,
+        keepalive_interval: c.keepalive_interval_secs,
+        keepalive_timeout: c.keepalive_timeout_secs,
         max_streams: c.max_streams_per_connection,
         http_send_buffer: (c.http_send_buffer_bytes > 0).then_some(c.http_send_buffer_bytes),
-    })
+    }
 }
 
 /// The TLS configuration `--tls-cert`/`--tls-key` ask for, if they do.
@@ -263,9 +240,7 @@ impl std::fmt::Debug for Server {
 impl Server {
     pub fn build(config: &ServeConfig) -> anyhow::Result<Self> {
         let metrics = crate::metrics::install();
-        let models = load_models(&config.models, &config.engine)?;
-        let default = default_model_index(&models, config.models.default_model.as_deref())?;
-        let engine = Engine::start(models, engine_options(&config.engine)?)?;
+        let (engine, default) = start_engine(&config.models, &config.engine)?;
         let limits = limits(&config.limits)?;
         crate::metrics::set_session_limits(limits.max_sessions, limits.ready_max_sessions);
         let resume_key = config
@@ -311,13 +286,10 @@ impl Server {
             },
             metrics_listener: None,
             metrics,
-            gate: Gate::new(connection_limits(&config.connections)?),
+            gate: Gate::new(connection_limits(&config.connections)),
             tls: tls(&config.connections)?,
-            shutdown_timeout: seconds(
-                "shutdown-timeout-secs",
-                config.limits.shutdown_timeout_secs,
-            )?,
-            drain_grace: non_negative_seconds("drain-grace-secs", config.limits.drain_grace_secs)?,
+            shutdown_timeout: config.limits.shutdown_timeout_secs,
+            drain_grace: config.limits.drain_grace_secs,
         })
     }
 

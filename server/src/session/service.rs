@@ -67,6 +67,23 @@ pub struct Limits {
 }
 
 impl Limits {
+    /// One session fed a whole file as fast as it goes (`animate`): none of a live
+    /// client's limits apply (no clock to time out on, chunks as large as the file's),
+    /// and nothing to resume.
+    pub fn one_file() -> Self {
+        let forever = Duration::from_secs(3600);
+        Limits {
+            max_sessions: 1,
+            ready_max_sessions: None,
+            max_chunk_bytes: usize::MAX,
+            config_timeout: forever,
+            idle_timeout: forever,
+            send_timeout: forever,
+            max_session: None,
+            resume_window: Duration::ZERO,
+        }
+    }
+
     /// Largest message a transport reads: room above the chunk limit so an oversized
     /// chunk gets the session's own clear error, and room for a config carrying a
     /// snapshot (base64 on WebSocket).

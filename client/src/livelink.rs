@@ -114,7 +114,14 @@ impl LiveLink {
                 let (t0, i0) = *first.get_or_insert((Instant::now(), f.index));
                 let due = t0 + Duration::from_secs_f64(f.index.saturating_sub(i0) as f64 / fps);
                 tokio::time::sleep_until(due.into()).await;
-                let packet = encode(&device, &subject, f.index, rate, &f.weights, f.head_angles.to_array())?;
+                let packet = encode(
+                    &device,
+                    &subject,
+                    f.index,
+                    rate,
+                    &f.weights,
+                    f.head_angles.to_array(),
+                )?;
                 // A receiver that is not up yet refuses datagrams (ICMP port
                 // unreachable): Live Link is fire and forget, so that is not an error.
                 match socket.send(&packet).await {

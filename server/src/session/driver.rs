@@ -76,6 +76,18 @@ pub type Outbound = mpsc::Sender<Result<ServerMessage, Error>>;
 /// Why the driver stopped early without an error for the client.
 pub(super) struct ClientGone;
 
+/// How a session past `--max-session-secs` ends.
+fn max_duration(service: &Service) -> Ending {
+    Ending {
+        reason: EndReason::MaxDuration,
+        error: Some(Error::deadline(format!(
+            "the session reached its maximum length of {} s; start a new one",
+            service.limits.max_session.unwrap_or_default().as_secs_f64()
+        ))),
+        snapshot: false,
+    }
+}
+
 /// Runs one session from its first message to its end: checks the caller's API key
 /// (`key`, from the transport's credentials), validates the config, streams frames as
 /// audio arrives, flushes at end of audio (or when the server drains), and sends the
@@ -414,38 +426,43 @@ where
             .map(|m| started + m.saturating_sub(lived_before));
         let deadline = session_end.map_or(idle_end, |e| e.min(idle_end));
         // `None`: the input is over. The frames still owed are made and sent, then `ended`.
-        let msg = tokio::select! {
-            biased;
-            _ = service.draining().cancelled() => {
-                // A session that can go on elsewhere leaves its last frames to the resumed
-                // session (they need audio not yet here); any other flushes what it owes.
-                let snapshot =
-                    service.resume_key().is_some() && session.resumable() && transport.resumes();
-                let error = Error::unavailable(if snapshot {
-                    "the server is shutting down; resume with the snapshot just sent on another replica"
-                } else {
-                    "the server is shutting down; this session's frames are all sent: connect again (another replica) to go on"
-                });
-                ending = Some(Ending { reason: EndReason::Draining, error: Some(error), snapshot });
-                None
+        // A client whose audio is always waiting (sent faster than it is animated) would
+        // never let the timeout below fire: the length limit is also checked here.
+        let msg = if session_end.is_some_and(|e| tokio::time::Instant::now() >= e) {
+            ending = Some(max_duration(service));
+            None
+        } else {
+            tokio::select! {
+                biased;
+                _ = service.draining().cancelled() => {
+                    // A session that can go on elsewhere leaves its last frames to the resumed
+                    // session (they need audio not yet here); any other flushes what it owes.
+                    let snapshot =
+                        service.resume_key().is_some() && session.resumable() && transport.resumes();
+                    let error = Error::unavailable(if snapshot {
+                        "the server is shutting down; resume with the snapshot just sent on another replica"
+                    } else {
+                        "the server is shutting down; this session's frames are all sent: connect again (another replica) to go on"
+                    });
+                    ending = Some(Ending { reason: EndReason::Draining, error: Some(error), snapshot });
+                    None
+                }
+                msg = tokio::time::timeout_at(deadline, inbound.next()) => match msg {
+                    Err(_) if session_end.is_some_and(|e| e <= idle_end) => {
+                        ending = Some(max_duration(service));
+                        None
+                    }
+                    Err(_) => {
+                        ending = Some(Ending { reason: EndReason::Idle, error: Some(Error::deadline(format!(
+                            "no audio for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64()))), snapshot: false });
+                        None
+                    }
+                    // The client finished sending (a half-close, a close frame) without `end`:
+                    // it means the same.
+                    Ok(None) => None,
+                    Ok(Some(m)) => Some(m),
+                },
             }
-            msg = tokio::time::timeout_at(deadline, inbound.next()) => match msg {
-                Err(_) if session_end.is_some_and(|e| e <= idle_end) => {
-                    ending = Some(Ending { reason: EndReason::MaxDuration, error: Some(Error::deadline(format!(
-                        "the session reached its maximum length of {} s; start a new one",
-                        service.limits.max_session.unwrap_or_default().as_secs_f64()))), snapshot: false });
-                    None
-                }
-                Err(_) => {
-                    ending = Some(Ending { reason: EndReason::Idle, error: Some(Error::deadline(format!(
-                        "no audio for {} s; the session is closed", service.limits.idle_timeout.as_secs_f64()))), snapshot: false });
-                    None
-                }
-                // The client finished sending (a half-close, a close frame) without `end`:
-                // it means the same.
-                Ok(None) => None,
-                Ok(Some(m)) => Some(m),
-            },
         };
         let arrived = Instant::now();
         match msg {

@@ -189,3 +189,230 @@ fn a_look_ahead_model_sends_each_frame_once_its_look_ahead_has_arrived() {
         0
     );
 }
+
+/// The driver's timeouts in paused time: tokio's clock moves only when every task waits,
+/// straight to the next timer, so a minute's timeout is tested in no time, whatever the
+/// machine's load. (It also moves while the engine's threads compute, which no timer
+/// sees: bounds are exact only where the session waits on the client.)
+mod timeouts {
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use bytes::Bytes;
+    use futures::channel::mpsc::{unbounded, UnboundedSender};
+    use tokio::sync::mpsc;
+    use tokio::time::Instant;
+
+    use super::model_with_look_ahead;
+    use crate::dsp::pcm::Encoding;
+    use crate::engine::{BatchPolicy, Engine, EngineOptions};
+    use crate::error::{Error, ErrorKind};
+    use crate::rig::Rig;
+    use crate::session::{
+        self, ClientMessage, EndReason, Limits, ServerMessage, Service, SessionConfig, Transport,
+    };
+
+    fn service(limits: Limits) -> (Engine, Arc<Service>) {
+        let engine = Engine::start(
+            vec![model_with_look_ahead(0)],
+            EngineOptions {
+                workers: 1,
+                policy: BatchPolicy {
+                    max_batch: 8,
+                    max_wait: Duration::ZERO,
+                },
+                queue_capacity: 64,
+            },
+        )
+        .unwrap();
+        let service = Service::new(engine.handle(), 0, limits);
+        (engine, service)
+    }
+
+    fn limits() -> Limits {
+        Limits {
+            max_sessions: 4,
+            ready_max_sessions: None,
+            max_chunk_bytes: 1 << 20,
+            config_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(60),
+            send_timeout: Duration::from_secs(10),
+            max_session: None,
+            resume_window: Duration::ZERO,
+        }
+    }
+
+    fn config() -> ClientMessage {
+        ClientMessage::Config(SessionConfig {
+            sample_rate: 16_000,
+            encoding: Some(Encoding::S16le),
+            channels: 1,
+            fps: 30.0,
+            model: String::new(),
+            rig: Rig::FaceWarehouse46,
+            smoothing: 0.0,
+            output: Default::default(),
+            client_label: "paused".into(),
+            resume: None,
+            snapshot_interval_ms: 0,
+        })
+    }
+
+    /// 20 ms of a tone, as a client sends it.
+    fn chunk() -> ClientMessage {
+        let pcm: Vec<u8> = (0..320)
+            .flat_map(|i| (((i % 40) as i16 - 20) * 500).to_le_bytes())
+            .collect();
+        ClientMessage::Audio(Bytes::from(pcm))
+    }
+
+    /// Runs a session on `input`'s messages; every message it sends, with the virtual
+    /// time it was sent at, from the start.
+    async fn run(
+        limits: Limits,
+        feed: impl FnOnce(UnboundedSender<Result<ClientMessage, Error>>) -> tokio::task::JoinHandle<()>,
+    ) -> Vec<(Duration, Result<ServerMessage, Error>)> {
+        let (_engine, service) = service(limits);
+        let (tx, rx) = unbounded();
+        let (out_tx, mut out_rx) = mpsc::channel(1024);
+        let t0 = Instant::now();
+        let feeder = feed(tx);
+        let driver = tokio::spawn(session::drive(service, Transport::File, None, rx, out_tx));
+        let mut got = vec![];
+        while let Some(m) = out_rx.recv().await {
+            got.push((t0.elapsed(), m));
+        }
+        driver.await.unwrap();
+        feeder.abort();
+        got
+    }
+
+    fn ended(
+        got: &[(Duration, Result<ServerMessage, Error>)],
+    ) -> (Duration, EndReason, Option<ErrorKind>) {
+        let (at, reason) = got
+            .iter()
+            .find_map(|(at, m)| match m {
+                Ok(ServerMessage::Ended(e)) => Some((*at, e.reason)),
+                _ => None,
+            })
+            .expect("the session says it ended");
+        let error = got
+            .iter()
+            .find_map(|(_, m)| m.as_ref().err().map(|e| e.kind));
+        (at, reason, error)
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_stream_without_a_config_is_ended_at_the_config_timeout() {
+        let got = run(limits(), |tx| {
+            tokio::spawn(async move {
+                // Holds the stream open, sending nothing.
+                std::future::pending::<()>().await;
+                drop(tx);
+            })
+        })
+        .await;
+        let [(at, Err(e))] = &got[..] else {
+            panic!("{got:?}")
+        };
+        assert_eq!(e.kind, ErrorKind::DeadlineExceeded);
+        assert!(e.message.contains("no config within 10 s"), "{}", e.message);
+        assert!(
+            *at >= Duration::from_secs(10) && *at < Duration::from_millis(10_050),
+            "{at:?}"
+        );
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_session_without_audio_is_ended_at_the_idle_timeout_from_its_last_chunk() {
+        let got = run(limits(), |tx| {
+            tokio::spawn(async move {
+                tx.unbounded_send(Ok(config())).unwrap();
+                for _ in 0..50 {
+                    tx.unbounded_send(Ok(chunk())).unwrap();
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                }
+                // A second of audio, then silence on an open stream.
+                std::future::pending::<()>().await;
+                drop(tx);
+            })
+        })
+        .await;
+        let (at, reason, error) = ended(&got);
+        assert_eq!(reason, EndReason::Idle);
+        assert_eq!(error, Some(ErrorKind::DeadlineExceeded));
+        // The last chunk went at 0.98 s; the session ends 60 s after it.
+        assert!(
+            at >= Duration::from_millis(60_980) && at < Duration::from_millis(61_100),
+            "{at:?}"
+        );
+        let frames = got
+            .iter()
+            .filter(|(_, m)| matches!(m, Ok(ServerMessage::Frame(_))))
+            .count();
+        assert_eq!(frames, 30, "a second of audio's frames, all of them");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_session_that_goes_on_is_ended_at_its_maximum_length() {
+        let got = run(
+            Limits {
+                max_session: Some(Duration::from_secs(90)),
+                ..limits()
+            },
+            |tx| {
+                tokio::spawn(async move {
+                    tx.unbounded_send(Ok(config())).unwrap();
+                    // Real-time audio for longer than the limit.
+                    loop {
+                        if tx.unbounded_send(Ok(chunk())).is_err() {
+                            return;
+                        }
+                        tokio::time::sleep(Duration::from_millis(20)).await;
+                    }
+                })
+            },
+        )
+        .await;
+        let (at, reason, error) = ended(&got);
+        assert_eq!(reason, EndReason::MaxDuration);
+        assert_eq!(error, Some(ErrorKind::DeadlineExceeded));
+        assert!(at >= Duration::from_secs(90), "{at:?}");
+    }
+
+    /// In real time: paused time stands still while the engine computes, so a backlog
+    /// never ages there.
+    #[tokio::test]
+    async fn audio_that_is_always_waiting_does_not_outlast_the_maximum_length() {
+        // Four minutes of audio queued at once, as a client sends a file faster than it
+        // is animated: a 0.2 s limit still ends the session, long before its audio does.
+        let got = run(
+            Limits {
+                max_session: Some(Duration::from_millis(200)),
+                ..limits()
+            },
+            |tx| {
+                tx.unbounded_send(Ok(config())).unwrap();
+                for _ in 0..12_000 {
+                    tx.unbounded_send(Ok(chunk())).unwrap();
+                }
+                tokio::spawn(async move {
+                    std::future::pending::<()>().await;
+                    drop(tx);
+                })
+            },
+        )
+        .await;
+        let (_, reason, _) = ended(&got);
+        assert_eq!(reason, EndReason::MaxDuration);
+        let frames = got
+            .iter()
+            .filter(|(_, m)| matches!(m, Ok(ServerMessage::Frame(_))))
+            .count();
+        assert!(
+            frames < 7200,
+            "{frames} frames: the session ran its whole audio"
+        );
+    }
+}

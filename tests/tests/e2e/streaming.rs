@@ -54,7 +54,13 @@ fn check_frames(r: &session::SessionResult, frames: &[Frame], pcm: &audio::Pcm) 
             (f.timestamp - i as f64 / 30.0).abs() < 1e-9,
             "timestamp of frame {i}"
         );
-        let n: f64 = f.rotation.to_array().iter().map(|v| v * v).sum::<f64>().sqrt();
+        let n: f64 = f
+            .rotation
+            .to_array()
+            .iter()
+            .map(|v| v * v)
+            .sum::<f64>()
+            .sqrt();
         assert!(
             (n - 1.0).abs() < 1e-9 && f.rotation.w >= 0.0,
             "unit quaternion with w >= 0: {:?}",

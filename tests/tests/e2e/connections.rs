@@ -351,7 +351,8 @@ async fn running_out_of_file_descriptors_backs_off_and_recovers() {
             _ => break,
         }
     }
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // The event: the server has met the descriptor limit (it logs it once per listener).
+    server.wait_for_log("cannot accept connections").await;
     let fds = server.open_fds();
     let cpu = server.cpu_seconds();
     tokio::time::sleep(Duration::from_secs(2)).await;
@@ -367,13 +368,12 @@ async fn running_out_of_file_descriptors_backs_off_and_recovers() {
     );
     let warnings = server.logged("cannot accept connections");
     drop(flood);
-    // The flood's sockets the server took are closed at the handshake timeout; then a
-    // real client is served again.
-    tokio::time::sleep(Duration::from_secs(3)).await;
+    // The flood's sockets the server took are closed at the handshake timeout; once it
+    // says it accepts again, a real client is served.
+    server.wait_for_log("accepting connections again").await;
     a_session_works(grpc).await;
     assert!(
         warnings <= 2,
         "the accept failure was logged {warnings} times, not once per listener"
     );
-    assert!(server.logged("accepting connections again") >= 1);
 }

@@ -118,6 +118,38 @@ def test_a_full_server_and_a_wrong_key_are_said_by_class(tmp_path):
         stop_server(proc)
 
 
+def test_a_refused_key_reaches_every_grpcio_asyncio_call_as_unauthenticated(tmp_path):
+    """grpcio's asyncio client turns a write that meets an ended call into INTERNAL
+    "Internal error from Core" (grpc/grpc#36066); a refusal sent before the client's
+    config raced into that for one call in four. Forty bare grpcio calls, each writing
+    its config as the call opens: every one gets the server's own status and reason."""
+    import grpc
+    from facestream import _messages as m
+    from facestream._transport import status_reason
+    keys = tmp_path / "keys"
+    keys.write_text("team:sekrit:1\n")
+    proc, found = spawn_server(["--api-keys-file", str(keys)])
+
+    async def one():
+        async with grpc.aio.insecure_channel(found["grpc"]) as channel:
+            async def requests():
+                yield m.AnimateRequest(config=m.SessionConfig(sample_rate=16000))
+                await asyncio.sleep(30)
+            call = channel.stream_stream(m.ANIMATE, request_serializer=m.AnimateRequest.SerializeToString,
+                                         response_deserializer=m.AnimateResponse.FromString)(
+                requests(), metadata=(("authorization", "Bearer wrong"),))
+            try:
+                await call.read()
+            except grpc.aio.AioRpcError as e:
+                return e.code().name, status_reason(e.trailing_metadata())
+            return "no error", None
+    try:
+        got = [asyncio.run(asyncio.wait_for(one(), 20)) for _ in range(40)]
+    finally:
+        stop_server(proc)
+    assert got == [("UNAUTHENTICATED", "UNAUTHENTICATED")] * 40, sorted(set(got))
+
+
 def test_a_dropped_connection_resumes_by_token_with_every_frame_once(server, tmp_path):
     pcm, n = speech(tmp_path, text="Bob may pour the blue water, please, and then the boat moves on.")
 

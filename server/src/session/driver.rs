@@ -76,6 +76,9 @@ pub type Outbound = mpsc::Sender<Result<ServerMessage, Error>>;
 /// Why the driver stopped early without an error for the client.
 pub(super) struct ClientGone;
 
+/// Longest a refused caller's first message is waited for before its refusal is sent.
+const REFUSAL_GRACE: Duration = Duration::from_secs(1);
+
 /// How a session past `--max-session-secs` ends.
 fn max_duration(service: &Service) -> Ending {
     Ending {
@@ -179,10 +182,19 @@ where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
 {
     // Before anything else: a caller without a valid key gets nothing, not even the
-    // config timeout's hold on a connection.
+    // config timeout's hold on a connection. The refusal does wait for the client's
+    // first message, at most REFUSAL_GRACE: a client writes its config as the call
+    // opens, and that write is then done when the status comes. grpcio's asyncio client
+    // reports a write that meets an ended call as INTERNAL "Internal error from Core"
+    // in place of the server's status (grpc/grpc#36066), which a refusal sent before
+    // the config raced into for one client in four.
     let tenant = match service.authenticate(key.as_deref()) {
         Ok(t) => t,
-        Err(e) => return Ok(Err(e)),
+        Err(e) => {
+            let grace = REFUSAL_GRACE.min(service.limits.config_timeout);
+            let _ = tokio::time::timeout(grace, inbound.next()).await;
+            return Ok(Err(e));
+        }
     };
     let first = match tokio::time::timeout(service.limits.config_timeout, inbound.next()).await {
         Err(_) => {

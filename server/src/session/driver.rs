@@ -182,17 +182,21 @@ where
     S: Stream<Item = Result<ClientMessage, Error>> + Send + Unpin,
 {
     // Before anything else: a caller without a valid key gets nothing, not even the
-    // config timeout's hold on a connection. The refusal does wait for the client's
-    // first message, at most REFUSAL_GRACE: a client writes its config as the call
-    // opens, and that write is then done when the status comes. grpcio's asyncio client
-    // reports a write that meets an ended call as INTERNAL "Internal error from Core"
-    // in place of the server's status (grpc/grpc#36066), which a refusal sent before
-    // the config raced into for one client in four.
+    // config timeout's hold on a connection. On gRPC the refusal does wait for the
+    // client's first message, at most REFUSAL_GRACE: a client writes its config as the
+    // call opens, and that write is then done when the status comes. grpcio's asyncio
+    // client reports a write that meets an ended call as INTERNAL "Internal error from
+    // Core" in place of the server's status (grpc/grpc#36066), which a refusal sent
+    // before the config raced into for one client in four. A WebSocket is refused at
+    // once: a client streaming audio after its config would have its socket reset under
+    // the close frame.
     let tenant = match service.authenticate(key.as_deref()) {
         Ok(t) => t,
         Err(e) => {
-            let grace = REFUSAL_GRACE.min(service.limits.config_timeout);
-            let _ = tokio::time::timeout(grace, inbound.next()).await;
+            if transport == Transport::Grpc {
+                let grace = REFUSAL_GRACE.min(service.limits.config_timeout);
+                let _ = tokio::time::timeout(grace, inbound.next()).await;
+            }
             return Ok(Err(e));
         }
     };

@@ -314,7 +314,8 @@ def train_cmd(args) -> int:
           expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
           smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None,
           normalise=args.normalise, spread_weight=args.spread_weight,
-          gesture_weight=args.gesture_weight, rounding_weight=args.rounding_weight)
+          gesture_weight=args.gesture_weight, rounding_weight=args.rounding_weight,
+          closure_weight=args.closure_weight)
     return 0
 
 
@@ -454,6 +455,9 @@ def main(argv=None) -> int:
     pt.add_argument("--rounding-weight", type=float, default=0.0,
                     help="frames where the teacher rounds the lips (LipsPucker or LipsFunnel) weigh this much "
                          "more again (train.gesture_weights)")
+    pt.add_argument("--closure-weight", type=float, default=0.0,
+                    help="frames where the teacher closes the lips (LipsTogether) weigh this much more again "
+                         "(train.gesture_weights)")
     pt.add_argument("--spread-weight", type=float, default=0.0,
                     help="weight of the spread term: each crop's mouth channels asked to vary over time as much "
                          "as the teacher's (train.spread), against the mean face a per-frame loss settles on")

@@ -153,10 +153,12 @@ def saturation(preactivations: list) -> torch.Tensor:
     return sum((torch.relu(p.abs() - SATURATION_KNEE) ** 2).mean() for p in preactivations) / max(len(preactivations), 1)
 
 
-def gesture_weights(targets: torch.Tensor, gesture_weight: float, rounding_weight: float = 0.0) -> torch.Tensor:
+def gesture_weights(targets: torch.Tensor, gesture_weight: float, rounding_weight: float = 0.0,
+                    closure_weight: float = 0.0) -> torch.Tensor:
     """[B,T]: each frame's weight in the per-frame error, 1 + `gesture_weight` times the
     teacher's lip closure or rounding on it (the larger of LipsTogether and LipsPucker),
-    + `rounding_weight` times its rounding alone (the larger of LipsPucker and LipsFunnel).
+    + `rounding_weight` times its rounding alone (the larger of LipsPucker and LipsFunnel),
+    + `closure_weight` times its closure alone (LipsTogether).
 
     Bilabials are a few percent of the frames and rounded vowels a few more: in a
     per-frame mean, a face that never quite closes its lips loses little, so on a voice
@@ -165,7 +167,8 @@ def gesture_weights(targets: torch.Tensor, gesture_weight: float, rounding_weigh
     from .articulation import CLOSE, FUNNEL, PUCKER
     gesture = torch.maximum(targets[:, :, 3 + CLOSE], targets[:, :, 3 + PUCKER]).clamp(0.0, 1.0)
     rounding = torch.maximum(targets[:, :, 3 + PUCKER], targets[:, :, 3 + FUNNEL]).clamp(0.0, 1.0)
-    return 1.0 + gesture_weight * gesture + rounding_weight * rounding
+    closure = targets[:, :, 3 + CLOSE].clamp(0.0, 1.0)
+    return 1.0 + gesture_weight * gesture + rounding_weight * rounding + closure_weight * closure
 
 
 def loss_fn(rot, expr, targets, mask, velocity_weight: float, smooth_weight: float = 0.0,
@@ -235,14 +238,14 @@ def spread(expr: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> tor
 def step(net: FaceNet, opt, batch, tbptt: int, velocity_weight: float = 0.0, smooth_weight: float = 0.0,
          steady: torch.Tensor | None = None, weights: torch.Tensor | None = None, expression_loss: str = "mse",
          saturation_weight: float = 0.0, spread_weight: float = 0.0, gesture_weight: float = 0.0,
-         rounding_weight: float = 0.0) -> float:
+         rounding_weight: float = 0.0, closure_weight: float = 0.0) -> float:
     """One optimiser step on a `collate`d batch; returns the loss."""
     cols, idx, targets, mask = batch
     net.frame.preactivations = [] if saturation_weight > 0 else None
     try:
         rot, expr = net.sequence(cols, idx, tbptt=tbptt)
-        fw = gesture_weights(targets, gesture_weight, rounding_weight) if gesture_weight > 0 or rounding_weight > 0 \
-            else None
+        fw = gesture_weights(targets, gesture_weight, rounding_weight, closure_weight) \
+            if gesture_weight > 0 or rounding_weight > 0 or closure_weight > 0 else None
         loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss, fw)
         if saturation_weight > 0:
             loss = loss + saturation_weight * saturation(net.frame.preactivations)
@@ -263,7 +266,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           smooth_weight: float = 0.0, smooth_where: str = "steady", init: Path | None = None,
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
           saturation_weight: float = 0.0, normalise: bool = False, spread_weight: float = 0.0,
-          gesture_weight: float = 0.0, rounding_weight: float = 0.0, on_epoch=None, progress=print) -> dict:
+          gesture_weight: float = 0.0, rounding_weight: float = 0.0, closure_weight: float = 0.0,
+          on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder, or of the exported model in that
     folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
@@ -310,6 +314,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         recipe["gesture_weight"] = gesture_weight
     if rounding_weight > 0:
         recipe["rounding_weight"] = rounding_weight
+    if closure_weight > 0:
+        recipe["closure_weight"] = closure_weight
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():
@@ -348,7 +354,7 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
                         smooth_weight=smooth_weight, steady=steady, weights=weights,
                         expression_loss=expression_loss, saturation_weight=saturation_weight,
                         spread_weight=spread_weight, gesture_weight=gesture_weight,
-                        rounding_weight=rounding_weight)
+                        rounding_weight=rounding_weight, closure_weight=closure_weight)
             total += loss * len(bidx)
             count += len(bidx)
             if (k + 1) % 50 == 0:

@@ -251,6 +251,7 @@ def test_gesture_weights_make_a_missed_closure_cost_more_than_a_missed_rest():
     w = train.gesture_weights(targets, 4.0)
     assert w.tolist() == [[1.0, 5.0, 3.0, 1.0]]
     assert train.gesture_weights(targets, 4.0, 2.0).tolist() == [[1.0, 5.0, 4.0, 1.0]]
+    assert train.gesture_weights(targets, 4.0, 0.0, 8.0).tolist() == [[1.0, 13.0, 3.0, 1.0]]
     mask = torch.ones(1, 4)
     rot = targets[:, :, :3].clone()
     # The same error on a closure frame and on a resting frame: the closure's costs 5 times.

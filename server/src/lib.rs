@@ -71,6 +71,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         force_window: config.force_window,
         own_convolutions: engine.kernel != config::Kernel::Off,
         own_frame_tail: engine.kernel != config::Kernel::Off,
+        bf16_models: engine.bf16.clone(),
     };
     let isa = match engine.kernel {
         config::Kernel::Avx512 => Some(model::kernel::Isa::Avx512),
@@ -80,6 +81,16 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
     };
     if let Some(isa) = isa {
         model::kernel::select(isa).map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
+    }
+    if !engine.bf16.is_empty() {
+        anyhow::ensure!(
+            engine.kernel != config::Kernel::Off
+                && model::kernel::isa() == model::kernel::Isa::Avx512
+                && model::kernel::bf16_available(),
+            "--bf16 needs the kernel's avx512 path on a CPU with AVX512-BF16 (the kernel here: {}{})",
+            if engine.kernel == config::Kernel::Off { "off, " } else { "" },
+            model::kernel::isa().name()
+        );
     }
     anyhow::ensure!(
         !options.column_buckets.is_empty(),
@@ -104,6 +115,20 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
             );
             models.push(Arc::new(m));
         }
+    }
+    if let Some(missing) = engine
+        .bf16
+        .iter()
+        .find(|n| !models.iter().any(|m| &m.name == *n))
+    {
+        anyhow::bail!(
+            "--bf16 names {missing:?}, which is not among the loaded models ({})",
+            models
+                .iter()
+                .map(|m| m.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
     }
     Ok(models)
 }

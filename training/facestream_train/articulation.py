@@ -402,6 +402,39 @@ def onnx_predictor(folder: Path) -> tuple[Predictor, dict]:
     return predict, manifest
 
 
+def engine_predictor(binary: Path, folder: Path, extra: list[str] | None = None) -> tuple[Predictor, dict]:
+    """Runs an exported model folder through the server's own engine: `binary animate`
+    (facestream-server) on each clip, so the frames are the ones the server serves, on
+    its kernel path and precision; `extra` are more of animate's flags (e.g. `--bf16
+    NAME`). Each clip goes in as a float WAV at the model's rate, so nothing is lost."""
+    import subprocess
+    import tempfile
+
+    import soundfile
+
+    manifest = json.loads((folder / "manifest.json").read_text())
+    channels = len(manifest["outputs"]["expression"]["channels"])
+
+    def predict(audio: np.ndarray, frames: int) -> np.ndarray:
+        with tempfile.TemporaryDirectory(prefix="facestream-engine-") as d:
+            wav, out = Path(d) / "clip.wav", Path(d) / "frames.json"
+            soundfile.write(wav, np.asarray(audio, np.float32), features.SAMPLE_RATE, subtype="FLOAT")
+            cmd = [str(binary), "animate", str(wav), "-o", str(out), "--models", str(folder),
+                   "--model", manifest["name"], "--workers", "1", *(extra or [])]
+            run = subprocess.run(cmd, capture_output=True, text=True)
+            if run.returncode != 0:
+                raise RuntimeError(f"{' '.join(cmd)} failed: {run.stderr.strip()}")
+            got = [f["weights"] for f in json.loads(out.read_text())["frames"]]
+        res = np.zeros((frames, channels), np.float32)
+        n = min(frames, len(got))
+        if n:
+            res[:n] = np.asarray(got[:n], np.float32)
+            # A clip may end inside a frame the engine does not make: hold its last one.
+            res[n:] = res[n - 1]
+        return res
+    return predict, manifest
+
+
 def delayed_teacher(items: list[dict], lags=(1, 2, 3, 4)) -> dict[int, dict[str, float]]:
     """The contrasts of the teacher's own face shown `lag` frames late: what a face that
     is right but needs `lag` frames of audio to know it would score. Bilabials last 2-3

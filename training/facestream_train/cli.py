@@ -242,6 +242,8 @@ def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int
 
 
 def articulation_cmd(args) -> int:
+    if args.bf16 and not args.engine:
+        raise SystemExit("articulation --bf16 runs the server's engine in bfloat16: give --engine BINARY too")
     torch.set_num_threads(args.threads)
     work = Path(args.work)
     if args.audio:
@@ -253,9 +255,16 @@ def articulation_cmd(args) -> int:
     results = {}
     for folder in args.models:
         folder = Path(folder)
-        predict, manifest = articulation.onnx_predictor(folder)
+        if args.engine:
+            manifest = json.loads((folder / "manifest.json").read_text())
+            extra = ["--bf16", manifest["name"]] if args.bf16 else []
+            predict, manifest = articulation.engine_predictor(Path(args.engine), folder, extra)
+        else:
+            predict, manifest = articulation.onnx_predictor(folder)
         look = manifest.get("look_ahead_samples", 0)
         label = f"{manifest['name']} (look-ahead {1000 * look / features.SAMPLE_RATE:.0f} ms)"
+        if args.engine:
+            label += f", engine {'bf16' if args.bf16 else 'f32'}"
         log(f"articulation: {label}")
         channels = manifest["outputs"]["expression"]["channels"]
         if args.write_map:
@@ -427,6 +436,11 @@ def main(argv=None) -> int:
     pa.add_argument("--write-map", action="store_true",
                     help="write each model folder's own rigs/arkit52.map: the built-in map with the model's "
                          "articulators read through gains measured on the in-speaker real set")
+    pa.add_argument("--engine", metavar="BINARY",
+                    help="run the models through this facestream-server binary's `animate` (the server's own "
+                         "engine and kernel) instead of onnxruntime")
+    pa.add_argument("--bf16", action="store_true",
+                    help="with --engine: the models' products in bfloat16 (`--bf16`; needs AVX512-BF16)")
     pa.add_argument("--audio", metavar="DIR",
                     help="score these recordings instead of the corpus's held-out sets: WAV/FLAC files, each with "
                          "NAME.txt (its transcript, aligned here) or NAME.phones (`start end phone` lines, ARPAbet); "

@@ -272,6 +272,19 @@ fn main() -> anyhow::Result<()> {
         own_frame_tail: false,
         ..PlanOptions::default()
     })?;
+    // The bfloat16 rows run where they can: the AVX-512F path on a CPU with AVX512-BF16.
+    let bf16 = match isas.contains(&Isa::Avx512) && kernel::bf16_available() {
+        true => Some(load(PlanOptions {
+            bf16_models: vec![split.name.clone()],
+            ..PlanOptions::default()
+        })?),
+        false => {
+            eprintln!(
+                "no bfloat16 rows: this CPU has no AVX512-BF16, or --kernels left out avx512"
+            );
+            None
+        }
+    };
     let mut baseline_dylib: Option<PathBuf> = None;
     let mut ort_models: Option<(Arc<Model>, Arc<Model>)> = None;
     // rounds[r] = (this round's peak, its rows in table order).
@@ -305,6 +318,17 @@ fn main() -> anyhow::Result<()> {
                         isa.name(),
                         sessions(n)
                     ),
+                ));
+            }
+        }
+        if let Some(bf16) = &bf16 {
+            kernel::select(Isa::Avx512).map_err(anyhow::Error::msg)?;
+            for &n in &args.sessions {
+                rows.push(engine_row(
+                    bf16,
+                    n,
+                    args.seconds,
+                    format!("facestream split path (avx512f, bf16), {n} {}", sessions(n)),
                 ));
             }
         }

@@ -203,6 +203,7 @@ fn conv_of(
         relu: false,
         packed,
         bias,
+        bf16: None,
     })
 }
 
@@ -231,6 +232,7 @@ impl Conv {
             relu: false,
             packed,
             bias: full_bias,
+            bf16: None,
         }
     }
 
@@ -397,6 +399,17 @@ impl ConvChain {
             t.shape = None;
         }
         Some((chain, output))
+    }
+
+    /// Runs the chain's convolutions in bfloat16 where the CPU allows
+    /// ([`Conv::use_bf16`]); the first layer's narrow convolution (one input channel,
+    /// a few taps) stays in f32.
+    pub fn use_bf16(&mut self) {
+        for stage in &mut self.stages {
+            if let Stage::Conv(c) = stage {
+                c.use_bf16();
+            }
+        }
     }
 
     /// Channels of the chain's output (at one position).

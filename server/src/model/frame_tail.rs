@@ -80,6 +80,25 @@ pub struct TailScratch {
 }
 
 impl FrameTail {
+    /// Runs the dense layers and the GRU's products in bfloat16 where the CPU allows
+    /// ([`Conv::use_bf16`]); activations, gates and the state stay in f32.
+    pub fn use_bf16(&mut self) {
+        for op in &mut self.ops {
+            match op {
+                Op::Dense { layer, .. } => layer.use_bf16(),
+                Op::Gru {
+                    input_layer,
+                    recurrent_layer,
+                    ..
+                } => {
+                    input_layer.use_bf16();
+                    recurrent_layer.use_bf16();
+                }
+                Op::Activation { .. } => {}
+            }
+        }
+    }
+
     /// The tail that all of `graph` is, when it is made only of what this runs: `inputs`
     /// are the features (`features` wide) and, for a recurrent model, the state
     /// (`state` wide); `outputs` are rotation, expression and, for a recurrent model, the

@@ -233,6 +233,9 @@ pub struct PlanOptions {
     /// convolutions (dense layers, GRU, heads) on the kernel too when the graph allows it
     /// ([`frame_tail`]); off only for comparisons.
     pub own_frame_tail: bool,
+    /// Models (by manifest name) whose kernel layers run in bfloat16 ([`kernel::Conv::use_bf16`]):
+    /// a choice per model, since what it costs in accuracy is measured per model.
+    pub bf16_models: Vec<String>,
 }
 
 impl Default for PlanOptions {
@@ -244,6 +247,7 @@ impl Default for PlanOptions {
             force_window: false,
             own_convolutions: true,
             own_frame_tail: true,
+            bf16_models: Vec::new(),
         }
     }
 }
@@ -262,9 +266,17 @@ impl Model {
                 "window serving was asked for but the manifest lists no window graph",
             ));
         }
+        let bf16 = options.bf16_models.contains(&manifest.name);
+        if bf16 && options.backend != BackendChoice::Tract {
+            return Err(ModelError::invalid(
+                folder,
+                "bfloat16 runs on facestream's kernel, which the tract backend drives; \
+                 onnxruntime runs this model in f32",
+            ));
+        }
         let runtime: Arc<dyn Runtime> = match &options.backend {
             BackendChoice::Tract => Arc::new(tract::TractRuntime::load(
-                folder, &manifest, layout, options,
+                folder, &manifest, layout, options, bf16,
             )?),
             #[cfg(feature = "ort")]
             BackendChoice::Onnxruntime { dylib } => Arc::new(onnxruntime::OrtRuntime::load(

@@ -51,6 +51,9 @@ pub struct TractRuntime {
     frame: PlanSet,
     /// Floats per column in a window: 256 features or 128 bins.
     width: usize,
+    /// The kernel's layers carry bfloat16 weights (`PlanOptions::bf16_models`); they run
+    /// in bfloat16 where the CPU and the path in use allow it.
+    bf16: bool,
     state_size: usize,
     expression: usize,
 }
@@ -203,6 +206,7 @@ impl TractRuntime {
         manifest: &Manifest,
         layout: Layout,
         options: &super::PlanOptions,
+        bf16: bool,
     ) -> Result<Self, ModelError> {
         let s = manifest.state_size;
         let e = manifest.outputs.expression.channels.len();
@@ -236,10 +240,13 @@ impl TractRuntime {
                     .as_ref()
                     .expect(bug!("split layout implies a frame graph"));
                 let own = options.own_convolutions && ConvChain::supported();
-                let chain = match own {
+                let mut chain = match own {
                     true => column_chain(folder, cg)?,
                     false => None,
                 };
+                if let Some(c) = chain.as_mut().filter(|_| bf16) {
+                    c.use_bf16();
+                }
                 let column = match chain {
                     Some(chain) => ColumnRunner::Chain(Arc::new(chain)),
                     None => ColumnRunner::Tract(build_plans(
@@ -251,8 +258,17 @@ impl TractRuntime {
                         |k| vec![vec![1, FEATURE_CHANNELS, 1, k]],
                     )?),
                 };
-                let (model, chain, tail) = frame_graph(folder, fg, own, options.own_frame_tail, s)?;
-                let after_chain = chain.as_ref().map(|c| c.output_channels());
+                let (model, mut frame_convs, mut tail) =
+                    frame_graph(folder, fg, own, options.own_frame_tail, s)?;
+                if bf16 {
+                    if let Some(c) = frame_convs.as_mut() {
+                        c.use_bf16();
+                    }
+                    if let Some(t) = tail.as_mut() {
+                        t.use_bf16();
+                    }
+                }
+                let after_chain = frame_convs.as_ref().map(|c| c.output_channels());
                 // With the tail on the kernel too, tract has nothing left to plan.
                 let buckets: &[usize] = match tail {
                     Some(_) => &[],
@@ -269,7 +285,7 @@ impl TractRuntime {
                     },
                     frame_out,
                 )?;
-                frame_chain = chain.map(Arc::new);
+                frame_chain = frame_convs.map(Arc::new);
                 frame_tail = tail.map(Arc::new);
                 (Some(column), frame)
             }
@@ -298,6 +314,7 @@ impl TractRuntime {
             frame_tail,
             frame,
             width,
+            bf16,
             state_size: s,
             expression: e,
         })
@@ -314,7 +331,11 @@ impl Runtime for TractRuntime {
             (false, Some(_), _) => "frame graph",
             (false, None, _) => return "library".into(),
         };
-        format!("facestream {} ({which})", super::kernel::isa().name())
+        let isa = super::kernel::isa();
+        let bf16 =
+            self.bf16 && isa == super::kernel::Isa::Avx512 && super::kernel::bf16_available();
+        let precision = if bf16 { " bf16" } else { "" };
+        format!("facestream {}{precision} ({which})", isa.name())
     }
 
     fn backend(&self) -> Result<Box<dyn Backend>, ModelError> {

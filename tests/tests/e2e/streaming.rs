@@ -216,6 +216,44 @@ fn columns_match_the_training_code() {
     }
 }
 
+/// For each of `v`'s signals: its name and the worst difference between the frames the
+/// server makes from it (over gRPC) and the reference's, after checking the frame count.
+async fn worst_against_the_vectors(server: &TestServer, v: &Vectors) -> Vec<(String, f64)> {
+    let mut out = vec![];
+    for s in &v.signals {
+        let bytes: Vec<u8> = s.samples_s16.iter().flat_map(|x| x.to_le_bytes()).collect();
+        let pcm = audio::Pcm {
+            bytes,
+            rate: 44_100,
+            channels: 1,
+        };
+        let (r, frames) = collect(&server.grpc_target(), &pcm, false, false, &v.model).await;
+        assert_eq!(r.error, None);
+        assert_eq!(
+            frames.len() as u64,
+            s.frames,
+            "{} {}: frame count",
+            v.model,
+            s.name
+        );
+        let mut worst = 0.0f64;
+        for (f, e) in frames.iter().zip(&s.expected) {
+            for (got, want) in f.weights.iter().zip(&e.expression) {
+                worst = worst.max(f64::from((got - want).abs()));
+            }
+            for (got, want) in f.rotation.to_array()[1..].iter().zip(&e.rotation) {
+                worst = worst.max((got - f64::from(*want)).abs());
+            }
+        }
+        eprintln!(
+            "{} {}: {} frames at {} fps, look-ahead {} ms, worst difference from onnxruntime {worst:.2e}",
+            v.model, s.name, s.frames, v.fps, r.look_ahead_ms
+        );
+        out.push((s.name.clone(), worst));
+    }
+    out
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn frames_match_the_training_test_vectors() {
     // The server as shipped: every model under models/, each chosen by name.
@@ -224,42 +262,75 @@ async fn frames_match_the_training_test_vectors() {
         .await
         .unwrap();
     for v in shipped_vectors() {
-        for s in &v.signals {
-            let bytes: Vec<u8> = s.samples_s16.iter().flat_map(|x| x.to_le_bytes()).collect();
-            let pcm = audio::Pcm {
-                bytes,
-                rate: 44_100,
-                channels: 1,
-            };
-            let (r, frames) = collect(&server.grpc_target(), &pcm, false, false, &v.model).await;
-            assert_eq!(r.error, None);
-            assert_eq!(
-                frames.len() as u64,
-                s.frames,
-                "{} {}: frame count",
-                v.model,
-                s.name
-            );
-            let mut worst = 0.0f64;
-            for (f, e) in frames.iter().zip(&s.expected) {
-                for (got, want) in f.weights.iter().zip(&e.expression) {
-                    worst = worst.max(f64::from((got - want).abs()));
-                }
-                for (got, want) in f.rotation.to_array()[1..].iter().zip(&e.rotation) {
-                    worst = worst.max((got - f64::from(*want)).abs());
-                }
-            }
-            eprintln!(
-                "{} {}: {} frames at {} fps, look-ahead {} ms, worst difference from onnxruntime {worst:.2e}",
-                v.model, s.name, s.frames, v.fps, r.look_ahead_ms
-            );
+        for (name, worst) in worst_against_the_vectors(&server, &v).await {
             assert!(
                 worst < 1e-4,
-                "{} {}: frames differ from the reference by {worst}",
-                v.model,
-                s.name
+                "{} {name}: frames differ from the reference by {worst}",
+                v.model
             );
         }
+    }
+    server.stop().await.unwrap();
+}
+
+/// `--bf16` for every shipped model: on a CPU with AVX512-BF16 the frames stay within
+/// 0.02 of the f32 reference (and differ from it: bfloat16 ran); on any other CPU the
+/// server refuses the flag at start, saying why.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bfloat16_models_stay_within_two_hundredths_of_the_test_vectors() {
+    use facestream_server::model::kernel::{self, Isa};
+    let models = repo_root().join("models");
+    let vectors = shipped_vectors();
+    let names = vectors
+        .iter()
+        .map(|v| v.model.as_str())
+        .collect::<Vec<_>>()
+        .join(",");
+    let args = ["--models", models.to_str().unwrap(), "--bf16", &names];
+    let dir = tempdir("bf16-refused");
+    let wav = espeak_wav(&dir, "Bring the map.", 16_000).unwrap();
+    let refusal = |kernel: &str| {
+        let out = std::process::Command::new(binary("facestream-server"))
+            .arg("animate")
+            .arg(&wav)
+            .args([
+                "-o",
+                dir.join("f.json").to_str().unwrap(),
+                "--kernel",
+                kernel,
+            ])
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "--kernel {kernel} took --bf16");
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(
+            err.contains("--bf16 needs the kernel's avx512 path"),
+            "{err}"
+        );
+    };
+    // The portable path has no bfloat16 on any CPU.
+    refusal("portable");
+    if !(Isa::Avx512.available() && kernel::bf16_available()) {
+        eprintln!("this CPU has no AVX512-BF16: testing that --bf16 is refused");
+        refusal("auto");
+        return;
+    }
+    eprintln!("this CPU has AVX512-BF16: testing the bfloat16 frames");
+    // The path named, so that the suite's rerun with FACESTREAM_KERNEL=off tests it too.
+    let server = TestServer::start(&[&args[..], &["--kernel", "avx512"]].concat())
+        .await
+        .unwrap();
+    for v in &vectors {
+        let worst = worst_against_the_vectors(&server, v).await;
+        for (name, w) in &worst {
+            assert!(*w < 0.02, "{} {name}: bfloat16 frames off by {w}", v.model);
+        }
+        assert!(
+            worst.iter().any(|(_, w)| *w > 1e-5),
+            "{}: frames as in f32, so bfloat16 did not run",
+            v.model
+        );
     }
     server.stop().await.unwrap();
 }

@@ -125,8 +125,17 @@ pub fn available() -> bool {
 /// `to`: output position `p` of a sequence reads the `kernel * inputs` floats from its
 /// stored position `p * stride`; bias and (when `c.relu`) ReLU are applied as it is
 /// stored. Only the `to.positions` positions are written, not the padding.
+///
+/// A layer with bfloat16 weights ([`Conv::use_bf16`]) runs in bfloat16 where the path in
+/// use is AVX-512F and the CPU has AVX512-BF16, in f32 everywhere else.
 pub fn conv(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
-    simd::conv(isa(), c, src, from, dst, to, count)
+    let isa = isa();
+    match &c.bf16 {
+        Some(weights) if isa == Isa::Avx512 && simd::has_bf16() => {
+            simd::conv_bf16(c, weights, src, from, dst, to, count)
+        }
+        _ => simd::conv(isa, c, src, from, dst, to, count),
+    }
 }
 
 /// A convolution with one input channel and the 2-wide max-pool after it, in one pass:
@@ -184,6 +193,61 @@ pub struct Conv {
     /// weight from input channel `i` at tap `j` to output channel `32b + m`.
     pub packed: Vec<f32>,
     pub bias: Vec<f32>,
+    /// The same weights rounded to bfloat16 for the reduced-precision path
+    /// ([`Conv::use_bf16`]), None for full precision. `[outputs/32][depth/2 rounded
+    /// up][32]`: each u32 holds the weights of rows `2r` (low half) and `2r + 1` (high
+    /// half, zero past the last row) of lane `m`, the pair one AVX512-BF16 dot product
+    /// multiplies with a pair of inputs.
+    pub bf16: Option<Vec<u32>>,
+}
+
+impl Conv {
+    /// Runs this layer's products in bfloat16 (inputs and weights rounded to 8 bits of
+    /// mantissa, sums kept in f32) where the CPU has AVX512-BF16 and the AVX-512F path is
+    /// in use; elsewhere it keeps running in f32. Twice the products per instruction and
+    /// half the weight bytes, for an error that [`Conv::use_bf16`]'s callers measure per
+    /// model before they choose it.
+    pub fn use_bf16(&mut self) {
+        let depth = self.kernel * self.inputs;
+        let pairs = depth.div_ceil(2);
+        let mut packed = vec![0u32; self.outputs / BLOCK * pairs * BLOCK];
+        for block in 0..self.outputs / BLOCK {
+            for row in 0..depth {
+                for lane in 0..BLOCK {
+                    let w = to_bf16(self.packed[(block * depth + row) * BLOCK + lane]) as u32;
+                    let at = (block * pairs + row / 2) * BLOCK + lane;
+                    packed[at] |= if row % 2 == 0 { w } else { w << 16 };
+                }
+            }
+        }
+        self.bf16 = Some(packed);
+    }
+}
+
+/// Whether this CPU runs [`Conv::use_bf16`] layers in bfloat16 (AVX512-BF16).
+pub fn bf16_available() -> bool {
+    simd::has_bf16()
+}
+
+/// `x` rounded to the nearest bfloat16 (ties to even), as its bits: the top half of the
+/// f32's. NaN stays NaN (the rounding could carry it into infinity).
+#[inline(always)]
+pub fn to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    let rounded = bits.wrapping_add(0x7fff + ((bits >> 16) & 1)) >> 16;
+    if x.is_nan() {
+        ((bits >> 16) | 0x40) as u16
+    } else {
+        rounded as u16
+    }
+}
+
+/// `src` rounded to bfloat16 into `dst` (same length), a loop the compiler vectorises.
+#[inline(always)]
+fn round_to_bf16(src: &[f32], dst: &mut [u16]) {
+    for (d, &x) in dst.iter_mut().zip(src) {
+        *d = to_bf16(x);
+    }
 }
 
 /// Positions, channels and stored padding of one activation buffer: sequences one after
@@ -392,6 +456,7 @@ mod tests {
                     .map(|_| lcg(&mut seed))
                     .collect(),
                 bias: (0..outputs).map(|_| lcg(&mut seed)).collect(),
+                bf16: None,
             };
             let from = Shape {
                 positions: (positions - 1) * stride + kernel,
@@ -461,6 +526,91 @@ mod tests {
     }
 
     #[test]
+    fn bfloat16_layers_stay_within_bfloat16_rounding_of_the_exact_sums() {
+        let mut seed = 11u64;
+        // Odd and even depths, every tile width, a stride.
+        for (inputs, outputs, kernel, stride, positions, count) in [
+            (5, 64, 3, 1, 13, 3),
+            (96, 32, 3, 2, 7, 1),
+            (256, 64, 1, 1, 1, 5),
+            (7, 32, 4, 4, 2, 11),
+        ] {
+            let mut c = Conv {
+                inputs,
+                outputs,
+                kernel,
+                stride,
+                pad: 0,
+                relu: false,
+                packed: (0..outputs * kernel * inputs)
+                    .map(|_| lcg(&mut seed))
+                    .collect(),
+                bias: (0..outputs).map(|_| lcg(&mut seed)).collect(),
+                bf16: None,
+            };
+            let from = Shape {
+                positions: (positions - 1) * stride + kernel,
+                channels: inputs,
+                lead: 0,
+                trail: 0,
+            };
+            let to = Shape {
+                positions,
+                channels: outputs,
+                lead: 0,
+                trail: 0,
+            };
+            let src: Vec<f32> = (0..count * from.column()).map(|_| lcg(&mut seed)).collect();
+            let mut exact = vec![0.0; count * to.column()];
+            with_isa(Isa::Portable, || {
+                conv(&c, &src, from, &mut exact, to, count)
+            });
+            c.use_bf16();
+            for isa in paths_here() {
+                let mut got = vec![0.0; count * to.column()];
+                with_isa(isa, || conv(&c, &src, from, &mut got, to, count));
+                if isa == Isa::Avx512 && bf16_available() {
+                    // Each product carries two roundings of 2^-9: the sum is off by at
+                    // most depth · 2^-8 here (|w|, |x| < 1), and by far less on average.
+                    let depth = (kernel * inputs) as f32;
+                    let worst = got
+                        .iter()
+                        .zip(&exact)
+                        .map(|(g, e)| (g - e).abs())
+                        .fold(0.0f32, f32::max);
+                    assert!(worst > 0.0, "the bfloat16 path ran in f32");
+                    assert!(worst < depth / 256.0, "{inputs}x{kernel}: off by {worst}");
+                    let mean = got
+                        .iter()
+                        .zip(&exact)
+                        .map(|(g, e)| (g - e).abs())
+                        .sum::<f32>()
+                        / got.len() as f32;
+                    assert!(
+                        mean < depth.sqrt() / 256.0,
+                        "{inputs}x{kernel}: mean {mean}"
+                    );
+                } else {
+                    // Without AVX512-BF16 (or on another path) the layer runs in f32.
+                    assert!(
+                        got.iter().zip(&exact).all(|(g, e)| (g - e).abs() < 1e-4),
+                        "{}: a bfloat16 layer must run in f32 here",
+                        isa.name()
+                    );
+                }
+            }
+        }
+        eprintln!(
+            "bfloat16 path on this CPU: {}",
+            if bf16_available() {
+                "AVX512-BF16, tested"
+            } else {
+                "absent (the f32 fallback tested)"
+            }
+        );
+    }
+
+    #[test]
     fn a_call_that_would_read_out_of_bounds_panics_instead() {
         let c = Conv {
             inputs: 4,
@@ -471,6 +621,7 @@ mod tests {
             relu: false,
             packed: vec![0.0; 32 * 3 * 4],
             bias: vec![0.0; 32],
+            bf16: None,
         };
         let from = Shape {
             positions: 8,
@@ -510,6 +661,7 @@ mod tests {
             relu: true,
             packed: vec![0.0; 32 * 3],
             bias: vec![0.0; 32],
+            bf16: None,
         };
         let from = Shape {
             positions: 16,

@@ -1,8 +1,9 @@
-//! The SIMD kernels, AVX-512F and AVX2+FMA: the only unsafe code in facestream.
+//! The SIMD kernels, AVX-512F (with its bfloat16 variant, AVX512-BF16) and AVX2+FMA: the
+//! only unsafe code in facestream.
 //!
 //! The safety argument, once: every `unsafe` operation here is either a call of a
-//! `#[target_feature]` function (`avx512f`, or `avx2,fma`), or a load, store or offset of
-//! a raw pointer into a slice.
+//! `#[target_feature]` function (`avx512f`, `avx512f,avx512bf16`, or `avx2,fma`), or a
+//! load, store or offset of a raw pointer into a slice.
 //! - The calls: each public function asserts [`has`] for its instruction set before it
 //!   calls into this module's functions of that target feature, and those call only each
 //!   other, the intrinsics of that set and the portable module's `#[inline(always)]` loops
@@ -19,7 +20,7 @@
 #![allow(unsafe_code)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
-use super::{check_conv, portable, span, Activation, Conv, Isa, Shape, NARROW_TAPS};
+use super::{check_conv, portable, round_to_bf16, span, Activation, Conv, Isa, Shape, NARROW_TAPS};
 #[cfg(target_arch = "x86_64")]
 use super::{BLOCK, WIDE};
 
@@ -37,6 +38,16 @@ pub fn has(isa: Isa) -> bool {
         #[cfg(not(target_arch = "x86_64"))]
         Isa::Avx512 | Isa::Avx2 => false,
     }
+}
+
+/// Whether this CPU has AVX512-BF16 (beside AVX-512F, which its functions also use).
+pub fn has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        has(Isa::Avx512) && std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
 }
 
 fn require(isa: Isa) {
@@ -94,6 +105,156 @@ pub fn conv(
         #[cfg(not(target_arch = "x86_64"))]
         _ => unreachable!("require() refused it"),
     }
+}
+
+thread_local! {
+    /// Each worker's input of the layer in hand, rounded to bfloat16 for
+    /// [`conv_bf16`]: kept between calls so that a frame allocates nothing.
+    static BF16_INPUT: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// [`conv`] in bfloat16 on AVX512-BF16: `weights` is `c`'s [`Conv::bf16`] packing; the
+/// inputs the call reads are rounded to bfloat16 first, the sums kept in f32.
+pub fn conv_bf16(
+    c: &Conv,
+    weights: &[u32],
+    src: &[f32],
+    from: Shape,
+    dst: &mut [f32],
+    to: Shape,
+    count: usize,
+) {
+    assert!(
+        has_bf16(),
+        bug!("the bfloat16 kernel called on a CPU without AVX512-BF16")
+    );
+    let reach = conv_reach(c, to);
+    check_conv(c, src, from, dst, to, count, reach);
+    let pairs = (c.kernel * c.inputs).div_ceil(2);
+    assert_eq!(
+        weights.len(),
+        span(c.outputs / super::BLOCK, pairs, 0) * super::BLOCK,
+        bug!("bfloat16 weights of a convolution")
+    );
+    if count == 0 || to.positions == 0 {
+        return;
+    }
+    // What the calls read: up to the last output's reads, and one more for a depth that is
+    // odd (its last pair's second input, multiplied by a zero weight).
+    let read = span(count - 1, from.column(), reach);
+    BF16_INPUT.with_borrow_mut(|input| {
+        input.clear();
+        input.resize(read + 1, 0);
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: the CPU has AVX-512F (`has_bf16`); the loop indexes with bounds checks.
+            unsafe { round_avx512(&src[..read], &mut input[..read]) };
+            // SAFETY: the CPU has AVX-512F and AVX512-BF16; `check_conv` bounded the reads
+            // of the last output (`read` inputs, all converted, plus the one more
+            // allocated) and its writes; `weights` has `outputs/32 · pairs · 32` entries.
+            unsafe { conv_bf16_avx512(c, weights, input, from, dst, to, count) };
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (weights, dst, input);
+    });
+}
+
+/// # Safety
+///
+/// The CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn round_avx512(src: &[f32], dst: &mut [u16]) {
+    round_to_bf16(src, dst)
+}
+
+/// # Safety
+///
+/// As [`conv_avx512`], with AVX512-BF16 too, `src` holding the inputs as bfloat16 (one
+/// more than the last output reads, for an odd depth's last pair) and `weights` the
+/// `outputs/32 · ceil(depth/2) · 32` pairs of [`Conv::bf16`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn conv_bf16_avx512(
+    c: &Conv,
+    weights: &[u32],
+    src: &[u16],
+    from: Shape,
+    dst: &mut [f32],
+    to: Shape,
+    count: usize,
+) {
+    let pairs = (c.kernel * c.inputs).div_ceil(2);
+    let out = dst.as_mut_ptr();
+    for_each_tile(c, from, to, count, BLOCK, [WIDE, 8, 4], |t| {
+        // SAFETY: every `t.src[i]` is an output's first read, `2·pairs` inputs of which
+        // lie within `src` (the caller converted the last output's reads and one more);
+        // block `t.lane / 32` of `weights` is `pairs` rows of 32; `t.lane + 32 <= outputs
+        // = bias.len()`; each `t.dst[i] + 32` is within an output's write, which the
+        // caller bounds.
+        unsafe {
+            let b: [*const u16; WIDE] = std::array::from_fn(|i| src.as_ptr().add(t.src[i]));
+            let (a, bias, d) = (
+                weights.as_ptr().add(t.lane / BLOCK * pairs * BLOCK),
+                c.bias.as_ptr().add(t.lane),
+                &t.dst[..t.valid],
+            );
+            match t.width {
+                WIDE => tile_bf16::<WIDE>(pairs, a, &b, bias, c.relu, out, d),
+                8 => tile_bf16::<8>(pairs, a, first(&b), bias, c.relu, out, d),
+                _ => tile_bf16::<4>(pairs, a, first(&b), bias, c.relu, out, d),
+            }
+        }
+    });
+}
+
+/// [`tile`] in bfloat16: each step multiplies a pair of weight rows with a pair of inputs
+/// (one `vdpbf16ps` per 16 outputs), `pairs` steps.
+///
+/// # Safety
+///
+/// The CPU has AVX-512F and AVX512-BF16; `a` points at `pairs·32` readable pairs, each
+/// `b[i]` at `2·pairs` readable inputs, `bias` at 32 floats, and each `out + d[i]` at 32
+/// writable ones; `d.len() ≤ T`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+#[inline]
+unsafe fn tile_bf16<const T: usize>(
+    pairs: usize,
+    a: *const u32,
+    b: &[*const u16; T],
+    bias: *const f32,
+    relu: bool,
+    out: *mut f32,
+    d: &[usize],
+) {
+    use std::arch::x86_64::*;
+    let mut lo = [_mm512_setzero_ps(); T];
+    let mut hi = [_mm512_setzero_ps(); T];
+    let mut a = a;
+    let mut b = *b;
+    for _ in 0..pairs {
+        // SAFETY: `a` advances 32 pairs and each `b[i]` two inputs per step, `pairs`
+        // times, within the extents the caller guarantees; an input pair may start at an
+        // odd index, hence the unaligned read. The casts between vector types of one size
+        // reinterpret bits.
+        unsafe {
+            let a0: __m512bh = std::mem::transmute(_mm512_loadu_si512(a as *const __m512i));
+            let a1: __m512bh = std::mem::transmute(_mm512_loadu_si512(a.add(16) as *const __m512i));
+            _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK + 16) as *const i8);
+            a = a.add(BLOCK);
+            for i in 0..T {
+                let pair = (b[i] as *const i32).read_unaligned();
+                let x: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+                b[i] = b[i].add(2);
+                lo[i] = _mm512_dpbf16_ps(lo[i], a0, x);
+                hi[i] = _mm512_dpbf16_ps(hi[i], a1, x);
+            }
+        }
+    }
+    // SAFETY: `bias` has 32 floats; each `out + d[i]` 32 writable ones.
+    unsafe { store_tile(&lo, &hi, bias, relu, out, d) }
 }
 
 /// A convolution with one input channel and the 2-wide max-pool after it, in one pass
@@ -493,7 +654,7 @@ unsafe fn narrow_conv_pool_avx512(
 
 /// The first `N` of a tile's pointers.
 #[cfg(target_arch = "x86_64")]
-fn first<const N: usize>(b: &[*const f32; WIDE]) -> &[*const f32; N] {
+fn first<const N: usize, P>(b: &[*const P; WIDE]) -> &[*const P; N] {
     b[..N]
         .try_into()
         .expect(bug!("a tile is at most WIDE wide"))
@@ -546,6 +707,28 @@ unsafe fn tile<const T: usize>(
         }
     }
     // SAFETY: `bias` has 32 floats; each `out + d[i]` 32 writable ones.
+    unsafe { store_tile(&lo, &hi, bias, relu, out, d) }
+}
+
+/// Stores a 32xT tile's sums with the bias added and, with `relu`, ReLU.
+///
+/// # Safety
+///
+/// The CPU has AVX-512F; `bias` points at 32 readable floats and each `out + d[i]` at 32
+/// writable ones; `d.len() ≤ T`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn store_tile<const T: usize>(
+    lo: &[std::arch::x86_64::__m512; T],
+    hi: &[std::arch::x86_64::__m512; T],
+    bias: *const f32,
+    relu: bool,
+    out: *mut f32,
+    d: &[usize],
+) {
+    use std::arch::x86_64::*;
+    // SAFETY: the extents the caller guarantees.
     unsafe {
         let (b0, b1) = (_mm512_loadu_ps(bias), _mm512_loadu_ps(bias.add(16)));
         let floor = if relu {

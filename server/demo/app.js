@@ -235,13 +235,19 @@ function buildHead() {
   morph(headGeo, "jawLeft", (x, y, z) => [0.1 * jawWeight(x, y, z), 0, 0]);
   morph(headGeo, "jawRight", (x, y, z) => [-0.1 * jawWeight(x, y, z), 0, 0]);
   morph(headGeo, "jawForward", (x, y, z) => [0, 0, 0.08 * jawWeight(x, y, z)]);
-  for (const [name, field] of Object.entries(LIP_FIELDS)) {
-    morph(headGeo, name, (x, y, z) => field(x, y - MOUTH_Y).map((d) => d * nearLips(x, y, z)));
-  }
   const cheek = (x, y, z, s) => smoothstep(0.25, 0.55, s * x) * smoothstep(-0.62, -0.12, y) * smoothstep(0.35, -0.15, y) * smoothstep(0.2, 0.6, z);
+  // A smile also lifts its cheek: one morph per weight, so `pose` sets each by its name.
+  const smileSide = { mouthSmileLeft: 1, mouthSmileRight: -1 };
+  for (const [name, field] of Object.entries(LIP_FIELDS)) {
+    const s = smileSide[name];
+    morph(headGeo, name, (x, y, z) => {
+      const d = field(x, y - MOUTH_Y).map((v) => v * nearLips(x, y, z));
+      const lift = s ? 0.04 * cheek(x, y, z, s) : 0;
+      return [d[0], d[1] + lift, d[2] + lift];
+    });
+  }
   for (const [name, s] of [["Left", 1], ["Right", -1]]) {
     morph(headGeo, "cheekSquint" + name, (x, y, z) => [0, 0.03 * cheek(x, y + 0.25, z, s), 0.02 * cheek(x, y + 0.25, z, s)]);
-    morph(headGeo, "mouthSmile" + name + "Cheek", (x, y, z) => [0, 0.04 * cheek(x, y, z, s), 0.04 * cheek(x, y, z, s)]);
   }
   morph(headGeo, "cheekPuff", (x, y, z) => [0.06 * Math.sign(x) * (cheek(x, y, z, 1) + cheek(x, y, z, -1)), 0, 0]);
   const head = meshWithMorphs(headGeo, skin);
@@ -354,8 +360,7 @@ function buildHead() {
     pose(weights, rotation) {
       for (const mesh of parts) {
         for (const [name, i] of Object.entries(mesh.morphTargetDictionary)) {
-          const base = name.endsWith("Cheek") ? name.slice(0, -5) : name;
-          mesh.morphTargetInfluences[i] = weights[base] || 0;
+          mesh.morphTargetInfluences[i] = weights[name] || 0;
         }
       }
       // The lower teeth and the tongue ride on the jaw.

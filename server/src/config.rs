@@ -255,11 +255,18 @@ pub struct EngineConfig {
     /// `convolutions=` says which runs).
     #[arg(long, env = "FACESTREAM_KERNEL", value_enum, default_value_t = Kernel::Auto)]
     pub kernel: Kernel,
-    /// Models (manifest names, comma-separated) whose convolutions, dense layers and GRU
-    /// products run in bfloat16 (sums kept in f32): twice the products per instruction,
-    /// for the accuracy MODELS.md gives per model. Needs the kernel's avx512 path on a CPU
-    /// with AVX512-BF16 (refused at start elsewhere); no model by default.
-    #[arg(long, env = "FACESTREAM_BF16", value_delimiter = ',')]
+    /// Which models' convolutions, dense layers and GRU products run in bfloat16 (sums,
+    /// activations and state in f32: twice the products per instruction). `auto`: each
+    /// model whose manifest records that bfloat16 was measured to hold for it
+    /// (`reduced_precision.bf16`, MODELS.md), where the kernel's avx512 path runs on a CPU
+    /// with AVX512-BF16; f32 elsewhere. `none`: every model in f32. Model names
+    /// (comma-separated): those models, refused at start where bfloat16 cannot run.
+    #[arg(
+        long,
+        env = "FACESTREAM_BF16",
+        value_delimiter = ',',
+        default_value = "auto"
+    )]
     pub bf16: Vec<String>,
     /// Frames that may wait for a worker before new ones are refused as overload.
     #[arg(long, env = "FACESTREAM_QUEUE_CAPACITY", default_value_t = 8192, value_parser = parse::at_least::<1>)]

@@ -71,7 +71,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         force_window: config.force_window,
         own_convolutions: engine.kernel != config::Kernel::Off,
         own_frame_tail: engine.kernel != config::Kernel::Off,
-        bf16_models: engine.bf16.clone(),
+        bf16: bf16_choice(&engine.bf16)?,
     };
     let isa = match engine.kernel {
         config::Kernel::Avx512 => Some(model::kernel::Isa::Avx512),
@@ -82,14 +82,15 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
     if let Some(isa) = isa {
         model::kernel::select(isa).map_err(|e| anyhow::anyhow!("--kernel: {e}"))?;
     }
-    if !engine.bf16.is_empty() {
+    if matches!(options.bf16, model::Bf16::Models(_)) {
         anyhow::ensure!(
             engine.kernel != config::Kernel::Off
                 && model::kernel::isa() == model::kernel::Isa::Avx512
                 && model::kernel::bf16_available(),
-            "--bf16 needs the kernel's avx512 path on a CPU with AVX512-BF16 (the kernel here: {}{})",
-            if engine.kernel == config::Kernel::Off { "off, " } else { "" },
-            model::kernel::isa().name()
+            "--bf16 needs the kernel's avx512 path on a CPU with AVX512-BF16 (here: --kernel {}, path {}, AVX512-BF16 {})",
+            format!("{:?}", engine.kernel).to_lowercase(),
+            model::kernel::isa().name(),
+            if model::kernel::bf16_available() { "present" } else { "absent" }
         );
     }
     anyhow::ensure!(
@@ -116,21 +117,37 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
             models.push(Arc::new(m));
         }
     }
-    if let Some(missing) = engine
-        .bf16
-        .iter()
-        .find(|n| !models.iter().any(|m| &m.name == *n))
-    {
-        anyhow::bail!(
-            "--bf16 names {missing:?}, which is not among the loaded models ({})",
-            models
-                .iter()
-                .map(|m| m.name.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
+    if let model::Bf16::Models(names) = &options.bf16 {
+        if let Some(missing) = names.iter().find(|n| !models.iter().any(|m| &m.name == *n)) {
+            anyhow::bail!(
+                "--bf16 names {missing:?}, which is not among the loaded models ({})",
+                models
+                    .iter()
+                    .map(|m| m.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
     }
     Ok(models)
+}
+
+/// `--bf16`'s values: `auto`, `none`, or model names.
+fn bf16_choice(values: &[String]) -> anyhow::Result<model::Bf16> {
+    match values {
+        [v] if v == "auto" => Ok(model::Bf16::WhereMeasured),
+        [v] if v == "none" => Ok(model::Bf16::Off),
+        names => {
+            anyhow::ensure!(
+                names
+                    .iter()
+                    .all(|n| !n.is_empty() && n != "auto" && n != "none"),
+                "--bf16 takes `auto`, `none`, or model names, not a mix ({})",
+                names.join(",")
+            );
+            Ok(model::Bf16::Models(names.to_vec()))
+        }
+    }
 }
 
 /// What the server and `animate` both start from: the models the flags name, loaded,

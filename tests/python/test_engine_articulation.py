@@ -34,7 +34,8 @@ def test_the_engine_predictor_gives_the_onnx_frames_and_bfloat16_close_to_them()
     audio = _speech()
     frames = int(len(audio) / 44100 * 30)
     reference, _ = articulation.onnx_predictor(MODEL)
-    engine, manifest = articulation.engine_predictor(BIN, MODEL)
+    # In f32 (the shipped models run in bfloat16 by default where the CPU has it).
+    engine, manifest = articulation.engine_predictor(BIN, MODEL, ["--bf16", "none"])
     assert manifest["name"] == "default"
     want = reference(audio, frames)
     got = engine(audio, frames)

@@ -29,6 +29,8 @@ def normalised_model(tmp_path_factory):
     shutil.copytree(ROOT / "models" / "default", folder, ignore=shutil.ignore_patterns("test_vectors.json"))
     manifest = json.loads((folder / "manifest.json").read_text())
     manifest["name"] = NAME
+    # Another model: the default's bfloat16 measurement is not this one's, so it runs in f32.
+    manifest.pop("reduced_precision", None)
     norm = features.Normalisation(prior_db=prior, prior_columns=20.0, max_columns=60.0)
     manifest["features"] = features.DEFAULT.with_normalisation(norm).to_manifest()
     (folder / "manifest.json").write_text(json.dumps(manifest))

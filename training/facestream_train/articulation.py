@@ -435,6 +435,42 @@ def engine_predictor(binary: Path, folder: Path, extra: list[str] | None = None)
     return predict, manifest
 
 
+def fraction_drift(reference: dict, other: dict) -> tuple[float, str, int]:
+    """The largest change of any articulation fraction (closure, jaw, rounding, per set,
+    per speaker, ARKit's too) from `reference` to `other` (two `evaluate` results), as a
+    share of the reference's value, or of 0.1 for a contrast nearer zero than that (where
+    a share of a tiny value says nothing): the worst share, where it was, and how many
+    fractions were compared."""
+    worst, where, count = 0.0, "", 0
+
+    def walk(a, b, path):
+        nonlocal worst, where, count
+        if isinstance(a, dict):
+            for k in a:
+                if k in b:
+                    walk(a[k], b[k], path + [k])
+        elif isinstance(a, (int, float)) and path[-1].endswith("_fraction"):
+            count += 1
+            share = abs(b - a) / max(abs(a), 0.1)
+            if share > worst:
+                worst, where = share, "/".join(path)
+    walk(reference, other, [])
+    return worst, where, count
+
+
+def test_vector_drift(predict: Predictor, folder: Path) -> float:
+    """The largest difference between `predict`'s expression weights and the folder's
+    test vectors (onnxruntime's f32 frames of its test signals)."""
+    v = json.loads((folder / "test_vectors.json").read_text())
+    worst = 0.0
+    for s in v["signals"]:
+        audio = np.asarray(s["samples_s16"], np.float32) / 32768.0
+        got = predict(audio, int(s["frames"]))
+        want = np.asarray([e["expression"] for e in s["expected"]], np.float32)
+        worst = max(worst, float(np.abs(got[: len(want)] - want).max()))
+    return worst
+
+
 def delayed_teacher(items: list[dict], lags=(1, 2, 3, 4)) -> dict[int, dict[str, float]]:
     """The contrasts of the teacher's own face shown `lag` frames late: what a face that
     is right but needs `lag` frames of audio to know it would score. Bilabials last 2-3

@@ -242,8 +242,8 @@ def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int
 
 
 def articulation_cmd(args) -> int:
-    if args.bf16 and not args.engine:
-        raise SystemExit("articulation --bf16 runs the server's engine in bfloat16: give --engine BINARY too")
+    if (args.bf16 or args.check_bf16) and not args.engine:
+        raise SystemExit("articulation --bf16 and --check-bf16 run the server's engine: give --engine BINARY too")
     torch.set_num_threads(args.threads)
     work = Path(args.work)
     if args.audio:
@@ -252,12 +252,14 @@ def articulation_cmd(args) -> int:
         cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
                              None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment)
         sets = articulation.corpus_sets(cdir)
+    if args.check_bf16:
+        return check_bf16(args, sets)
     results = {}
     for folder in args.models:
         folder = Path(folder)
         if args.engine:
             manifest = json.loads((folder / "manifest.json").read_text())
-            extra = ["--bf16", manifest["name"]] if args.bf16 else []
+            extra = ["--bf16", manifest["name"] if args.bf16 else "none"]
             predict, manifest = articulation.engine_predictor(Path(args.engine), folder, extra)
         else:
             predict, manifest = articulation.onnx_predictor(folder)
@@ -293,6 +295,70 @@ def articulation_cmd(args) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0
+
+
+BF16_TOLERANCE = 0.02
+
+
+def cpu_name() -> str:
+    """The CPU a measurement came from: its model name, family and model (Linux), else
+    what Python knows."""
+    try:
+        fields = dict(line.split(":", 1) for line in open("/proc/cpuinfo").read().split("\n\n")[0].splitlines()
+                      if ":" in line)
+        fields = {k.strip(): v.strip() for k, v in fields.items()}
+        return f"{fields['model name']} (family {fields['cpu family']}, model {fields['model']})"
+    except (OSError, KeyError, ValueError):
+        return platform.processor() or platform.machine()
+
+
+def check_bf16(args, sets) -> int:
+    """Each model through the server's engine in f32 and in bfloat16, on every set (noisy
+    ones too) and on its test vectors: bfloat16 holds when every articulation fraction is
+    within 2 % of f32's (`articulation.fraction_drift`) and every test-vector weight within
+    0.02. With --write-manifest the model's `reduced_precision.bf16` records it (and is
+    removed when it does not hold), which is what lets `--bf16 auto` run it so."""
+    engine = Path(args.engine)
+    every = {**sets, **articulation.noisy_sets(sets)}
+    failed = []
+    for folder in map(Path, args.models):
+        manifest = json.loads((folder / "manifest.json").read_text())
+        name = manifest["name"]
+        channels = manifest["outputs"]["expression"]["channels"]
+        maps = (retarget.for_model(folder, channels), retarget.load(None, channels))
+        runs = {}
+        for precision, flag in (("f32", "none"), ("bf16", name)):
+            log(f"check-bf16: {name} through the engine in {precision}")
+            predict, _ = articulation.engine_predictor(engine, folder, ["--bf16", flag])
+            runs[precision] = (predict, articulation.evaluate(predict, every, maps))
+        drift, where, count = articulation.fraction_drift(runs["f32"][1], runs["bf16"][1])
+        vectors_off = articulation.test_vector_drift(runs["bf16"][0], folder)
+        holds = drift <= BF16_TOLERANCE and vectors_off <= BF16_TOLERANCE
+        log(f"check-bf16: {name}: {count} articulation fractions, the worst {100 * drift:.2f} % off f32 ({where}); "
+            f"test vectors at most {vectors_off:.2e} off; {'holds' if holds else 'does NOT hold'} "
+            f"(tolerance {100 * BF16_TOLERANCE:.0f} % and {BF16_TOLERANCE})")
+        if not holds:
+            failed.append(name)
+        if args.write_manifest:
+            reduced = manifest.setdefault("reduced_precision", {})
+            if holds:
+                reduced["bf16"] = {
+                    "articulation_fractions": count,
+                    "articulation_worst_share": round(drift, 5),
+                    "articulation_worst_at": where,
+                    "test_vectors_max_abs": float(f"{vectors_off:.3g}"),
+                    "tolerance": BF16_TOLERANCE,
+                    "cpu": cpu_name(),
+                    "measured": time.strftime("%Y-%m-%d"),
+                    "command": "python3 -m facestream_train articulation --engine BINARY --check-bf16 --write-manifest",
+                }
+            else:
+                reduced.pop("bf16", None)
+            if not reduced:
+                manifest.pop("reduced_precision")
+            export.write_manifest(folder, manifest)
+            log(f"check-bf16: {folder / 'manifest.json'} {'records' if holds else 'no longer records'} bfloat16")
+    return 1 if failed else 0
 
 
 def train_cmd(args) -> int:
@@ -441,6 +507,11 @@ def main(argv=None) -> int:
                          "engine and kernel) instead of onnxruntime")
     pa.add_argument("--bf16", action="store_true",
                     help="with --engine: the models' products in bfloat16 (`--bf16`; needs AVX512-BF16)")
+    pa.add_argument("--check-bf16", action="store_true",
+                    help="with --engine: each model in f32 and in bfloat16 on every set and its test vectors; it "
+                         "holds when every articulation fraction is within 2%% of f32's and every weight within 0.02 "
+                         "(exit 1 when not); with --write-manifest, record it as reduced_precision.bf16, which "
+                         "`--bf16 auto` reads")
     pa.add_argument("--audio", metavar="DIR",
                     help="score these recordings instead of the corpus's held-out sets: WAV/FLAC files, each with "
                          "NAME.txt (its transcript, aligned here) or NAME.phones (`start end phone` lines, ARPAbet); "

@@ -275,7 +275,7 @@ fn main() -> anyhow::Result<()> {
     // The bfloat16 rows run where they can: the AVX-512F path on a CPU with AVX512-BF16.
     let bf16 = match isas.contains(&Isa::Avx512) && kernel::bf16_available() {
         true => Some(load(PlanOptions {
-            bf16_models: vec![split.name.clone()],
+            bf16: facestream_server::model::Bf16::Models(vec![split.name.clone()]),
             ..PlanOptions::default()
         })?),
         false => {

@@ -35,6 +35,27 @@ pub struct Manifest {
     /// Evaluation figures: shown by `/v1/models`, never interpreted.
     #[serde(default)]
     pub evaluation: Option<serde_json::Value>,
+    /// Reduced precisions measured to hold for this model (MODELS.md, "Reduced
+    /// precision"): a `bf16` entry lets `--bf16 auto` run it in bfloat16; its figures are
+    /// never interpreted.
+    #[serde(default)]
+    pub reduced_precision: Option<ReducedPrecision>,
+}
+
+/// `reduced_precision`: what each measured precision kept, as the training code wrote it.
+#[derive(Debug, Clone, Deserialize)]
+pub struct ReducedPrecision {
+    #[serde(default)]
+    pub bf16: Option<serde_json::Value>,
+}
+
+impl Manifest {
+    /// Whether bfloat16 was measured to hold for this model.
+    pub fn bf16_measured(&self) -> bool {
+        self.reduced_precision
+            .as_ref()
+            .is_some_and(|r| r.bf16.as_ref().is_some_and(|v| v.is_object()))
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

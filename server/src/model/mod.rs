@@ -233,9 +233,40 @@ pub struct PlanOptions {
     /// convolutions (dense layers, GRU, heads) on the kernel too when the graph allows it
     /// ([`frame_tail`]); off only for comparisons.
     pub own_frame_tail: bool,
-    /// Models (by manifest name) whose kernel layers run in bfloat16 ([`kernel::Conv::use_bf16`]):
-    /// a choice per model, since what it costs in accuracy is measured per model.
-    pub bf16_models: Vec<String>,
+    /// Which models' kernel layers run in bfloat16 ([`kernel::Conv::use_bf16`]): a choice
+    /// per model, since what it costs in accuracy is measured per model.
+    pub bf16: Bf16,
+}
+
+/// Which models run in bfloat16.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum Bf16 {
+    /// None: every product in f32.
+    #[default]
+    Off,
+    /// The models whose manifest records that bfloat16 was measured to hold
+    /// (`reduced_precision.bf16`), where this process can run it (the kernel's AVX-512F
+    /// path with AVX512-BF16); the others, and every model elsewhere, in f32.
+    WhereMeasured,
+    /// These models (by manifest name), whatever their manifest says.
+    Models(Vec<String>),
+}
+
+impl Bf16 {
+    /// Whether a model of this manifest runs in bfloat16 under these options.
+    fn takes(&self, manifest: &Manifest, options: &PlanOptions) -> bool {
+        match self {
+            Bf16::Off => false,
+            Bf16::Models(names) => names.contains(&manifest.name),
+            Bf16::WhereMeasured => {
+                manifest.bf16_measured()
+                    && options.backend == BackendChoice::Tract
+                    && options.own_convolutions
+                    && kernel::isa() == kernel::Isa::Avx512
+                    && kernel::bf16_available()
+            }
+        }
+    }
 }
 
 impl Default for PlanOptions {
@@ -247,7 +278,7 @@ impl Default for PlanOptions {
             force_window: false,
             own_convolutions: true,
             own_frame_tail: true,
-            bf16_models: Vec::new(),
+            bf16: Bf16::Off,
         }
     }
 }
@@ -266,7 +297,7 @@ impl Model {
                 "window serving was asked for but the manifest lists no window graph",
             ));
         }
-        let bf16 = options.bf16_models.contains(&manifest.name);
+        let bf16 = options.bf16.takes(&manifest, options);
         if bf16 && options.backend != BackendChoice::Tract {
             return Err(ModelError::invalid(
                 folder,

@@ -218,7 +218,7 @@ fn columns_match_the_training_code() {
 
 /// For each of `v`'s signals: its name and the worst difference between the frames the
 /// server makes from it (over gRPC) and the reference's, after checking the frame count.
-async fn worst_against_the_vectors(server: &TestServer, v: &Vectors) -> Vec<(String, f64)> {
+async fn worst_against_the_vectors(target: &str, v: &Vectors) -> Vec<(String, f64)> {
     let mut out = vec![];
     for s in &v.signals {
         let bytes: Vec<u8> = s.samples_s16.iter().flat_map(|x| x.to_le_bytes()).collect();
@@ -227,7 +227,7 @@ async fn worst_against_the_vectors(server: &TestServer, v: &Vectors) -> Vec<(Str
             rate: 44_100,
             channels: 1,
         };
-        let (r, frames) = collect(&server.grpc_target(), &pcm, false, false, &v.model).await;
+        let (r, frames) = collect(target, &pcm, false, false, &v.model).await;
         assert_eq!(r.error, None);
         assert_eq!(
             frames.len() as u64,
@@ -256,13 +256,15 @@ async fn worst_against_the_vectors(server: &TestServer, v: &Vectors) -> Vec<(Str
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn frames_match_the_training_test_vectors() {
-    // The server as shipped: every model under models/, each chosen by name.
+    // The server as shipped, in f32: every model under models/, each chosen by name
+    // (`--bf16 none`: the shipped models run in bfloat16 where the CPU has it, which
+    // `bfloat16_models_stay_within_two_hundredths_of_the_test_vectors` holds to its bound).
     let models = repo_root().join("models");
-    let server = TestServer::start(&["--models", models.to_str().unwrap()])
+    let server = TestServer::start(&["--models", models.to_str().unwrap(), "--bf16", "none"])
         .await
         .unwrap();
     for v in shipped_vectors() {
-        for (name, worst) in worst_against_the_vectors(&server, &v).await {
+        for (name, worst) in worst_against_the_vectors(&server.grpc_target(), &v).await {
             assert!(
                 worst < 1e-4,
                 "{} {name}: frames differ from the reference by {worst}",
@@ -280,14 +282,14 @@ async fn frames_match_the_training_test_vectors() {
 async fn bfloat16_models_stay_within_two_hundredths_of_the_test_vectors() {
     use facestream_server::model::kernel::{self, Isa};
     let models = repo_root().join("models");
-    let vectors = shipped_vectors();
-    let names = vectors
+    let shipped = shipped_vectors();
+    let names = shipped
         .iter()
         .map(|v| v.model.as_str())
         .collect::<Vec<_>>()
         .join(",");
     let args = ["--models", models.to_str().unwrap(), "--bf16", &names];
-    let dir = tempdir("bf16-refused");
+    let dir = tempdir("bf16");
     let wav = espeak_wav(&dir, "Bring the map.", 16_000).unwrap();
     let refusal = |kernel: &str| {
         let out = std::process::Command::new(binary("facestream-server"))
@@ -317,12 +319,50 @@ async fn bfloat16_models_stay_within_two_hundredths_of_the_test_vectors() {
         return;
     }
     eprintln!("this CPU has AVX512-BF16: testing the bfloat16 frames");
-    // The path named, so that the suite's rerun with FACESTREAM_KERNEL=off tests it too.
-    let server = TestServer::start(&[&args[..], &["--kernel", "avx512"]].concat())
-        .await
-        .unwrap();
-    for v in &vectors {
-        let worst = worst_against_the_vectors(&server, v).await;
+    // `auto` (the default, named so that the suite's rerun with FACESTREAM_KERNEL=off
+    // tests it too): the shipped models record bfloat16 in their manifests, so they run
+    // in it; a copy of the default without that record stays in f32.
+    let plain = dir.join("f32-only");
+    std::fs::create_dir_all(&plain).unwrap();
+    for f in ["column.onnx", "frame.onnx", "window.onnx"] {
+        std::fs::copy(default_model_dir().join(f), plain.join(f)).unwrap();
+    }
+    let mut manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(default_model_dir().join("manifest.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        manifest["reduced_precision"]["bf16"].is_object(),
+        "the default model records that bfloat16 holds for it"
+    );
+    manifest["name"] = "f32-only".into();
+    manifest
+        .as_object_mut()
+        .unwrap()
+        .remove("reduced_precision");
+    std::fs::write(plain.join("manifest.json"), manifest.to_string()).unwrap();
+    let served = format!("{},{}", models.display(), plain.display());
+    // A child process: its start-up log is what an operator reads.
+    let server =
+        ChildServer::spawn(&["--models", &served, "--bf16", "auto", "--kernel", "avx512"]).unwrap();
+    let target = format!("grpc://{}", server.grpc);
+    // The start-up log says which models run in bfloat16: the two shipped ones.
+    let log = server.log.lock().unwrap().clone();
+    let loaded: Vec<&String> = log.iter().filter(|l| l.contains("model loaded")).collect();
+    assert_eq!(loaded.len(), 3, "{log:#?}");
+    for (folder, bf16) in [
+        (models.join("default"), true),
+        (models.join("lookahead"), true),
+        (plain.clone(), false),
+    ] {
+        let line = loaded
+            .iter()
+            .find(|l| l.contains(&format!("{} ", folder.display())))
+            .unwrap_or_else(|| panic!("no start-up line for {}: {loaded:#?}", folder.display()));
+        assert_eq!(line.contains("avx512f bf16"), bf16, "{line}");
+    }
+    for v in &shipped {
+        let worst = worst_against_the_vectors(&target, v).await;
         for (name, w) in &worst {
             assert!(*w < 0.02, "{} {name}: bfloat16 frames off by {w}", v.model);
         }
@@ -332,7 +372,13 @@ async fn bfloat16_models_stay_within_two_hundredths_of_the_test_vectors() {
             v.model
         );
     }
-    server.stop().await.unwrap();
+    let plain_vectors = Vectors {
+        model: "f32-only".into(),
+        ..vectors()
+    };
+    for (name, w) in worst_against_the_vectors(&target, &plain_vectors).await {
+        assert!(w < 1e-4, "f32-only {name}: off by {w}: it ran in bfloat16");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -340,7 +386,10 @@ async fn split_and_window_models_give_the_same_frames() {
     let dir = tempdir("window");
     let window = window_only_model(&dir).unwrap();
     let models = format!("{},{}", default_model_dir().display(), window.display());
-    let server = TestServer::start(&["--models", &models]).await.unwrap();
+    // In f32: the window graph runs in tract, never in bfloat16.
+    let server = TestServer::start(&["--models", &models, "--bf16", "none"])
+        .await
+        .unwrap();
     let wav = espeak_wav(&dir, "Rice is often served in round bowls.", 16_000).unwrap();
     let pcm = audio::read(&wav, None).unwrap();
     let (ra, fa) = collect(&server.grpc_target(), &pcm, false, false, "default").await;
@@ -564,7 +613,10 @@ async fn onnxruntime_and_tract_without_the_kernel_give_the_kernels_frames() {
     let dir = tempdir("ort");
     let dylib = ort_dylib().unwrap();
     let dylib = dylib.to_str().unwrap();
-    let tract = TestServer::start(&["--kernel", "auto"]).await.unwrap();
+    // The kernel in f32, against the libraries' f32.
+    let tract = TestServer::start(&["--kernel", "auto", "--bf16", "none"])
+        .await
+        .unwrap();
     let tract_off = TestServer::start(&["--kernel", "off"]).await.unwrap();
     let ort = TestServer::start(&["--backend", "ort", "--ort-dylib", dylib])
         .await

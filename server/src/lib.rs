@@ -121,11 +121,7 @@ pub fn load_models(config: &ModelConfig, engine: &EngineConfig) -> anyhow::Resul
         if let Some(missing) = names.iter().find(|n| !models.iter().any(|m| &m.name == *n)) {
             anyhow::bail!(
                 "--bf16 names {missing:?}, which is not among the loaded models ({})",
-                models
-                    .iter()
-                    .map(|m| m.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                names_of(&models)
             );
         }
     }
@@ -161,17 +157,22 @@ pub fn start_engine(
     Ok((Engine::start(loaded, engine_options(engine)?)?, default))
 }
 
+/// The models' names, for an error that says what there is.
+fn names_of(models: &[Arc<Model>]) -> String {
+    models
+        .iter()
+        .map(|m| m.name.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// Which model is the default: the named one, else "default", else the first.
 pub fn default_model_index(models: &[Arc<Model>], name: Option<&str>) -> anyhow::Result<usize> {
     match name {
         Some(n) => models.iter().position(|m| m.name == n).with_context(|| {
             format!(
                 "--default-model {n:?} is not among the loaded models ({})",
-                models
-                    .iter()
-                    .map(|m| m.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                names_of(models)
             )
         }),
         None => Ok(models.iter().position(|m| m.name == "default").unwrap_or(0)),

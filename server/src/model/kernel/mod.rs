@@ -397,6 +397,58 @@ mod tests {
             .collect()
     }
 
+    /// Layers (inputs, outputs, kernel, stride, positions, sequences) whose output counts
+    /// exercise every tile width (12/8/4 on AVX-512, 6/4/2 on AVX2, 4 on the portable
+    /// path) and their remainders, with odd and even depths and strides.
+    const CASES: &[(usize, usize, usize, usize, usize, usize)] = &[
+        (5, 64, 3, 1, 13, 3),
+        (96, 32, 3, 2, 7, 1),
+        (256, 64, 1, 1, 1, 5),
+        (7, 32, 4, 4, 2, 11),
+    ];
+
+    /// A layer of random weights for `case`, its input and output layouts (`lead` and
+    /// `trail` positions of padding stored around each output) and a random input.
+    fn random_layer(
+        seed: &mut u64,
+        (inputs, outputs, kernel, stride, positions, count): (
+            usize,
+            usize,
+            usize,
+            usize,
+            usize,
+            usize,
+        ),
+        relu: bool,
+        lead: usize,
+    ) -> (Conv, Shape, Shape, Vec<f32>) {
+        let c = Conv {
+            inputs,
+            outputs,
+            kernel,
+            stride,
+            pad: 0,
+            relu,
+            packed: (0..outputs * kernel * inputs).map(|_| lcg(seed)).collect(),
+            bias: (0..outputs).map(|_| lcg(seed)).collect(),
+            bf16: None,
+        };
+        let from = Shape {
+            positions: (positions - 1) * stride + kernel,
+            channels: inputs,
+            lead: 0,
+            trail: 0,
+        };
+        let to = Shape {
+            positions,
+            channels: outputs,
+            lead,
+            trail: lead,
+        };
+        let src = (0..count * from.column()).map(|_| lcg(seed)).collect();
+        (c, from, to, src)
+    }
+
     fn lcg(seed: &mut u64) -> f32 {
         *seed = seed
             .wrapping_mul(6364136223846793005)
@@ -437,40 +489,9 @@ mod tests {
     #[test]
     fn every_path_computes_the_same_convolutions_and_gates() {
         let mut seed = 7u64;
-        // Output counts that exercise every tile width (12/8/4 on AVX-512, 6/4/2 on AVX2,
-        // 4 on the portable path) and their remainders.
-        for (inputs, outputs, kernel, stride, positions, count) in [
-            (5, 64, 3, 1, 13, 3),
-            (96, 32, 3, 2, 7, 1),
-            (256, 64, 1, 1, 1, 5),
-            (7, 32, 4, 4, 2, 11),
-        ] {
-            let c = Conv {
-                inputs,
-                outputs,
-                kernel,
-                stride,
-                pad: 0,
-                relu: inputs % 2 == 1,
-                packed: (0..outputs * kernel * inputs)
-                    .map(|_| lcg(&mut seed))
-                    .collect(),
-                bias: (0..outputs).map(|_| lcg(&mut seed)).collect(),
-                bf16: None,
-            };
-            let from = Shape {
-                positions: (positions - 1) * stride + kernel,
-                channels: inputs,
-                lead: 0,
-                trail: 0,
-            };
-            let to = Shape {
-                positions,
-                channels: outputs,
-                lead: 1,
-                trail: 1,
-            };
-            let src: Vec<f32> = (0..count * from.column()).map(|_| lcg(&mut seed)).collect();
+        for &case in CASES {
+            let (c, from, to, src) = random_layer(&mut seed, case, case.0 % 2 == 1, 1);
+            let (inputs, outputs, kernel, stride, positions, count) = case;
             let outs: Vec<(Isa, Vec<f32>)> = paths_here()
                 .into_iter()
                 .map(|isa| {
@@ -528,39 +549,9 @@ mod tests {
     #[test]
     fn bfloat16_layers_stay_within_bfloat16_rounding_of_the_exact_sums() {
         let mut seed = 11u64;
-        // Odd and even depths, every tile width, a stride.
-        for (inputs, outputs, kernel, stride, positions, count) in [
-            (5, 64, 3, 1, 13, 3),
-            (96, 32, 3, 2, 7, 1),
-            (256, 64, 1, 1, 1, 5),
-            (7, 32, 4, 4, 2, 11),
-        ] {
-            let mut c = Conv {
-                inputs,
-                outputs,
-                kernel,
-                stride,
-                pad: 0,
-                relu: false,
-                packed: (0..outputs * kernel * inputs)
-                    .map(|_| lcg(&mut seed))
-                    .collect(),
-                bias: (0..outputs).map(|_| lcg(&mut seed)).collect(),
-                bf16: None,
-            };
-            let from = Shape {
-                positions: (positions - 1) * stride + kernel,
-                channels: inputs,
-                lead: 0,
-                trail: 0,
-            };
-            let to = Shape {
-                positions,
-                channels: outputs,
-                lead: 0,
-                trail: 0,
-            };
-            let src: Vec<f32> = (0..count * from.column()).map(|_| lcg(&mut seed)).collect();
+        for &case in CASES {
+            let (mut c, from, to, src) = random_layer(&mut seed, case, false, 0);
+            let (inputs, _, kernel, _, _, count) = case;
             let mut exact = vec![0.0; count * to.column()];
             with_isa(Isa::Portable, || {
                 conv(&c, &src, from, &mut exact, to, count)

@@ -51,7 +51,7 @@ pub struct TractRuntime {
     frame: PlanSet,
     /// Floats per column in a window: 256 features or 128 bins.
     width: usize,
-    /// The kernel's layers carry bfloat16 weights (`PlanOptions::bf16_models`); they run
+    /// The kernel's layers carry bfloat16 weights (`PlanOptions::bf16`); they run
     /// in bfloat16 where the CPU and the path in use allow it.
     bf16: bool,
     state_size: usize,

@@ -169,6 +169,7 @@ async fn models(State(s): State<AppState>, headers: HeaderMap, uri: Uri) -> Resp
                 "name": info.name, "architecture": info.architecture, "channels": info.channels,
                 "split": info.split, "state_size": info.state_size,
                 "look_ahead_ms": info.look_ahead_ms,
+                "convolutions": m.runtime.convolutions(),
                 "rigs": m.rigs().into_iter().filter_map(|r| {
                     let (channels, unmapped) = m.rig_channels(r)?;
                     Some(serde_json::json!({ "rig": r.name(), "channels": &*channels, "unmapped": unmapped }))

@@ -493,6 +493,21 @@ async fn http_endpoints_and_metrics() {
         models["models"][0]["channels"].as_array().unwrap().len(),
         46
     );
+    // What runs the default model's graphs, as the start-up log says it: the kernel's
+    // path, in bfloat16 where the CPU has it (its manifest records that it holds).
+    let runs = models["models"][0]["convolutions"].as_str().unwrap();
+    if std::env::var("FACESTREAM_KERNEL").as_deref() == Ok("off") {
+        assert_eq!(runs, "library");
+    } else {
+        use facestream_server::model::kernel::{self, Isa};
+        let isa = kernel::isa();
+        assert!(
+            runs.starts_with(&format!("facestream {}", isa.name())),
+            "{runs}"
+        );
+        let bf16 = isa == Isa::Avx512 && kernel::bf16_available();
+        assert_eq!(runs.contains(" bf16 "), bf16, "{runs}");
+    }
     let (st, body) = http_get(server.http, "/metrics").await.unwrap();
     assert_eq!(st, 200);
     // Parse the exposition format: every sample line is `name{labels} value`.

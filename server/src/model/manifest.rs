@@ -49,15 +49,6 @@ pub struct ReducedPrecision {
     pub bf16: Option<serde_json::Value>,
 }
 
-impl Manifest {
-    /// Whether bfloat16 was measured to hold for this model.
-    pub fn bf16_measured(&self) -> bool {
-        self.reduced_precision
-            .as_ref()
-            .is_some_and(|r| r.bf16.as_ref().is_some_and(|v| v.is_object()))
-    }
-}
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Architecture {
@@ -135,6 +126,13 @@ pub struct GraphSpec {
 }
 
 impl Manifest {
+    /// Whether bfloat16 was measured to hold for this model.
+    pub fn bf16_measured(&self) -> bool {
+        self.reduced_precision
+            .as_ref()
+            .is_some_and(|r| r.bf16.as_ref().is_some_and(|v| v.is_object()))
+    }
+
     pub fn read(folder: &Path) -> Result<Self, ModelError> {
         let path = folder.join("manifest.json");
         let text = std::fs::read_to_string(&path).map_err(|e| {

@@ -143,8 +143,11 @@ pub fn conv_bf16(
     // odd (its last pair's second input, multiplied by a zero weight).
     let read = span(count - 1, from.column(), reach);
     BF16_INPUT.with_borrow_mut(|input| {
-        input.clear();
+        // Every entry but the last is overwritten below, so only the length is set (no
+        // zeroing pass over the whole input on every call); the last is the odd depth's 0.
+        input.truncate(read + 1);
         input.resize(read + 1, 0);
+        input[read] = 0;
         #[cfg(target_arch = "x86_64")]
         {
             // SAFETY: the CPU has AVX-512F (`has_bf16`); the loop indexes with bounds checks.

@@ -50,3 +50,17 @@ def test_the_engine_predictor_gives_the_onnx_frames_and_bfloat16_close_to_them()
     print("this CPU has AVX512-BF16: bfloat16 frames tested")
     low = bf16(audio, frames)
     assert 1e-5 < np.abs(low - want).max() < 0.02
+
+
+def test_the_bf16_check_measures_drift_as_its_docs_say():
+    # Shares of the reference's value, or of 0.1 nearer zero; every *_fraction compared.
+    ref = {"speakers": {"closure_fraction": 0.5, "jaw_fraction": 0.02, "frames": 10,
+                        "by_speaker": {"a": {"rounding_fraction": 0.4}}}}
+    other = {"speakers": {"closure_fraction": 0.51, "jaw_fraction": 0.025, "frames": 99,
+                          "by_speaker": {"a": {"rounding_fraction": 0.4}}}}
+    worst, where, count = articulation.fraction_drift(ref, other)
+    assert count == 3
+    assert where == "speakers/jaw_fraction" and abs(worst - 0.05) < 1e-9
+    # The test vectors against the engine's own f32 frames: onnxruntime's within 1e-4.
+    engine, _ = articulation.engine_predictor(BIN, MODEL, ["--bf16", "none"])
+    assert articulation.test_vector_drift(engine, MODEL) < 1e-4

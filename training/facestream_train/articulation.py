@@ -56,6 +56,48 @@ def frame_classes(phones: list[tuple[str, float, float]], frames: int) -> np.nda
     return out
 
 
+def frame_phones(phones: list[tuple[str, float, float]], frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The phone heard at each frame's timestamp ("sil" outside every phone) and the
+    frame's place within it (0 for the phone's first frame, -1 outside every phone)."""
+    t = np.arange(frames) / FPS
+    name, place = np.full(frames, "sil", dtype=object), np.full(frames, -1)
+    for phone, start, end in phones:
+        idx = np.nonzero((t >= start) & (t < end))[0]
+        name[idx], place[idx] = phone, np.arange(len(idx))
+    return name, place
+
+
+# The bilabials one by one, and the places within a phone that `closure_by_phone` keeps
+# apart: a causal model can know an /m/ from its first frame (the murmur is heard while
+# the lips are shut) but a /p/ or /b/ only at its release.
+BILABIALS = ("m", "p", "b")
+PLACES = (("1", 0, 1), ("2", 1, 2), ("3", 2, 3), ("4+", 3, 10 ** 6))
+
+
+def closure_by_phone(pred: np.ndarray, teacher: np.ndarray, classes: np.ndarray, names: np.ndarray,
+                     places: np.ndarray) -> dict[str, dict]:
+    """Lip closure (LipsTogether above its mean on open vowels) on each bilabial's frames
+    as a fraction of the teacher's, for the phone's first, second, third and later frames
+    and for all of them: whether a face misses a closure at its start (it needs the
+    release to know it) or throughout (it does not recognise the sound)."""
+    open_ = classes == "aa"
+    if not open_.any():
+        return {}
+    base_p, base_t = pred[open_, CLOSE].mean(), teacher[open_, CLOSE].mean()
+
+    def fraction(sel):
+        return float((pred[sel, CLOSE].mean() - base_p) / (teacher[sel, CLOSE].mean() - base_t)) if sel.any() else float("nan")
+    out = {}
+    for phone in BILABIALS:
+        on = names == phone
+        if not on.any():
+            continue
+        row = {label: fraction(on & (places >= lo) & (places < hi)) for label, lo, hi in PLACES}
+        row["all"], row["frames"] = fraction(on), int(on.sum())
+        out[phone] = row
+    return out
+
+
 def contrasts(weights: np.ndarray, classes: np.ndarray) -> dict[str, float]:
     def mean(ch, group):
         sel = np.isin(classes, CLASSES[group])
@@ -148,13 +190,16 @@ def score(predict: Predictor, items: list[dict], arkit=None) -> dict:
     """`items`: {"audio", "targets" [T,49], "phones"} each; the contrasts pooled over all
     frames of all items. `arkit`: (the model's map, the reference map) to score the ARKit
     output too (`arkit_score`)."""
-    preds, teach, classes, jit, tjit = [], [], [], [], []
+    preds, teach, classes, names, places, jit, tjit = [], [], [], [], [], [], []
     for it in items:
         n = len(it["targets"])
         w = predict(it["audio"], n)
         preds.append(w)
         teach.append(it["targets"][:, 3:])
         classes.append(frame_classes(it["phones"], n))
+        name, place = frame_phones(it["phones"], n)
+        names.append(name)
+        places.append(place)
         if n > 1:
             jit.append(np.abs(np.diff(w, axis=0)).mean())
             tjit.append(np.abs(np.diff(it["targets"][:, 3:], axis=0)).mean())
@@ -182,6 +227,7 @@ def score(predict: Predictor, items: list[dict], arkit=None) -> dict:
     out["frames"] = int(len(p))
     out["utterances"] = len(items)
     out["frames_by_class"] = {k: int(np.isin(c, v).sum()) for k, v in CLASSES.items()}
+    out["closure_by_phone"] = closure_by_phone(p, t, c, np.concatenate(names), np.concatenate(places))
     if by_speaker:
         out["by_speaker"] = by_speaker
     if arkit is not None:
@@ -515,6 +561,17 @@ def table(results: dict[str, dict]) -> str:
                 for spk, v in r.get("by_speaker", {}).items():
                     lines.append(f"| {model} | {spk} ({v['utterances']} utt.) | {v['closure_fraction']:.2f} | {v['jaw_fraction']:.2f} | "
                                  f"{v['rounding_fraction']:.2f} | | | |")
+    return "\n".join(lines)
+
+
+def closure_table(results: dict[str, dict]) -> str:
+    """Markdown: `closure_by_phone` of each model on the clean real sets."""
+    lines = ["| model | set | phone (frames) | 1st frame | 2nd | 3rd | later | all |", "|---|---|---|---|---|---|---|---|"]
+    for model, res in results.items():
+        for name in ("real", "speakers", "yours"):
+            for phone, row in res.get(name, {}).get("closure_by_phone", {}).items():
+                cells = " | ".join("" if np.isnan(row[label]) else f"{row[label]:.2f}" for label, _, _ in PLACES)
+                lines.append(f"| {model} | {SET_LABELS[name]} | /{phone}/ ({row['frames']}) | {cells} | {row['all']:.2f} |")
     return "\n".join(lines)
 
 

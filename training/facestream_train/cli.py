@@ -287,6 +287,8 @@ def articulation_cmd(args) -> int:
     print("\nThe ARKit output (each model through its map, the teacher through the built-in one; "
           "fractions of the teacher's):\n")
     print(articulation.arkit_table(results))
+    print("\nLip closure by bilabial phone and frame within it (fractions of the teacher's):\n")
+    print(articulation.closure_table(results))
     print("\nThe teacher's own face shown late (closure / jaw / rounding as fractions of the teacher's):")
     for name, items in sets.items():
         late = articulation.delayed_teacher(items)

@@ -73,6 +73,26 @@ def test_a_late_teacher_loses_contrast_with_its_lag():
     assert late[6]["closure"] < 0.05  # six frames late: never on the p/b/m it belongs to
 
 
+def test_closure_by_phone_tells_a_late_closure_from_a_missing_one():
+    it = item(np.random.default_rng(2))
+    t = it["targets"][:, 3:]
+    perfect = articulation.score(lambda audio, n: t, [it])["closure_by_phone"]
+    assert set(perfect) == {"m", "p"} and perfect["m"]["frames"] == 6
+    assert all(abs(perfect[ph][k] - 1) < 1e-6 for ph in perfect for k in ("1", "2", "3", "4+", "all"))
+    # One frame late: each closure's first frame is missed, the rest is the teacher's (less
+    # the closure now shown on each open vowel's first frame, which lifts the baseline).
+    late = articulation.score(lambda audio, n: np.concatenate([t[:1], t[:-1]]), [it])["closure_by_phone"]
+    assert late["m"]["1"] < 0.05 and late["p"]["1"] < 0.05
+    assert all(0.75 < late[ph][k] < 0.9 for ph in late for k in ("2", "3", "4+"))
+    # Never closing on /p/ (a sound not recognised): every place of it at zero.
+    deaf = t.copy()
+    deaf[24:30, INDEX["LipsTogether"]] = deaf[12:18, INDEX["LipsTogether"]].mean()
+    missed = articulation.score(lambda audio, n: deaf, [it])["closure_by_phone"]
+    assert abs(missed["m"]["all"] - 1) < 1e-6 and all(abs(missed["p"][k]) < 0.05 for k in ("1", "2", "4+", "all"))
+    text = articulation.closure_table({"m1": {"real": {"closure_by_phone": late}}})
+    assert "| m1 | Allison vm-* + ARCTIC slt | /m/ (6) |" in text
+
+
 def _fake_resemblyzer(root, clips):
     """Resemblyzer's audio_data layout, its clips spoken by espeak-ng and stored as FLAC."""
     import subprocess
@@ -152,6 +172,7 @@ def test_anyones_recordings_get_the_table_per_speaker(tmp_path, capsys):
     assert a["mouth_close_over_jaw_frames"] == 0 and 0 <= a["mouth_close_open"] <= 1
     assert {"closure_fraction", "jaw_fraction", "rounding_fraction"} <= set(a)
     assert "The ARKit output" in printed.out and "| anna |" in printed.out
+    assert "Lip closure by bilabial phone" in printed.out and "| your recordings, pooled | /b/ (" in printed.out
 
 
 def test_noise_is_mixed_at_the_snr_asked():

@@ -242,7 +242,9 @@ pub fn to_bf16(x: f32) -> u16 {
     }
 }
 
-/// `src` rounded to bfloat16 into `dst` (same length), a loop the compiler vectorises.
+/// `src` rounded to bfloat16 into `dst` (same length), a loop the compiler vectorises
+/// (inside the AVX-512F function that calls it, the only path with bfloat16 products).
+#[cfg(target_arch = "x86_64")]
 #[inline(always)]
 fn round_to_bf16(src: &[f32], dst: &mut [u16]) {
     for (d, &x) in dst.iter_mut().zip(src) {

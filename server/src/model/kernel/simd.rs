@@ -20,9 +20,9 @@
 #![allow(unsafe_code)]
 #![deny(unsafe_op_in_unsafe_fn)]
 
-use super::{check_conv, portable, round_to_bf16, span, Activation, Conv, Isa, Shape, NARROW_TAPS};
+use super::{check_conv, portable, span, Activation, Conv, Isa, Shape, NARROW_TAPS};
 #[cfg(target_arch = "x86_64")]
-use super::{BLOCK, WIDE};
+use super::{round_to_bf16, BLOCK, WIDE};
 
 /// Whether this CPU has `isa` (std caches the answer). The portable path runs anywhere.
 pub fn has(isa: Isa) -> bool {

@@ -392,7 +392,7 @@ def train_cmd(args) -> int:
           smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None,
           normalise=args.normalise, spread_weight=args.spread_weight,
           gesture_weight=args.gesture_weight, rounding_weight=args.rounding_weight,
-          closure_weight=args.closure_weight)
+          closure_weight=args.closure_weight, warp=args.warp)
     return 0
 
 
@@ -545,6 +545,9 @@ def main(argv=None) -> int:
     pt.add_argument("--closure-weight", type=float, default=0.0,
                     help="frames where the teacher closes the lips (LipsTogether) weigh this much more again "
                          "(train.gesture_weights)")
+    pt.add_argument("--warp", action="store_true",
+                    help="each crop's spectrum stretched by 0.88-1.12 (vocal-tract length) and, in half of them, "
+                         "a band of up to 8 bins held at its mean (train.warp_and_mask); the served features are unchanged")
     pt.add_argument("--spread-weight", type=float, default=0.0,
                     help="weight of the spread term: each crop's mouth channels asked to vary over time as much "
                          "as the teacher's (train.spread), against the mean face a per-frame loss settles on")

@@ -85,6 +85,32 @@ def crop(it: dict, frames: int, rng: np.random.Generator, from_start: float = 0.
     return {**it, "cols": it["cols"][lo:hi], "index": index - lo, "targets": it["targets"][s : s + frames]}
 
 
+def warp_and_mask(cols: torch.Tensor, rng: np.random.Generator, max_warp: float = 0.12,
+                  max_band: int = 8, mask_share: float = 0.5) -> torch.Tensor:
+    """Each crop of a `collate`d batch ([B,1,bins,columns]) heard by another vocal tract
+    and through another channel: its frequency axis stretched by a factor drawn from
+    1 +- `max_warp` (vocal-tract-length perturbation: every formant moves by that factor,
+    the pitch does not), and in `mask_share` of crops a band of up to `max_band` bins held
+    at its mean over the crop (frequency masking: no one band can carry a sound alone).
+    Training only: the served features are unchanged."""
+    b, _, bins, _ = cols.shape
+    out = cols.clone()
+    grid = torch.arange(bins, dtype=torch.float32)
+    for i in range(b):
+        alpha = float(rng.uniform(1 - max_warp, 1 + max_warp))
+        src = (grid / alpha).clamp(0, bins - 1)
+        lo = src.floor().long()
+        hi = (lo + 1).clamp(max=bins - 1)
+        frac = (src - lo.float())[:, None]
+        x = cols[i, 0]
+        out[i, 0] = x[lo] * (1 - frac) + x[hi] * frac
+        if rng.random() < mask_share:
+            width = int(rng.integers(1, max_band + 1))
+            f0 = int(rng.integers(0, bins - width + 1))
+            out[i, 0, f0 : f0 + width] = out[i, 0, f0 : f0 + width].mean(dim=1, keepdim=True)
+    return out
+
+
 def init_heads(net: FaceNet, items: list[dict]) -> None:
     """Output biases at the data's mean, so training starts from the mean face and spends
     its steps on what varies (a sigmoid at 0.5 far from small targets learns slowly)."""
@@ -267,13 +293,14 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
           saturation_weight: float = 0.0, normalise: bool = False, spread_weight: float = 0.0,
           gesture_weight: float = 0.0, rounding_weight: float = 0.0, closure_weight: float = 0.0,
-          on_epoch=None, progress=print) -> dict:
+          warp: bool = False, on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder, or of the exported model in that
     folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
     `normalise`: features with a `features.Normalisation` whose prior is the training
     utterances' mean speech spectrum (kept in the checkpoint, so a resumed run and its
-    export use the same one). `on_epoch(net, cfg)` gets the features it trained on."""
+    export use the same one). `warp`: each crop through `warp_and_mask`. `on_epoch(net,
+    cfg)` gets the features it trained on."""
     if smooth_where not in ("steady", "everywhere"):
         raise ValueError(f"smooth_where must be 'steady' or 'everywhere', not {smooth_where!r}")
     torch.manual_seed(seed)
@@ -316,6 +343,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         recipe["rounding_weight"] = rounding_weight
     if closure_weight > 0:
         recipe["closure_weight"] = closure_weight
+    if warp:
+        recipe["warp_and_mask"] = True
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():
@@ -349,6 +378,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         total, count = 0.0, 0
         for k, bidx in enumerate(batches):
             batch = collate([crop(items[i], crop_frames, rng) for i in bidx])
+            if warp:
+                batch = (warp_and_mask(batch[0], rng),) + batch[1:]
             steady = steadiness(batch[0], batch[1], sigma) if sigma is not None else None
             loss = step(net, opt, batch, tbptt if arch != "static" else 0, velocity_weight=velocity_weight,
                         smooth_weight=smooth_weight, steady=steady, weights=weights,

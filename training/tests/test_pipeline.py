@@ -264,6 +264,35 @@ def test_gesture_weights_make_a_missed_closure_cost_more_than_a_missed_rest():
     assert train.loss_fn(rot, at_rest, targets, mask, 0.0).item() == pytest.approx(lr.item())
 
 
+def test_warping_moves_every_formant_by_one_factor_and_a_masked_band_loses_its_time_course():
+    import torch
+    bins, columns = 128, 40
+    cols = torch.zeros(3, 1, bins, columns)
+    cols[:, 0, 40] = 1.0  # a formant at bin 40
+    cols[:, 0, 80] = torch.linspace(0, 1, columns)  # one at bin 80, rising over the crop
+    never = train.warp_and_mask(cols, np.random.default_rng(0), max_warp=0.0, mask_share=0.0)
+    assert torch.equal(never, cols)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        state = rng.bit_generator.state
+        got = train.warp_and_mask(cols, rng, mask_share=0.0)
+        replay = np.random.default_rng()
+        replay.bit_generator.state = state
+        for i in range(3):
+            a = replay.uniform(0.88, 1.12)
+            replay.random()  # the masking draw, never taken at mask_share 0
+            peak40 = float((got[i, 0, :, 0] * torch.arange(bins)).sum() / got[i, 0, :, 0].sum())
+            assert abs(peak40 - 40 * a) < 0.02 * 40, (a, peak40)
+            # The rising formant keeps its time course wherever it moved.
+            band = got[i, 0, int(80 * a) - 2 : int(80 * a) + 3].sum(dim=0)
+            assert torch.all(band[1:] >= band[:-1] - 1e-6) and band[-1] > 0.8
+    masked = train.warp_and_mask(cols, np.random.default_rng(5), max_warp=0.0, max_band=bins, mask_share=1.0)
+    flat_rows = [f for f in range(bins) if torch.all(masked[0, 0, f] == masked[0, 0, f, 0])]
+    changed = [f for f in range(bins) if not torch.equal(masked[0, 0, f], cols[0, 0, f])]
+    assert changed and set(changed) <= set(flat_rows)
+    assert masked.mean().item() == pytest.approx(cols.mean().item(), abs=1e-6)  # held at its mean, not zeroed
+
+
 def test_a_finished_run_exports_as_a_model_folder_the_server_can_load(tmp_path):
     recs, out = fake_ravdess(tmp_path)
     work = tmp_path / "work"

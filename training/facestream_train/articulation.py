@@ -305,16 +305,28 @@ def evaluate(predict: Predictor, sets: dict[str, list[dict]], arkit=None) -> dic
     return result
 
 
-def corpus_sets(corpus: Path, max_items: int | None = None) -> dict[str, list[dict]]:
+def corpus_sets(corpus: Path, max_items: int | None = None, trained: int = 0) -> dict[str, list[dict]]:
     """The held-out sets of a corpus: `synthetic` (held-out actors, speech only), `real`
     (Allison vm-* and ARCTIC slt: voices whose other prompts, or whose synthetic clone, are
     in training) and `speakers` (real speakers never in training, scored pooled and one by
-    one)."""
+    one). With `trained`, also `trained`: that many clips (a fixed draw) of the real
+    readers the models trained on, the very clips: how well a model fits those voices,
+    to tell a face that does not carry to new voices from one that never fitted real
+    readers at all."""
     _, records = corpus_mod.load(corpus)
     sets = {"synthetic": [], "real": [], "speakers": []}
+    fitted = [r for r in records if r["split"] == "train" and r["actor"] >= 1000]
+    if trained:
+        if not fitted:
+            raise ValueError(f"{corpus}: no real readers in training to score (build the corpus with the LibriSpeech clips)")
+        sets["trained"] = []
+        pick = np.random.default_rng(0).choice(len(fitted), min(trained, len(fitted)), replace=False)
+        chosen = {fitted[i]["id"] for i in pick}
     for r in records:
         if r["split"] == "real_test":
             name = "speakers" if r["actor"] >= 1000 else "real"
+        elif trained and r["id"] in chosen:
+            name = "trained"
         else:
             name = "synthetic" if r["split"] == "test" and r["actor"] >= 0 else None
         if name is None:
@@ -323,7 +335,9 @@ def corpus_sets(corpus: Path, max_items: int | None = None) -> dict[str, list[di
         if phones is None:
             raise ValueError(f"{corpus}: utterance {r['id']} has no phones; regenerate the corpus (pipeline --regenerate)")
         audio, targets = corpus_mod.load_utterance(corpus, r["id"])
-        sets[name].append({"id": r["id"], "audio": audio, "targets": targets, "phones": phones, "speaker": r["voice"]})
+        # The readers in training are scored pooled only: each has a clip or two here.
+        sets[name].append({"id": r["id"], "audio": audio, "targets": targets, "phones": phones,
+                           "speaker": "" if name == "trained" else r["voice"]})
     if max_items:
         sets = {k: v[:max_items] for k, v in sets.items()}
     return sets
@@ -539,7 +553,7 @@ def delayed_teacher(items: list[dict], lags=(1, 2, 3, 4)) -> dict[int, dict[str,
 
 # How the tables name each scored set.
 SET_LABELS = {"synthetic": "synthetic", "real": "Allison vm-* + ARCTIC slt", "speakers": "held-out speakers, pooled",
-              "yours": "your recordings, pooled"}
+              "trained": "real readers in training, pooled", "yours": "your recordings, pooled"}
 
 
 def table(results: dict[str, dict]) -> str:
@@ -568,7 +582,7 @@ def closure_table(results: dict[str, dict]) -> str:
     """Markdown: `closure_by_phone` of each model on the clean real sets."""
     lines = ["| model | set | phone (frames) | 1st frame | 2nd | 3rd | later | all |", "|---|---|---|---|---|---|---|---|"]
     for model, res in results.items():
-        for name in ("real", "speakers", "yours"):
+        for name in ("real", "speakers", "trained", "yours"):
             for phone, row in res.get(name, {}).get("closure_by_phone", {}).items():
                 cells = " | ".join("" if np.isnan(row[label]) else f"{row[label]:.2f}" for label, _, _ in PLACES)
                 lines.append(f"| {model} | {SET_LABELS[name]} | /{phone}/ ({row['frames']}) | {cells} | {row['all']:.2f} |")

@@ -251,7 +251,7 @@ def articulation_cmd(args) -> int:
     else:
         cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
                              None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment)
-        sets = articulation.corpus_sets(cdir)
+        sets = articulation.corpus_sets(cdir, trained=args.trained_readers)
     if args.check_bf16:
         return check_bf16(args, sets)
     results = {}
@@ -518,6 +518,9 @@ def main(argv=None) -> int:
                     help="score these recordings instead of the corpus's held-out sets: WAV/FLAC files, each with "
                          "NAME.txt (its transcript, aligned here) or NAME.phones (`start end phone` lines, ARPAbet); "
                          "a subfolder is one speaker")
+    pa.add_argument("--trained-readers", type=int, default=0, metavar="N",
+                    help="also score N clips of the real readers in training (the corpus's own clips, a fixed draw): "
+                         "whether the models fit real readers at all, beside how they carry to new ones")
     pt = sub.add_parser("train", help="one training run, scoring articulation after every epoch")
     pt.add_argument("--work", default="training/work")
     pt.add_argument("--out", required=True, help="run folder (checkpoint, history.json); a run resumes")

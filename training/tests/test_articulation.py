@@ -93,6 +93,35 @@ def test_closure_by_phone_tells_a_late_closure_from_a_missing_one():
     assert "| m1 | Allison vm-* + ARCTIC slt | /m/ (6) |" in text
 
 
+def test_the_readers_in_training_are_scored_only_when_asked_and_only_from_training(tmp_path):
+    import json
+    (tmp_path / "utt").mkdir()
+    recs = []
+    for k, (split, actor, voice) in enumerate([("train", 1001, "libri-19")] * 5 + [("train", 1002, "libri-26")] * 3
+                                              + [("real_test", 1688, "libri-1688"), ("train", 3, "synthetic-3"),
+                                                 ("test", 4, "synthetic-4")]):
+        it = item(np.random.default_rng(k))
+        corpus._save(tmp_path, f"u{k}", it["audio"], it["targets"], it["phones"])
+        recs.append({"id": f"u{k}", "split": split, "actor": actor, "voice": voice})
+    (tmp_path / "index.json").write_text(json.dumps({"utterances": recs}))
+    plain = articulation.corpus_sets(tmp_path)
+    assert "trained" not in plain and [len(plain[k]) for k in ("synthetic", "real", "speakers")] == [1, 0, 1]
+    sets = articulation.corpus_sets(tmp_path, trained=4)
+    ids = [it["id"] for it in sets["trained"]]
+    assert len(ids) == 4 and set(ids) <= {f"u{k}" for k in range(8)}, "training readers' clips only"
+    assert articulation.corpus_sets(tmp_path, trained=4)["trained"][0]["id"] == ids[0], "a fixed draw"
+    assert len(articulation.corpus_sets(tmp_path, trained=50)["trained"]) == 8
+    res = articulation.score(lambda audio, n: np.zeros((n, 46), np.float32), sets["trained"])
+    assert "by_speaker" not in res, "scored pooled"
+    text = articulation.table({"m": {"trained": res, "quiet_jaw_open": 0.0}})
+    assert "| m | real readers in training, pooled (4 utt.) |" in text
+    for k in range(8):
+        recs[k]["actor"] = 5  # synthetic actors only: nothing to score
+    (tmp_path / "index.json").write_text(json.dumps({"utterances": recs}))
+    with pytest.raises(ValueError, match="no real readers in training"):
+        articulation.corpus_sets(tmp_path, trained=4)
+
+
 def _fake_resemblyzer(root, clips):
     """Resemblyzer's audio_data layout, its clips spoken by espeak-ng and stored as FLAC."""
     import subprocess

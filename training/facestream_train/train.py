@@ -111,6 +111,17 @@ def warp_and_mask(cols: torch.Tensor, rng: np.random.Generator, max_warp: float 
     return out
 
 
+def epoch_pool(items: list[dict], reader_repeat: int = 1) -> list[int]:
+    """The item indices one epoch draws its crops from: every item once, and each clip of
+    a real reader (`actor` >= 1000: the LibriSpeech readers, about one clip each) another
+    `reader_repeat - 1` times, each time cropped anew, so the voices the face fits worst
+    weigh more than Allison's many prompts and the synthetic actors."""
+    if reader_repeat < 1:
+        raise ValueError(f"reader_repeat must be at least 1, not {reader_repeat}")
+    readers = [i for i, it in enumerate(items) if it["actor"] >= 1000]
+    return list(range(len(items))) + readers * (reader_repeat - 1)
+
+
 def init_heads(net: FaceNet, items: list[dict]) -> None:
     """Output biases at the data's mean, so training starts from the mean face and spends
     its steps on what varies (a sigmoid at 0.5 far from small targets learns slowly)."""
@@ -293,13 +304,14 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
           saturation_weight: float = 0.0, normalise: bool = False, spread_weight: float = 0.0,
           gesture_weight: float = 0.0, rounding_weight: float = 0.0, closure_weight: float = 0.0,
-          warp: bool = False, on_epoch=None, progress=print) -> dict:
+          warp: bool = False, reader_repeat: int = 1, on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder, or of the exported model in that
     folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
     `normalise`: features with a `features.Normalisation` whose prior is the training
     utterances' mean speech spectrum (kept in the checkpoint, so a resumed run and its
-    export use the same one). `warp`: each crop through `warp_and_mask`. `on_epoch(net,
+    export use the same one). `warp`: each crop through `warp_and_mask`. `reader_repeat`:
+    the real readers' clips that many times per epoch (`epoch_pool`). `on_epoch(net,
     cfg)` gets the features it trained on."""
     if smooth_where not in ("steady", "everywhere"):
         raise ValueError(f"smooth_where must be 'steady' or 'everywhere', not {smooth_where!r}")
@@ -345,6 +357,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         recipe["closure_weight"] = closure_weight
     if warp:
         recipe["warp_and_mask"] = True
+    if reader_repeat != 1:
+        recipe["reader_repeat"] = reader_repeat
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():
@@ -372,7 +386,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         t0 = time.time()
         net.train()
         # Similar lengths together, so padding stays small; batches in random order.
-        order = np.argsort([len(it["targets"]) + rng.uniform(0, 20) for it in items])
+        pool = epoch_pool(items, reader_repeat)
+        order = np.array(pool)[np.argsort([len(items[i]["targets"]) + rng.uniform(0, 20) for i in pool])]
         batches = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
         rng.shuffle(batches)
         total, count = 0.0, 0

@@ -293,6 +293,15 @@ def test_warping_moves_every_formant_by_one_factor_and_a_masked_band_loses_its_t
     assert masked.mean().item() == pytest.approx(cols.mean().item(), abs=1e-6)  # held at its mean, not zeroed
 
 
+def test_an_epoch_draws_the_real_readers_clips_as_often_as_asked_and_the_rest_once():
+    items = [{"actor": a} for a in (3, -1, 1001, 1002, 7)]
+    assert train.epoch_pool(items) == [0, 1, 2, 3, 4]
+    pool = train.epoch_pool(items, 3)
+    assert sorted(pool) == [0, 1, 2, 2, 2, 3, 3, 3, 4]
+    with pytest.raises(ValueError, match="at least 1"):
+        train.epoch_pool(items, 0)
+
+
 def test_a_finished_run_exports_as_a_model_folder_the_server_can_load(tmp_path):
     recs, out = fake_ravdess(tmp_path)
     work = tmp_path / "work"

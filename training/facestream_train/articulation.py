@@ -49,11 +49,8 @@ Predictor = Callable[[np.ndarray, int], np.ndarray]
 
 def frame_classes(phones: list[tuple[str, float, float]], frames: int) -> np.ndarray:
     """The viseme heard at each frame's timestamp ("sil" outside every phone)."""
-    t = np.arange(frames) / FPS
-    out = np.full(frames, "sil", dtype=object)
-    for name, start, end in phones:
-        out[(t >= start) & (t < end)] = viseme_of(name)
-    return out
+    names, places = frame_phones(phones, frames)
+    return np.array([viseme_of(n) if k >= 0 else "sil" for n, k in zip(names, places)], dtype=object)
 
 
 def frame_phones(phones: list[tuple[str, float, float]], frames: int) -> tuple[np.ndarray, np.ndarray]:

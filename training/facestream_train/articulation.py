@@ -312,8 +312,9 @@ def corpus_sets(corpus: Path, max_items: int | None = None, trained: int = 0) ->
     readers at all."""
     _, records = corpus_mod.load(corpus)
     sets = {"synthetic": [], "real": [], "speakers": []}
-    fitted = [r for r in records if r["split"] == "train" and r["actor"] >= 1000]
+    chosen = set()
     if trained:
+        fitted = [r for r in records if r["split"] == "train" and r["actor"] >= 1000]
         if not fitted:
             raise ValueError(f"{corpus}: no real readers in training to score (build the corpus with the LibriSpeech clips)")
         sets["trained"] = []
@@ -322,7 +323,7 @@ def corpus_sets(corpus: Path, max_items: int | None = None, trained: int = 0) ->
     for r in records:
         if r["split"] == "real_test":
             name = "speakers" if r["actor"] >= 1000 else "real"
-        elif trained and r["id"] in chosen:
+        elif r["id"] in chosen:
             name = "trained"
         else:
             name = "synthetic" if r["split"] == "test" and r["actor"] >= 0 else None

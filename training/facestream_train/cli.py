@@ -392,7 +392,8 @@ def train_cmd(args) -> int:
           smooth_weight=args.smooth_weight, init=Path(args.init) if args.init else None,
           normalise=args.normalise, spread_weight=args.spread_weight,
           gesture_weight=args.gesture_weight, rounding_weight=args.rounding_weight,
-          closure_weight=args.closure_weight, warp=args.warp, reader_repeat=args.reader_repeat)
+          closure_weight=args.closure_weight, warp=args.warp, reader_repeat=args.reader_repeat,
+          viseme_weight=args.viseme_weight)
     return 0
 
 
@@ -554,6 +555,10 @@ def main(argv=None) -> int:
     pt.add_argument("--reader-repeat", type=int, default=1, metavar="K",
                     help="each clip of a LibriSpeech reader K times per epoch, cropped anew each time "
                          "(train.epoch_pool): the real readers weigh more against Allison and the synthetic actors")
+    pt.add_argument("--viseme-weight", type=float, default=0.0,
+                    help="weight of a training-only viseme classifier on the recurrent layer's output "
+                         "(train.viseme_loss: cross-entropy against the viseme heard at each frame); "
+                         "never exported, the served network is unchanged")
     pt.add_argument("--spread-weight", type=float, default=0.0,
                     help="weight of the spread term: each crop's mouth channels asked to vary over time as much "
                          "as the teacher's (train.spread), against the mean face a per-frame loss settles on")

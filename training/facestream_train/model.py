@@ -123,12 +123,13 @@ class FaceNet(nn.Module):
         self.column = ColumnNet()
         self.frame = FrameNet(arch, dropout)
 
-    def sequence(self, cols: torch.Tensor, index: torch.Tensor, tbptt: int = 0):
+    def sequence(self, cols: torch.Tensor, index: torch.Tensor, tbptt: int = 0, hidden: bool = False):
         """Whole utterances with the column trick.
 
         cols [B,1,128,C] (all columns of each utterance, padded), index [B,T,32] into C.
         Gradients through the recurrent state are cut every `tbptt` frames (0: never).
-        Returns rotation [B,T,3], expression [B,T,46].
+        Returns rotation [B,T,3], expression [B,T,46], and with `hidden` also the
+        recurrent layer's output [B,T,256] (what training's viseme head reads).
         """
         b, t, w = index.shape
         feats = self.column(cols).squeeze(2)  # [B,256,C]
@@ -150,8 +151,10 @@ class FaceNet(nn.Module):
                 o, state = self.frame.recur(x[s : s + chunk], state)
                 outs.append(o)
             h = torch.cat(outs, dim=0)
-        rot, expr = self.frame.heads(h.transpose(0, 1).reshape(b * t, HIDDEN))
-        return rot.reshape(b, t, ROTATION), expr.reshape(b, t, EXPRESSION)
+        h = h.transpose(0, 1)  # [B,T,256]
+        rot, expr = self.frame.heads(h.reshape(b * t, HIDDEN))
+        rot, expr = rot.reshape(b, t, ROTATION), expr.reshape(b, t, EXPRESSION)
+        return (rot, expr, h) if hidden else (rot, expr)
 
 
 class WindowNet(nn.Module):

@@ -20,6 +20,8 @@ frame-to-frame differences:
   sound holds (within a vowel, in silence) and left free where it changes (onsets,
   releases), so the face keeps up with syllables. `"everywhere"` weights every frame
   alike, which also slows the jaw on real speech (training/EVALUATION.md).
+A `viseme_weight` adds a training-only classifier of the frame's viseme on the recurrent
+output (`viseme_loss`); the exported network does not contain it.
 The pipeline trains in two stages: from scratch (squared error, plus the velocity term
 for the recurrent models), then for the shipped architecture a short fine-tune (`init`)
 with squared error + the smoothness term. Adam(W). A checkpoint is written after every
@@ -38,7 +40,23 @@ import torch
 
 from . import corpus as corpus_mod
 from . import features
-from .model import FaceNet
+from .model import HIDDEN, FaceNet
+from .teacher import VISEMES, viseme_of
+
+# The classes of the viseme head (`viseme_loss`): the teacher's visemes, "sil" first.
+VISEME_NAMES = tuple(VISEMES)
+IGNORE = -100
+
+
+def frame_visemes(phones: list[tuple[str, float, float]] | None, frames: int) -> np.ndarray:
+    """[frames] int64: the class (`VISEME_NAMES`) of the viseme heard at each frame's
+    timestamp, as articulation labels frames; "sil" outside every phone. No phone times
+    (None): every frame IGNORE, so the frames train the face but not the head."""
+    if phones is None:
+        return np.full(frames, IGNORE, np.int64)
+    from .articulation import frame_phones
+    names, places = frame_phones(phones, frames)
+    return np.array([VISEME_NAMES.index(viseme_of(n)) if k >= 0 else 0 for n, k in zip(names, places)], np.int64)
 
 
 def prepare(corpus: Path, records: list[dict], look_ahead_samples: int = 0,
@@ -49,7 +67,8 @@ def prepare(corpus: Path, records: list[dict], look_ahead_samples: int = 0,
         cols, index = features.utterance_columns(audio, corpus_mod.FPS, len(targets), cfg,
                                                  look_ahead_samples=look_ahead_samples)
         items.append({"id": r["id"], "actor": r["actor"], "emotion": r["emotion"], "cols": cols,
-                      "index": index, "targets": targets})
+                      "index": index, "targets": targets,
+                      "visemes": frame_visemes(corpus_mod.load_phones(corpus, r["id"]), len(targets))})
     return items
 
 
@@ -70,6 +89,15 @@ def collate(items: list[dict]):
     return (torch.from_numpy(cols), torch.from_numpy(index), torch.from_numpy(targets), torch.from_numpy(mask))
 
 
+def collate_visemes(items: list[dict]) -> torch.Tensor:
+    """[B,T] int64: the items' `frame_visemes`, padded with IGNORE as `collate` pads."""
+    t = max(len(it["targets"]) for it in items)
+    out = np.full((len(items), t), IGNORE, np.int64)
+    for i, it in enumerate(items):
+        out[i, : len(it["visemes"])] = it["visemes"]
+    return torch.from_numpy(out)
+
+
 def crop(it: dict, frames: int, rng: np.random.Generator, from_start: float = 0.3) -> dict:
     """A run of `frames` consecutive frames with just the columns their windows need.
 
@@ -82,7 +110,10 @@ def crop(it: dict, frames: int, rng: np.random.Generator, from_start: float = 0.
     s = 0 if rng.random() < from_start else int(rng.integers(0, n - frames + 1))
     index = it["index"][s : s + frames]
     lo, hi = int(index[0, 0]), int(index[-1, -1]) + 1
-    return {**it, "cols": it["cols"][lo:hi], "index": index - lo, "targets": it["targets"][s : s + frames]}
+    out = {**it, "cols": it["cols"][lo:hi], "index": index - lo, "targets": it["targets"][s : s + frames]}
+    if "visemes" in it:
+        out["visemes"] = it["visemes"][s : s + frames]
+    return out
 
 
 def warp_and_mask(cols: torch.Tensor, rng: np.random.Generator, max_warp: float = 0.12,
@@ -272,15 +303,43 @@ def spread(expr: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> tor
     return ((std(p) - std(t)) ** 2).mean()
 
 
+def viseme_head() -> torch.nn.Linear:
+    """A linear classifier of the viseme from the recurrent layer's output: training only
+    (`viseme_loss`), never exported, so the served network stays the paper's."""
+    return torch.nn.Linear(HIDDEN, len(VISEME_NAMES))
+
+
+def viseme_loss(head: torch.nn.Linear, h: torch.Tensor, visemes: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of `head` on the recurrent output h [B,T,256] against the frames'
+    visemes [B,T] (`collate_visemes`; IGNORE frames left out).
+
+    The face targets are the teacher's blend of overlapping visemes: near a short /m/
+    they barely differ from a vowel's, and a face that hedges loses little. Naming the
+    sound of every frame is a sharper task that only a voice-independent reading of the
+    spectrum solves, and the face heads read the same recurrent state: speech
+    recognisers learn speaker-independent features from exactly this kind of target."""
+    if not bool((visemes != IGNORE).any()):
+        return h.sum() * 0.0  # no phone times in this batch: nothing to name
+    logits = head(h)
+    return torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), visemes.reshape(-1),
+                                             ignore_index=IGNORE)
+
+
 def step(net: FaceNet, opt, batch, tbptt: int, velocity_weight: float = 0.0, smooth_weight: float = 0.0,
          steady: torch.Tensor | None = None, weights: torch.Tensor | None = None, expression_loss: str = "mse",
          saturation_weight: float = 0.0, spread_weight: float = 0.0, gesture_weight: float = 0.0,
-         rounding_weight: float = 0.0, closure_weight: float = 0.0) -> float:
-    """One optimiser step on a `collate`d batch; returns the loss."""
+         rounding_weight: float = 0.0, closure_weight: float = 0.0, head: torch.nn.Linear | None = None,
+         visemes: torch.Tensor | None = None, viseme_weight: float = 0.0) -> float:
+    """One optimiser step on a `collate`d batch; returns the loss. With `viseme_weight`,
+    `head` and the batch's `visemes` (`collate_visemes`) add `viseme_loss`; `opt` must
+    hold the head's parameters too."""
     cols, idx, targets, mask = batch
     net.frame.preactivations = [] if saturation_weight > 0 else None
     try:
-        rot, expr = net.sequence(cols, idx, tbptt=tbptt)
+        if viseme_weight > 0:
+            rot, expr, h = net.sequence(cols, idx, tbptt=tbptt, hidden=True)
+        else:
+            rot, expr = net.sequence(cols, idx, tbptt=tbptt)
         fw = gesture_weights(targets, gesture_weight, rounding_weight, closure_weight) \
             if gesture_weight > 0 or rounding_weight > 0 or closure_weight > 0 else None
         loss = loss_fn(rot, expr, targets, mask, velocity_weight, smooth_weight, steady, weights, expression_loss, fw)
@@ -288,11 +347,14 @@ def step(net: FaceNet, opt, batch, tbptt: int, velocity_weight: float = 0.0, smo
             loss = loss + saturation_weight * saturation(net.frame.preactivations)
         if spread_weight > 0:
             loss = loss + spread_weight * spread(expr, targets, mask)
+        if viseme_weight > 0:
+            loss = loss + viseme_weight * viseme_loss(head, h, visemes)
     finally:
         net.frame.preactivations = None
     opt.zero_grad()
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+    params = list(net.parameters()) + (list(head.parameters()) if head is not None else [])
+    torch.nn.utils.clip_grad_norm_(params, 5.0)
     opt.step()
     return loss.item()
 
@@ -304,15 +366,18 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
           saturation_weight: float = 0.0, normalise: bool = False, spread_weight: float = 0.0,
           gesture_weight: float = 0.0, rounding_weight: float = 0.0, closure_weight: float = 0.0,
-          warp: bool = False, reader_repeat: int = 1, on_epoch=None, progress=print) -> dict:
+          warp: bool = False, reader_repeat: int = 1, viseme_weight: float = 0.0, on_epoch=None,
+          progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder, or of the exported model in that
     folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
     `normalise`: features with a `features.Normalisation` whose prior is the training
     utterances' mean speech spectrum (kept in the checkpoint, so a resumed run and its
     export use the same one). `warp`: each crop through `warp_and_mask`. `reader_repeat`:
-    the real readers' clips that many times per epoch (`epoch_pool`). `on_epoch(net,
-    cfg)` gets the features it trained on."""
+    the real readers' clips that many times per epoch (`epoch_pool`). `viseme_weight`:
+    a `viseme_head` on the recurrent output trained beside the face (`viseme_loss`),
+    kept in the checkpoint, never exported. `on_epoch(net, cfg)` gets the features it
+    trained on."""
     if smooth_where not in ("steady", "everywhere"):
         raise ValueError(f"smooth_where must be 'steady' or 'everywhere', not {smooth_where!r}")
     torch.manual_seed(seed)
@@ -340,7 +405,9 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         net.load_state_dict(torch.load(Path(init) / "checkpoint.pt", weights_only=False)["model"])
     else:
         init_heads(net, items)
-    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    head = viseme_head() if viseme_weight > 0 else None
+    params = list(net.parameters()) + (list(head.parameters()) if head is not None else [])
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     recipe = {"velocity_weight": velocity_weight, "smooth_weight": smooth_weight,
               "smooth_where": smooth_where if smooth_weight > 0 else None, "dropout": dropout,
               "mouth_weight": mouth_weight, "look_ahead_samples": look_ahead_samples,
@@ -359,6 +426,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         recipe["warp_and_mask"] = True
     if reader_repeat != 1:
         recipe["reader_repeat"] = reader_repeat
+    if viseme_weight > 0:
+        recipe["viseme_weight"] = viseme_weight
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():
@@ -368,6 +437,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
             raise ValueError(f"{ckpt} was trained with {had}, not {recipe}: resuming would mix two losses; "
                              "delete that run or train into another folder")
         net.load_state_dict(saved["model"])
+        if head is not None:
+            head.load_state_dict(saved["viseme_head"])
         opt.load_state_dict(saved["opt"])
         state = {**saved["state"], "recipe": recipe, "features": cfg.to_manifest()}
         progress(f"train {arch} ({out.name}): resuming after epoch {state['epoch']}")
@@ -392,7 +463,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         rng.shuffle(batches)
         total, count = 0.0, 0
         for k, bidx in enumerate(batches):
-            batch = collate([crop(items[i], crop_frames, rng) for i in bidx])
+            crops = [crop(items[i], crop_frames, rng) for i in bidx]
+            batch = collate(crops)
             if warp:
                 batch = (warp_and_mask(batch[0], rng),) + batch[1:]
             steady = steadiness(batch[0], batch[1], sigma) if sigma is not None else None
@@ -400,7 +472,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
                         smooth_weight=smooth_weight, steady=steady, weights=weights,
                         expression_loss=expression_loss, saturation_weight=saturation_weight,
                         spread_weight=spread_weight, gesture_weight=gesture_weight,
-                        rounding_weight=rounding_weight, closure_weight=closure_weight)
+                        rounding_weight=rounding_weight, closure_weight=closure_weight, head=head,
+                        visemes=collate_visemes(crops) if head is not None else None, viseme_weight=viseme_weight)
             total += loss * len(bidx)
             count += len(bidx)
             if (k + 1) % 50 == 0:
@@ -413,7 +486,10 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         if on_epoch is not None:
             net.eval()
             state["history"][-1].update(on_epoch(net, cfg))
-        torch.save({"model": net.state_dict(), "opt": opt.state_dict(), "state": state}, ckpt)
+        saved = {"model": net.state_dict(), "opt": opt.state_dict(), "state": state}
+        if head is not None:
+            saved["viseme_head"] = head.state_dict()
+        torch.save(saved, ckpt)
         progress(f"train {arch} ({out.name}): epoch {epoch + 1}/{epochs} loss {total / max(count, 1):.5f} ({dt:.0f} s)")
     (out / "history.json").write_text(json.dumps(state, indent=1))
     return {"net": net.eval(), "state": state, "train_frames": frames_total, "train_utterances": len(items),

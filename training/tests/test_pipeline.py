@@ -302,19 +302,70 @@ def test_an_epoch_draws_the_real_readers_clips_as_often_as_asked_and_the_rest_on
         train.epoch_pool(items, 0)
 
 
+def test_frames_are_labelled_with_the_viseme_heard_and_unlabelled_clips_are_left_out():
+    phones = [("pau", 0.0, 0.1), ("m", 0.1, 0.2), ("aa", 0.2, 0.3)]
+    got = train.frame_visemes(phones, 12)
+    names = [train.VISEME_NAMES[k] for k in got]
+    assert names == ["sil"] * 3 + ["PP"] * 3 + ["aa"] * 3 + ["sil"] * 3
+    assert train.frame_visemes(None, 5).tolist() == [train.IGNORE] * 5
+    items = [{"targets": np.zeros((4, 49)), "visemes": got[:4]}, {"targets": np.zeros((2, 49)), "visemes": got[4:6]}]
+    batch = train.collate_visemes(items)
+    assert batch.tolist()[1] == got[4:6].tolist() + [train.IGNORE] * 2
+    frame_numbers = np.repeat(np.arange(12.0)[:, None], 49, axis=1)
+    for seed in range(5):
+        cropped = train.crop({"targets": frame_numbers, "visemes": got, "cols": np.zeros((60, 128)),
+                              "index": np.arange(12)[:, None] + np.arange(32)[None]}, 6,
+                             np.random.default_rng(seed), 0.0)
+        s = int(cropped["targets"][0, 0])
+        assert cropped["visemes"].tolist() == got[s : s + 6].tolist()
+
+
+def test_the_viseme_head_learns_through_the_network_and_ignores_unlabelled_frames():
+    import torch
+    from facestream_train.model import FaceNet
+    torch.manual_seed(0)
+    net, head = FaceNet("gru"), train.viseme_head()
+    g = torch.Generator().manual_seed(0)
+    cols = torch.randn(2, 1, 128, 60, generator=g)
+    index = (torch.arange(20)[:, None] + torch.arange(32)[None]).expand(2, 20, 32).contiguous()
+    targets, mask = torch.rand(2, 20, 49, generator=g), torch.ones(2, 20)
+    visemes = torch.randint(0, len(train.VISEME_NAMES), (2, 20), generator=g)
+    visemes[1, 10:] = train.IGNORE
+    _, _, h = net.sequence(cols, index, hidden=True)
+    before = train.viseme_loss(head, h, visemes).item()
+    # Frames marked IGNORE do not count, whatever their label would have been.
+    other = visemes.clone()
+    other[1, 10:] = train.IGNORE
+    assert train.viseme_loss(head, h, other).item() == pytest.approx(before)
+    assert train.viseme_loss(head, h, torch.full_like(visemes, train.IGNORE)).item() == 0.0
+    opt = torch.optim.AdamW(list(net.parameters()) + list(head.parameters()), lr=3e-3)
+    conv_before = net.column.layers[0][0].weight.detach().clone()
+    for _ in range(30):
+        train.step(net, opt, (cols, index, targets, mask), 50, head=head, visemes=visemes, viseme_weight=1.0)
+    _, _, h = net.sequence(cols, index, hidden=True)
+    assert train.viseme_loss(head, h, visemes).item() < 0.5 * before
+    assert not torch.equal(conv_before, net.column.layers[0][0].weight), "the gradient reaches the convolutions"
+
+
 def test_a_finished_run_exports_as_a_model_folder_the_server_can_load(tmp_path):
+    import torch
     recs, out = fake_ravdess(tmp_path)
     work = tmp_path / "work"
     work.mkdir()
     (work / "corpus").symlink_to(out)
     train.train("gru", out, tmp_path / "run", epochs=1, batch_size=2, spread_weight=1.0, gesture_weight=2.0,
-                progress=lambda m: None)
+                viseme_weight=0.1, progress=lambda m: None)
+    saved = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert saved["viseme_head"]["weight"].shape == (len(train.VISEME_NAMES), 256)
+    again = train.train("gru", out, tmp_path / "run", epochs=2, batch_size=2, spread_weight=1.0,
+                        gesture_weight=2.0, viseme_weight=0.1, progress=lambda m: None)
+    assert again["state"]["epoch"] == 2  # resumed with its head
     assert cli.main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "m"), "--name", "mine",
                      "--work", str(work), "--threads", "1"]) == 0
     m = json.loads((tmp_path / "m" / "manifest.json").read_text())
     assert m["name"] == "mine" and m["look_ahead_samples"] == 0
-    assert m["training"]["recipe"]["spread_weight"] == 1.0 and m["training"]["epochs"] == 1
-    assert m["training"]["recipe"]["gesture_weight"] == 2.0
+    assert m["training"]["recipe"]["spread_weight"] == 1.0 and m["training"]["epochs"] == 2
+    assert m["training"]["recipe"]["gesture_weight"] == 2.0 and m["training"]["recipe"]["viseme_weight"] == 0.1
     assert m["evaluation"]["parity"]["onnxruntime_vs_torch_max_abs"] <= 1e-4
     assert (tmp_path / "m" / "test_vectors.json").exists()
     with pytest.raises(SystemExit, match="no corpus"):

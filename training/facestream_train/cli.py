@@ -244,6 +244,9 @@ def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int
 def articulation_cmd(args) -> int:
     if (args.bf16 or args.check_bf16) and not args.engine:
         raise SystemExit("articulation --bf16 and --check-bf16 run the server's engine: give --engine BINARY too")
+    if args.audio and args.trained_readers:
+        raise SystemExit("articulation --trained-readers draws clips from the training corpus, which --audio "
+                         "does not use: give one or the other")
     torch.set_num_threads(args.threads)
     work = Path(args.work)
     if args.audio:

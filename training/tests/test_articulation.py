@@ -202,6 +202,10 @@ def test_anyones_recordings_get_the_table_per_speaker(tmp_path, capsys):
     assert {"closure_fraction", "jaw_fraction", "rounding_fraction"} <= set(a)
     assert "The ARKit output" in printed.out and "| anna |" in printed.out
     assert "Lip closure by bilabial phone" in printed.out and "| your recordings, pooled | /b/ (" in printed.out
+    # The training corpus's readers cannot be drawn from someone's own folder.
+    with pytest.raises(SystemExit, match="--trained-readers draws clips from the training corpus"):
+        cli.main(["articulation", str(model), "--audio", str(rec), "--trained-readers", "5",
+                  "--work", str(tmp_path / "work")])
 
 
 def test_noise_is_mixed_at_the_snr_asked():

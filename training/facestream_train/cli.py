@@ -48,7 +48,8 @@ def speech_sample() -> np.ndarray | None:
 
 
 def loss_description(velocity_weight: float, smooth, sigma: float | None, mouth_weight: float = 1.0,
-                     expression_loss: str = "mse", saturation_weight: float = 0.0) -> str:
+                     expression_loss: str = "mse", saturation_weight: float = 0.0, spread_weight: float = 0.0,
+                     gesture_weight: float = 0.0) -> str:
     """The manifest's account of a model's loss, stage by stage."""
     text = "stage 1: squared error (paper eq. 3)" if expression_loss == "mse" else \
         "stage 1: cross-entropy of the expression weights against the teacher's (less its entropy) + 2 x squared error of the rotation"
@@ -58,6 +59,10 @@ def loss_description(velocity_weight: float, smooth, sigma: float | None, mouth_
         text += f"; + {saturation_weight:g} x mean squared excess of Dense1/Dense2 pre-activations over |x| = 2"
     if velocity_weight > 0:
         text += f" + {velocity_weight:g} x squared error of frame-to-frame differences against the teacher's"
+    if gesture_weight > 0:
+        text += f"; each frame's error weighted 1 + {gesture_weight:g} x the teacher's lip closure or rounding on it"
+    if spread_weight > 0:
+        text += f"; + {spread_weight:g} x squared difference of each crop's mouth spread over time from the teacher's"
     if smooth is not None:
         text += f"; stage 2 (fine-tune, {smooth.smooth_epochs} epochs): squared error + {smooth.smooth_weight:g} x mean squared frame-to-frame change of the prediction"
         if smooth.smooth_where == "steady":
@@ -119,7 +124,8 @@ def pipeline(args) -> int:
         run = train(arch, cdir, work / "runs" / run_name, epochs=epochs[arch], seed=args.seed, velocity_weight=velocity[arch],
                     max_utterances=args.max_utterances, max_minutes=minutes[arch], mouth_weight=args.mouth_weight,
                     look_ahead_samples=la, expression_loss=args.expression_loss, saturation_weight=args.saturation_weight,
-                    normalise=args.normalise, on_epoch=on_epoch, progress=log)
+                    normalise=args.normalise, spread_weight=args.spread_weight, gesture_weight=args.gesture_weight,
+                    on_epoch=on_epoch, progress=log)
         run["stage1"] = run["state"]
         if arch in smooth_archs and la == 0:
             stage1[arch] = run["net"]
@@ -165,7 +171,8 @@ def pipeline(args) -> int:
                 "train_seconds": round(run["stage1"]["seconds"] + (run["state"]["seconds"] if arch in smooth_archs and la == 0 else 0), 1),
                 "loss": loss_description(velocity[arch], args if arch in smooth_archs and la == 0 else None,
                                          run["state"].get("steady_sigma"), args.mouth_weight, args.expression_loss,
-                                         args.saturation_weight),
+                                         args.saturation_weight, args.spread_weight, args.gesture_weight),
+                "recipe": run["stage1"].get("recipe"),
                 "optimizer": "AdamW lr 1e-3 cosine" + (f"; fine-tune lr {args.smooth_lr:g} cosine" if arch in smooth_archs and la == 0 else ""),
                 "batches": "4 crops of 64 frames", "architecture": arch,
                 "machine": f"{os.cpu_count()} cores ({platform.machine()}), {args.threads} torch threads, torch {torch.__version__}",
@@ -470,6 +477,11 @@ def main(argv=None) -> int:
     pp.add_argument("--look-ahead-samples", type=int, default=LOOK_AHEAD_SAMPLES,
                     help="also train and ship a CNN+GRU whose windows end this far past each frame (whole hops of 128, "
                          "at most 4410 = 100 ms; 0: none)")
+    pp.add_argument("--spread-weight", type=float, default=0.0,
+                    help="weight of the spread term in stage 1 (train.spread), every architecture")
+    pp.add_argument("--gesture-weight", type=float, default=0.0,
+                    help="stage 1's frames where the teacher closes or rounds the lips weigh 1 + this much more "
+                         "(train.gesture_weights), every architecture")
     pp.add_argument("--look-ahead-name", default="lookahead", help="the look-ahead model's name and folder")
     pp.add_argument("--real-copies", type=int, default=2,
                     help="augmented copies of each real training prompt in the corpus (0: synthetic speech only)")

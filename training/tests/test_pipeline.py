@@ -12,7 +12,8 @@ from facestream_train import cli, corpus, train
 
 def test_small_pipeline_end_to_end(tmp_path):
     rc = cli.main(["pipeline", "--work", str(tmp_path / "work"), "--models-out", str(tmp_path / "models"),
-                   "--small", "--no-librispeech", "--epochs", "1", "--epochs-other", "1", "--smooth-epochs", "1", "--threads", "2"])
+                   "--small", "--no-librispeech", "--epochs", "1", "--epochs-other", "1", "--smooth-epochs", "1", "--threads", "2",
+                   "--gesture-weight", "2", "--spread-weight", "1"])
     assert rc == 0
     m = json.loads((tmp_path / "models" / "default" / "manifest.json").read_text())
     assert m["architecture"] == "gru" and m["state_size"] == 256
@@ -31,6 +32,8 @@ def test_small_pipeline_end_to_end(tmp_path):
     assert "CNN+GRU, stage 1 only" in tables and "CNN+GRU, fine-tuned" in tables
     assert "CNN+GRU against CNN-static, held out" in tables
     assert "stage 2 (fine-tune, 1 epochs)" in m["training"]["loss"] and "exp(-|dL|" in m["training"]["loss"]
+    assert "weighted 1 + 2 x the teacher's lip closure" in m["training"]["loss"] and "+ 1 x squared" in m["training"]["loss"]
+    assert m["training"]["recipe"]["gesture_weight"] == 2.0 and m["training"]["recipe"]["spread_weight"] == 1.0
     v = json.loads((tmp_path / "models" / "default" / "test_vectors.json").read_text())
     assert {s["name"] for s in v["signals"]} >= {"chirp", "bursts"}
     # The look-ahead model: same network, windows shifted, shipped beside the default.

@@ -403,7 +403,7 @@ def train_cmd(args) -> int:
           normalise=args.normalise, spread_weight=args.spread_weight,
           gesture_weight=args.gesture_weight, rounding_weight=args.rounding_weight,
           closure_weight=args.closure_weight, warp=args.warp, reader_repeat=args.reader_repeat,
-          viseme_weight=args.viseme_weight)
+          viseme_weight=args.viseme_weight, readers=args.librispeech_readers)
     return 0
 
 
@@ -574,6 +574,9 @@ def main(argv=None) -> int:
                     help="weight of a training-only viseme classifier on the recurrent layer's output "
                          "(train.viseme_loss: cross-entropy against the viseme heard at each frame); "
                          "never exported, the served network is unchanged")
+    pt.add_argument("--librispeech-readers", type=int, default=None, metavar="N",
+                    help="train on only N of the LibriSpeech readers (a fixed draw, train.keep_readers): how the "
+                         "held-out figures grow with the number of real voices")
     pt.add_argument("--spread-weight", type=float, default=0.0,
                     help="weight of the spread term: each crop's mouth channels asked to vary over time as much "
                          "as the teacher's (train.spread), against the mean face a per-frame loss settles on")

@@ -153,6 +153,19 @@ def epoch_pool(items: list[dict], reader_repeat: int = 1) -> list[int]:
     return list(range(len(items))) + readers * (reader_repeat - 1)
 
 
+def keep_readers(records: list[dict], readers: int | None, seed: int = 0) -> list[dict]:
+    """The training records with only `readers` of the LibriSpeech readers (actor >= 1000,
+    a fixed seeded draw; None keeps every one): how the held-out figures grow with the
+    number of real voices in training."""
+    if readers is None:
+        return records
+    everyone = sorted({r["actor"] for r in records if r["actor"] >= 1000})
+    if not 0 <= readers <= len(everyone):
+        raise ValueError(f"readers must be between 0 and the corpus's {len(everyone)} LibriSpeech readers, not {readers}")
+    kept = set(np.random.default_rng(seed).permutation(everyone)[:readers].tolist())
+    return [r for r in records if r["actor"] < 1000 or r["actor"] in kept]
+
+
 def init_heads(net: FaceNet, items: list[dict]) -> None:
     """Output biases at the data's mean, so training starts from the mean face and spends
     its steps on what varies (a sigmoid at 0.5 far from small targets learns slowly)."""
@@ -366,8 +379,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
           mouth_weight: float = 1.0, look_ahead_samples: int = 0, expression_loss: str = "mse",
           saturation_weight: float = 0.0, normalise: bool = False, spread_weight: float = 0.0,
           gesture_weight: float = 0.0, rounding_weight: float = 0.0, closure_weight: float = 0.0,
-          warp: bool = False, reader_repeat: int = 1, viseme_weight: float = 0.0, on_epoch=None,
-          progress=print) -> dict:
+          warp: bool = False, reader_repeat: int = 1, viseme_weight: float = 0.0, readers: int | None = None,
+          on_epoch=None, progress=print) -> dict:
     """Trains `arch` into `out` (resuming from its checkpoint), from scratch or, with
     `init`, from the weights of the run in that folder, or of the exported model in that
     folder (manifest.json: `from_model_folder`), as a fine-tune with a fresh optimizer.
@@ -376,14 +389,14 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
     export use the same one). `warp`: each crop through `warp_and_mask`. `reader_repeat`:
     the real readers' clips that many times per epoch (`epoch_pool`). `viseme_weight`:
     a `viseme_head` on the recurrent output trained beside the face (`viseme_loss`),
-    kept in the checkpoint, never exported. `on_epoch(net, cfg)` gets the features it
-    trained on."""
+    kept in the checkpoint, never exported. `readers`: only that many LibriSpeech readers
+    in training (`keep_readers`). `on_epoch(net, cfg)` gets the features it trained on."""
     if smooth_where not in ("steady", "everywhere"):
         raise ValueError(f"smooth_where must be 'steady' or 'everywhere', not {smooth_where!r}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     index, records = corpus_mod.load(corpus)
-    train_recs = [r for r in records if r["split"] == "train"][: max_utterances or None]
+    train_recs = keep_readers([r for r in records if r["split"] == "train"], readers, seed)[: max_utterances or None]
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
     cfg = features.DEFAULT
@@ -428,6 +441,8 @@ def train(arch: str, corpus: Path, out: Path, epochs: int, batch_size: int = 4, 
         recipe["reader_repeat"] = reader_repeat
     if viseme_weight > 0:
         recipe["viseme_weight"] = viseme_weight
+    if readers is not None:
+        recipe["librispeech_readers"] = readers
     weights = output_weights(mouth_weight) if mouth_weight != 1.0 else None
     state = {"epoch": 0, "history": [], "seconds": 0.0, "recipe": recipe, "features": cfg.to_manifest()}
     if ckpt.exists():

@@ -305,6 +305,20 @@ def test_an_epoch_draws_the_real_readers_clips_as_often_as_asked_and_the_rest_on
         train.epoch_pool(items, 0)
 
 
+def test_a_run_can_keep_only_some_readers_and_keeps_everyone_else():
+    records = [{"actor": a, "id": str(i)} for i, a in enumerate([3, 100, 1001, 1001, 1002, 1003, -1])]
+    assert train.keep_readers(records, None) == records
+    none = train.keep_readers(records, 0)
+    assert [r["actor"] for r in none] == [3, 100, -1]
+    two = train.keep_readers(records, 2, seed=4)
+    kept = {r["actor"] for r in two if r["actor"] >= 1000}
+    assert len(kept) == 2 and [r for r in two if r["actor"] < 1000] == none
+    assert sum(r["actor"] == 1001 for r in two) in (0, 2), "a reader comes with all of their clips or none"
+    assert train.keep_readers(records, 2, seed=4) == two, "the draw is fixed"
+    with pytest.raises(ValueError, match="between 0 and the corpus's 3"):
+        train.keep_readers(records, 4)
+
+
 def test_frames_are_labelled_with_the_viseme_heard_and_unlabelled_clips_are_left_out():
     phones = [("pau", 0.0, 0.1), ("m", 0.1, 0.2), ("aa", 0.2, 0.3)]
     got = train.frame_visemes(phones, 12)

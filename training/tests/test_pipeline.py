@@ -350,10 +350,11 @@ def test_the_viseme_head_learns_through_the_network_and_ignores_unlabelled_frame
     visemes[1, 10:] = train.IGNORE
     _, _, h = net.sequence(cols, index, hidden=True)
     before = train.viseme_loss(head, h, visemes).item()
-    # Frames marked IGNORE do not count, whatever their label would have been.
-    other = visemes.clone()
-    other[1, 10:] = train.IGNORE
-    assert train.viseme_loss(head, h, other).item() == pytest.approx(before)
+    # Frames marked IGNORE do not count, whatever the network made of them.
+    other = h.detach().clone()
+    other[1, 10:] = torch.randn(10, 256, generator=g) * 5
+    assert train.viseme_loss(head, other, visemes).item() == pytest.approx(before)
+    assert train.viseme_loss(head, other[:, :10], visemes[:, :10]).item() != pytest.approx(before)
     assert train.viseme_loss(head, h, torch.full_like(visemes, train.IGNORE)).item() == 0.0
     opt = torch.optim.AdamW(list(net.parameters()) + list(head.parameters()), lr=3e-3)
     conv_before = net.column.layers[0][0].weight.detach().clone()

@@ -237,7 +237,6 @@ fn read_error(e: axum::Error, max_message: usize) -> (u16, Error) {
     }
 }
 
-/// Runs one WebSocket session to its end.
 fn millis(d: Duration) -> u64 {
     u64::try_from(d.as_millis()).unwrap_or(u64::MAX)
 }
@@ -250,13 +249,19 @@ fn close_reason(message: &str) -> String {
     crate::error::truncate_to(message, MAX_REASON_BYTES - '…'.len_utf8())
 }
 
+/// How long the server goes on reading (and discarding) after its close frame, waiting
+/// for the client's: under the shutdown's ending grace, so a drained session's
+/// connection is gone before the server stops.
+const CLOSE_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// Runs one WebSocket session to its end.
 pub async fn serve_socket(
     socket: WebSocket,
     service: Arc<Service>,
     max_message: usize,
     key: Option<String>,
 ) {
-    let (mut sink, stream) = socket.split();
+    let (mut sink, mut stream) = socket.split();
     let protobuf = Arc::new(AtomicBool::new(false));
     let flag = Arc::clone(&protobuf);
     // The close code a protocol error asks for (1002, 1007), if one ended the input.
@@ -270,7 +275,8 @@ pub async fn serve_socket(
     let answered = Arc::new(AtomicU64::new(0));
     let pong = Arc::clone(&answered);
     let send_timeout = service.limits.send_timeout;
-    let inbound = stream
+    // Borrowed, so the socket can still be read once the session is over (below).
+    let inbound = (&mut stream)
         // A close frame ends the session's input, as the end of a gRPC stream does: the
         // driver takes it as the end of audio (though the frames still owed can no longer
         // reach a client that has closed).
@@ -309,10 +315,10 @@ pub async fn serve_socket(
                         // Not reading: dropping the receiver ends the session as a
                         // client that is gone, and frees its place.
                         tracing::info!(send_timeout_secs = send_timeout.as_secs_f64(), "WebSocket client answers no ping: it is not reading; session closed");
-                        return;
+                        return false;
                     }
                     if sink.send(Message::Ping(Default::default())).await.is_err() {
-                        return;
+                        return false;
                     }
                     continue;
                 }
@@ -341,22 +347,37 @@ pub async fn serve_socket(
                         },
                         reason: reason.into(),
                     };
-                    let _ = sink.send(Message::Close(Some(close))).await;
-                    return;
+                    return sink.send(Message::Close(Some(close))).await.is_ok();
                 }
             };
             if sent.is_err() {
-                return;
+                return false;
             }
         }
-        let _ = sink
-            .send(Message::Close(Some(CloseFrame {
-                code: 1000,
-                reason: "session ended".into(),
-            })))
-            .await;
+        sink.send(Message::Close(Some(CloseFrame {
+            code: 1000,
+            reason: "session ended".into(),
+        })))
+        .await
+        .is_ok()
     };
-    tokio::join!(driver, writer);
+    let ((), closed) = tokio::join!(driver, writer);
+    if closed {
+        // RFC 6455's closing handshake: the server reads until the client's close frame
+        // (or the end of the stream) before it drops the connection. A socket closed with
+        // unread input (audio the client sent before it saw our close) is reset rather
+        // than closed, and a reset throws away what is still queued to send: the last
+        // frames, `snapshot`, `ended` and the close frame itself, whenever the client
+        // (or a proxy before it) reads slower than the server wrote.
+        let _ = tokio::time::timeout(CLOSE_HANDSHAKE_TIMEOUT, async {
+            while let Some(Ok(m)) = stream.next().await {
+                if matches!(m, Message::Close(_)) {
+                    break;
+                }
+            }
+        })
+        .await;
+    }
 }
 
 #[cfg(test)]

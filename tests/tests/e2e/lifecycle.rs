@@ -464,3 +464,78 @@ async fn readiness_goes_false_at_the_high_water_mark_and_back_below_it() {
     drop(held);
     server.stop().await.unwrap();
 }
+
+/// A WebSocket client that is still sending when the session ends, and reads only after
+/// the server has let the connection go, still gets every frame, `ended` and the close
+/// frame. Its receive window is kept tiny, so most of that is still queued in the server
+/// when it finishes: a server that dropped the socket with the client's last audio unread
+/// would reset the connection, and a reset throws the queue away (what a slow reader, or
+/// a proxy under load, loses). The server reads on until the client's close frame, or,
+/// as here where the client does not read, until its bound; then the connection ends
+/// with a plain FIN and the queue drains as the client reads.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_still_sending_when_the_session_ends_gets_all_of_it() {
+    use futures::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let server = ChildServer::spawn(&[]).unwrap();
+    let http: std::net::SocketAddr = server.http.parse().unwrap();
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.set_recv_buffer_size(1024).unwrap();
+    let tcp = socket.connect(http).await.unwrap();
+    let url = format!("ws://{http}/v1/animate");
+    let (mut ws, _) = tokio_tungstenite::client_async(url, tcp).await.unwrap();
+    ws.send(Message::text(
+        r#"{"type":"config","sample_rate":16000,"encoding":"pcm_s16le"}"#,
+    ))
+    .await
+    .unwrap();
+    let chunk = s16_bytes(&[0.1; 320]);
+    // 0.2 s of audio: six frames, whose text (with `ended`) outgrows the window but not
+    // the server's send buffer, so its writer finishes without the client reading.
+    for _ in 0..10 {
+        ws.send(Message::binary(chunk.clone())).await.unwrap();
+    }
+    ws.send(Message::text(r#"{"type":"end"}"#)).await.unwrap();
+    // Audio after the end: the server's session no longer reads it.
+    for _ in 0..10 {
+        ws.send(Message::binary(chunk.clone())).await.unwrap();
+    }
+    // The connection gone from the server's count (only the scrape's own is left).
+    poll_until(
+        "the WebSocket connection closed by the server",
+        Duration::from_secs(20),
+        || async {
+            match http_get(http, "/metrics").await {
+                Ok((200, page)) => {
+                    match metric_sum(&page, "facestream_connections", &["listener=\"http\""]) {
+                        v if v <= 1.0 => Ok(()),
+                        v => Err(format!("{v} open")),
+                    }
+                }
+                other => Err(format!("/metrics gave {other:?}")),
+            }
+        },
+    )
+    .await;
+    let mut frames = 0;
+    let mut texts = Vec::new();
+    let close = loop {
+        match tokio::time::timeout(Duration::from_secs(20), ws.next())
+            .await
+            .expect("the rest of the session within 20 s")
+        {
+            Some(Ok(Message::Text(t))) if t.contains("\"frame\"") => frames += 1,
+            Some(Ok(Message::Text(t))) => texts.push(t.to_string()),
+            Some(Ok(Message::Close(f))) => break f.map(|f| u16::from(f.code)),
+            Some(Ok(_)) => {}
+            Some(Err(e)) => panic!("after {frames} frames and {texts:?}: {e}"),
+            None => panic!("after {frames} frames and {texts:?}: no close frame"),
+        }
+    };
+    assert_eq!(frames, 6, "{texts:?}");
+    assert!(
+        texts.last().is_some_and(|t| t.contains("\"ended\"")),
+        "{texts:?}"
+    );
+    assert_eq!(close, Some(1000));
+}

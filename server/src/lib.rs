@@ -603,6 +603,9 @@ impl Server {
 /// How long sessions ended by the drain get to send their last frames, snapshot and
 /// `ended` before the server stops.
 const ENDING_GRACE: Duration = Duration::from_secs(5);
+// A WebSocket session's closing handshake is bounded below this grace, so a drained
+// session's connection ends before the server stops waiting for it.
+const _: () = assert!(api::ws::CLOSE_HANDSHAKE_TIMEOUT.as_millis() < ENDING_GRACE.as_millis());
 
 /// How often gRPC health looks at the session count under `--ready-max-sessions`: a
 /// balancer's health checks come seconds apart.

@@ -252,7 +252,7 @@ fn close_reason(message: &str) -> String {
 /// How long the server goes on reading (and discarding) after its close frame, waiting
 /// for the client's: under the shutdown's ending grace, so a drained session's
 /// connection is gone before the server stops.
-const CLOSE_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(3);
+pub(crate) const CLOSE_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(3);
 
 /// Runs one WebSocket session to its end.
 pub async fn serve_socket(

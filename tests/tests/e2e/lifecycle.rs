@@ -501,20 +501,11 @@ async fn a_client_still_sending_when_the_session_ends_gets_all_of_it() {
         ws.send(Message::binary(chunk.clone())).await.unwrap();
     }
     // The connection gone from the server's count (only the scrape's own is left).
-    poll_until(
-        "the WebSocket connection closed by the server",
-        Duration::from_secs(20),
-        || async {
-            match http_get(http, "/metrics").await {
-                Ok((200, page)) => {
-                    match metric_sum(&page, "facestream_connections", &["listener=\"http\""]) {
-                        v if v <= 1.0 => Ok(()),
-                        v => Err(format!("{v} open")),
-                    }
-                }
-                other => Err(format!("/metrics gave {other:?}")),
-            }
-        },
+    wait_for_metric_to(
+        &server.http,
+        "facestream_connections",
+        "down to the scrape's own",
+        |v| v <= 1.0,
     )
     .await;
     let mut frames = 0;

@@ -228,6 +228,9 @@ pub struct ModelConfig {
     pub force_window: bool,
 }
 
+/// `--idle-spin-us`'s default (the bench's too).
+pub const DEFAULT_IDLE_SPIN_US: u64 = 100;
+
 #[derive(Debug, Clone, Args)]
 pub struct EngineConfig {
     /// Inference threads; 0 means one per core.
@@ -240,6 +243,12 @@ pub struct EngineConfig {
     /// is queued as soon as a worker is free (lowest latency; batches still form under load).
     #[arg(long, env = "FACESTREAM_MAX_WAIT_US", default_value_t = 0)]
     pub max_wait_us: u64,
+    /// How long an inference thread that finds no frame queued keeps watching for one
+    /// before it sleeps, in microseconds: a frame that arrives meanwhile starts without
+    /// the cost of waking a thread. One thread watches at a time. 0 sleeps at once (for
+    /// hosts where a busy-waiting thread is unwelcome).
+    #[arg(long, env = "FACESTREAM_IDLE_SPIN_US", default_value_t = DEFAULT_IDLE_SPIN_US)]
+    pub idle_spin_us: u64,
     /// Inference library: tract (pure Rust, always built) or ort (onnxruntime, in builds
     /// with `--features ort`; needs --ort-dylib).
     #[arg(long, env = "FACESTREAM_BACKEND", value_enum, default_value_t = Backend::Tract)]

@@ -195,6 +195,7 @@ pub fn engine_options(e: &EngineConfig) -> anyhow::Result<EngineOptions> {
             max_wait: Duration::from_micros(e.max_wait_us),
         },
         queue_capacity: e.queue_capacity,
+        idle_spin: Duration::from_micros(e.idle_spin_us),
     })
 }
 

@@ -47,6 +47,11 @@ struct Args {
     /// one this CPU runs.
     #[arg(long, value_delimiter = ',')]
     kernels: Vec<String>,
+    /// How long the engine's worker watches an empty queue before it sleeps, in
+    /// microseconds, as the server's `--idle-spin-us`; each kernel path's 1-session row
+    /// is also run with 0 beside it.
+    #[arg(long, default_value_t = facestream_server::config::DEFAULT_IDLE_SPIN_US)]
+    idle_spin_us: u64,
 }
 
 struct Row {
@@ -69,7 +74,13 @@ const NEW_COLUMNS: usize = 12;
 /// The frame rate the steps stand for (it sets how many columns a session keeps).
 const FPS: f64 = 30.0;
 
-fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -> Row {
+fn engine_row(
+    model: &Arc<Model>,
+    sessions: usize,
+    seconds: f64,
+    idle_spin: Duration,
+    name: String,
+) -> Row {
     let engine = Engine::start(
         vec![Arc::clone(model)],
         EngineOptions {
@@ -79,6 +90,7 @@ fn engine_row(model: &Arc<Model>, sessions: usize, seconds: f64, name: String) -
                 max_wait: Duration::ZERO,
             },
             queue_capacity: 1 << 16,
+            idle_spin,
         },
     )
     .expect("engine starts");
@@ -289,6 +301,7 @@ fn main() -> anyhow::Result<()> {
     let mut ort_models: Option<(Arc<Model>, Arc<Model>)> = None;
     // rounds[r] = (this round's peak, its rows in table order).
     let mut rounds: Vec<(f64, Vec<Row>)> = Vec::new();
+    let spin = Duration::from_micros(args.idle_spin_us);
     for round in 0..args.rounds {
         if args.rounds > 1 {
             eprintln!("round {} of {}", round + 1, args.rounds);
@@ -304,6 +317,7 @@ fn main() -> anyhow::Result<()> {
             &window,
             1,
             args.seconds,
+            spin,
             "facestream window path, 1 session".into(),
         ));
         for &isa in &isas {
@@ -313,12 +327,25 @@ fn main() -> anyhow::Result<()> {
                     &split,
                     n,
                     args.seconds,
+                    spin,
                     format!(
                         "facestream split path ({}), {n} {}",
                         isa.name(),
                         sessions(n)
                     ),
                 ));
+                if n == 1 && !spin.is_zero() {
+                    rows.push(engine_row(
+                        &split,
+                        1,
+                        args.seconds,
+                        Duration::ZERO,
+                        format!(
+                            "facestream split path ({}), 1 session, worker sleeps at once (--idle-spin-us 0)",
+                            isa.name()
+                        ),
+                    ));
+                }
             }
         }
         if let Some(bf16) = &bf16 {
@@ -328,6 +355,7 @@ fn main() -> anyhow::Result<()> {
                     bf16,
                     n,
                     args.seconds,
+                    spin,
                     format!("facestream split path (avx512f, bf16), {n} {}", sessions(n)),
                 ));
             }
@@ -338,6 +366,7 @@ fn main() -> anyhow::Result<()> {
                 &tract_columns,
                 n,
                 args.seconds,
+                spin,
                 format!(
                     "facestream split path, {n} {}, graphs in tract",
                     sessions(n)
@@ -349,6 +378,7 @@ fn main() -> anyhow::Result<()> {
                 &tail_in_tract,
                 n,
                 args.seconds,
+                spin,
                 format!(
                     "facestream split path, {n} {}, frame tail (dense, GRU, heads) in tract",
                     sessions(n)
@@ -379,6 +409,7 @@ fn main() -> anyhow::Result<()> {
                     ort_window,
                     1,
                     args.seconds,
+                    spin,
                     "facestream + onnxruntime backend, window path, 1 session".into(),
                 ));
                 for &n in &args.sessions {
@@ -386,6 +417,7 @@ fn main() -> anyhow::Result<()> {
                         ort_split,
                         n,
                         args.seconds,
+                        spin,
                         format!(
                             "facestream + onnxruntime backend, split path, {n} {}",
                             sessions(n)

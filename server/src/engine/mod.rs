@@ -15,6 +15,7 @@
 pub mod policy;
 
 use std::collections::VecDeque;
+use std::sync::atomic::Ordering::SeqCst;
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::Instant;
@@ -209,6 +210,9 @@ struct Job {
 struct Queue {
     jobs: VecDeque<Job>,
     closed: bool,
+    /// Workers blocked on `available`: a new job wakes one only if some worker sleeps
+    /// (a wake is a system call, and on a VM an interrupt to another vCPU).
+    sleeping: usize,
 }
 
 struct Shared {
@@ -226,6 +230,13 @@ struct Shared {
     /// Workers running: one that cannot restart after a panic leaves; at 0 the server is
     /// not ready and steps fail at once.
     live_workers: std::sync::atomic::AtomicUsize,
+    /// How long a worker that found the queue empty watches it before it sleeps.
+    idle_spin: std::time::Duration,
+    /// Jobs ever queued: what a watching worker polls, without taking the queue's lock.
+    submitted: std::sync::atomic::AtomicU64,
+    /// Whether a worker is watching the queue now (at most one does: the others sleep,
+    /// so that idle workers do not take the cores the sessions need).
+    watching: std::sync::atomic::AtomicBool,
 }
 
 /// Engine settings.
@@ -235,6 +246,12 @@ pub struct EngineOptions {
     pub policy: BatchPolicy,
     /// Frames that may wait in the queue before new ones are refused.
     pub queue_capacity: usize,
+    /// How long a worker that finds the queue empty keeps watching it before it sleeps.
+    /// Waking a sleeping thread costs a system call and, on a VM, an interrupt to
+    /// another vCPU, paid on every frame that finds the workers asleep; a frame that
+    /// arrives while a worker watches starts at once. One worker watches at a time.
+    /// Zero: sleep at once.
+    pub idle_spin: std::time::Duration,
 }
 
 /// Owns the worker threads; dropping it without [`Engine::shutdown`] leaves them running
@@ -278,6 +295,7 @@ impl Engine {
             queue: Mutex::new(Queue {
                 jobs: VecDeque::new(),
                 closed: false,
+                sleeping: 0,
             }),
             available: Condvar::new(),
             models,
@@ -286,6 +304,9 @@ impl Engine {
             spare_columns: Mutex::new(Vec::new()),
             spare_limit: options.policy.max_batch * options.workers,
             live_workers: std::sync::atomic::AtomicUsize::new(options.workers),
+            idle_spin: options.idle_spin,
+            submitted: std::sync::atomic::AtomicU64::new(0),
+            watching: std::sync::atomic::AtomicBool::new(false),
         });
         let mut workers: Vec<JoinHandle<()>> = Vec::new();
         for i in 0..options.workers {
@@ -392,7 +413,7 @@ impl EngineHandle {
             ));
         }
         let (reply, rx) = oneshot::channel();
-        {
+        let someone_sleeps = {
             let mut q = self.shared.queue.lock().unwrap_or_else(|p| p.into_inner());
             if q.closed {
                 return Err(EngineError::ShuttingDown);
@@ -406,8 +427,14 @@ impl EngineHandle {
                 reply,
             });
             ::metrics::gauge!(m::QUEUE_DEPTH).set(q.jobs.len() as f64);
+            self.shared.submitted.fetch_add(1, SeqCst);
+            q.sleeping > 0
+        };
+        // A watching worker sees the job without a wake: it takes the lock after it stops
+        // watching, and the job was queued under that lock before `watching` was read.
+        if someone_sleeps && !self.shared.watching.load(SeqCst) {
+            self.shared.available.notify_one();
         }
-        self.shared.available.notify_one();
         // A reply dropped unsent: the engine stopped, or the worker running this batch
         // panicked (and restarts).
         rx.await.map_err(|_| {
@@ -505,17 +532,29 @@ impl Worker {
 
     /// Blocks until the policy says run, then takes that many jobs of the head job's model.
     fn next_batch(&self) -> Option<Vec<Job>> {
-        let mut q = self.shared.queue.lock().unwrap_or_else(|p| p.into_inner());
+        let shared = &self.shared;
+        let mut q = shared.queue.lock().unwrap_or_else(|p| p.into_inner());
+        let mut watched = false;
         loop {
             let Some(head) = q.jobs.front() else {
                 if q.closed {
                     return None;
                 }
-                q = self
-                    .shared
-                    .available
-                    .wait(q)
-                    .unwrap_or_else(|p| p.into_inner());
+                if !watched && !shared.idle_spin.is_zero() && !shared.watching.swap(true, SeqCst) {
+                    watched = true;
+                    let seen = shared.submitted.load(SeqCst);
+                    drop(q);
+                    let until = Instant::now() + shared.idle_spin;
+                    while shared.submitted.load(SeqCst) == seen && Instant::now() < until {
+                        std::hint::spin_loop();
+                    }
+                    shared.watching.store(false, SeqCst);
+                    q = shared.queue.lock().unwrap_or_else(|p| p.into_inner());
+                    continue;
+                }
+                q.sleeping += 1;
+                q = shared.available.wait(q).unwrap_or_else(|p| p.into_inner());
+                q.sleeping -= 1;
                 continue;
             };
             let model = head.step.model;
@@ -545,19 +584,20 @@ impl Worker {
                         batch
                     };
                     ::metrics::gauge!(m::QUEUE_DEPTH).set(q.jobs.len() as f64);
-                    if !q.jobs.is_empty() {
+                    if !q.jobs.is_empty() && q.sleeping > 0 {
                         // Another worker may take the rest while this one computes.
-                        self.shared.available.notify_one();
+                        shared.available.notify_one();
                     }
                     return Some(batch);
                 }
                 Decision::Wait(d) => {
-                    q = self
-                        .shared
+                    q.sleeping += 1;
+                    q = shared
                         .available
                         .wait_timeout(q, d)
                         .unwrap_or_else(|p| p.into_inner())
-                        .0
+                        .0;
+                    q.sleeping -= 1;
                 }
                 Decision::Idle => unreachable!("the queue is not empty"),
             }
@@ -676,6 +716,71 @@ impl Worker {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::PlanOptions;
+    use std::time::Duration;
+
+    fn engine(workers: usize, idle_spin: Duration) -> Engine {
+        let folder =
+            std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default"));
+        let model = Model::load(folder, &PlanOptions::default()).expect("the shipped model loads");
+        Engine::start(
+            vec![Arc::new(model)],
+            EngineOptions {
+                workers,
+                policy: BatchPolicy {
+                    max_batch: 8,
+                    max_wait: Duration::ZERO,
+                },
+                queue_capacity: 64,
+                idle_spin,
+            },
+        )
+        .expect("the engine starts")
+    }
+
+    /// Three frames of one session (11 new columns each), their expression weights.
+    async fn three_frames(handle: &EngineHandle) -> Vec<Vec<f32>> {
+        let mut step = handle.new_step(0, 30.0);
+        let mut out = Vec::new();
+        for frame in 0..3 {
+            step.new_columns = (0..11 * BINS)
+                .map(|i| ((i * 7 + frame * 13) % 101) as f32 / 101.0)
+                .collect();
+            step = tokio::time::timeout(Duration::from_secs(20), handle.step(step))
+                .await
+                .expect("the frame is computed")
+                .expect("the step succeeds");
+            out.push(step.expression.clone());
+        }
+        out
+    }
+
+    /// Waits (bounded) until `n` workers sleep on the queue: the watching worker has given up.
+    async fn until_sleeping(handle: &EngineHandle, n: usize) {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while handle.shared.queue.lock().unwrap().sleeping < n {
+            assert!(Instant::now() < deadline, "the workers never went to sleep");
+            tokio::task::yield_now().await;
+        }
+    }
+
+    /// A frame queued while a worker watches the queue, and one queued after every worker
+    /// fell asleep (the wake a watching worker makes unnecessary must still come), are
+    /// computed, and give the frames an engine whose workers sleep at once gives.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn frames_are_computed_whether_a_worker_watches_or_sleeps() {
+        let sleeper = engine(2, Duration::ZERO);
+        let want = three_frames(&sleeper.handle()).await;
+        sleeper.shutdown();
+        let watcher = engine(2, Duration::from_millis(5));
+        let handle = watcher.handle();
+        // Back to back: each frame after the first arrives while a worker watches.
+        assert_eq!(three_frames(&handle).await, want);
+        // Every worker asleep: the next frame must wake one.
+        until_sleeping(&handle, 2).await;
+        assert_eq!(three_frames(&handle).await, want);
+        watcher.shutdown();
+    }
 
     /// The ring gives every frame the window a full history would: the 32 columns that
     /// end at the frame's newest, silence before the stream began.

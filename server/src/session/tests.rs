@@ -222,6 +222,7 @@ mod timeouts {
                     max_wait: Duration::ZERO,
                 },
                 queue_capacity: 64,
+                idle_spin: Duration::ZERO,
             },
         )
         .unwrap();

@@ -3,7 +3,10 @@
 //! by every worker; each worker owns its own tract states.
 //!
 //! A batch that does not fill its bucket is padded with zeros; the padding's outputs are
-//! discarded. Column work is laid out as all sessions' new columns side by side on the
+//! discarded. Which buckets a batch is cut into is decided by what each plan was measured
+//! to cost when it was built ([`Chunks`]): a larger plan is not always cheaper per row than
+//! several smaller ones (it depends on the CPU: BENCHMARKS.md), and batching must never
+//! make a frame dearer than running it alone. Column work is laid out as all sessions' new columns side by side on the
 //! time axis, `[1, 1, 128, K]`: Conv1-5 never mix columns, so one convolution over K
 //! columns equals K separate ones, and it is one large product instead of K small ones.
 //! Unless `--kernel off`, the convolutions do not reach tract at all: facestream's own
@@ -26,9 +29,77 @@ use crate::dsp::{BINS, WINDOW_COLUMNS};
 
 type Plan = Arc<TypedSimplePlan>;
 
-/// Plans for one graph, one per bucket size, ascending.
+/// Plans for one graph, one per bucket size, ascending, and how to cut a batch into them.
 struct PlanSet {
     buckets: Vec<(usize, Plan)>,
+    chunks: Chunks,
+}
+
+/// How a batch of `n` rows (columns, or frames) is cut into the plans' fixed sizes: the
+/// cut whose measured cost is least, padding included. A plain value, tested on its own.
+#[derive(Debug, Clone)]
+pub(crate) struct Chunks {
+    /// The plans' sizes, ascending.
+    sizes: Vec<usize>,
+    /// `first[m]`: the index of the plan to run first on `m` rows, for `m` up to the
+    /// largest size.
+    first: Vec<usize>,
+    /// The plan to repeat while more rows than the largest size remain: the least cost
+    /// per row.
+    bulk: usize,
+}
+
+impl Chunks {
+    /// `plans`: each plan's size and its measured cost (any unit), ascending by size.
+    pub(crate) fn new(plans: &[(usize, f64)]) -> Self {
+        assert!(
+            plans
+                .iter()
+                .all(|&(n, c)| n > 0 && c.is_finite() && c >= 0.0),
+            bug!("plan costs are measured, for plans of at least one row")
+        );
+        let sizes: Vec<usize> = plans.iter().map(|p| p.0).collect();
+        if sizes.is_empty() {
+            // A graph whose whole work runs on the kernel: nothing is ever cut.
+            return Self {
+                sizes,
+                first: Vec::new(),
+                bulk: 0,
+            };
+        }
+        let largest = *sizes.iter().max().expect("not empty");
+        // least[m]: the least cost of m rows; first[m]: the plan that starts it.
+        let mut least = vec![0.0f64; largest + 1];
+        let mut first = vec![0usize; largest + 1];
+        for m in 1..=largest {
+            let (ix, cost) = plans
+                .iter()
+                .enumerate()
+                .map(|(i, &(n, c))| (i, c + least[m.saturating_sub(n)]))
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .expect("not empty");
+            least[m] = cost;
+            first[m] = ix;
+        }
+        let bulk = plans
+            .iter()
+            .enumerate()
+            .min_by(|a, b| (a.1 .1 / a.1 .0 as f64).total_cmp(&(b.1 .1 / b.1 .0 as f64)))
+            .map(|(i, _)| i)
+            .expect("not empty");
+        Self { sizes, first, bulk }
+    }
+
+    /// The plan to run next on `remaining` rows (> 0): its index and its size (which may
+    /// exceed `remaining`: the rest is padding).
+    pub(crate) fn next(&self, remaining: usize) -> (usize, usize) {
+        assert!(
+            !self.sizes.is_empty(),
+            bug!("a batch cut for a graph without plans")
+        );
+        let ix = self.first.get(remaining).copied().unwrap_or(self.bulk);
+        (ix, self.sizes[ix])
+    }
 }
 
 /// Who runs a split model's column graph.
@@ -182,6 +253,29 @@ fn build_plans(
             .map_err(tract_err(folder, &graph.file))?;
         Ok((size, plan))
     };
+    // What one run of a plan costs: the least of a few runs on zeros (inputs do not change
+    // a plan's work), measured one plan at a time so that they do not compete for cores.
+    let cost = |size: usize, plan: &Plan| -> Result<f64, ModelError> {
+        let mut state = TypedSimpleState::new(plan).map_err(tract_err(folder, &graph.file))?;
+        let inputs = || -> Result<TVec<TValue>, ModelError> {
+            shapes(size)
+                .iter()
+                .map(|shape| {
+                    Tensor::zero::<f32>(shape)
+                        .map(|t| t.into_tvalue())
+                        .map_err(tract_err(folder, &graph.file))
+                })
+                .collect()
+        };
+        let mut least = f64::INFINITY;
+        for _ in 0..PLAN_TIMINGS {
+            let feed = inputs()?;
+            let t = std::time::Instant::now();
+            state.run(feed).map_err(tract_err(folder, &graph.file))?;
+            least = least.min(t.elapsed().as_secs_f64());
+        }
+        Ok(least)
+    };
     // Plans are independent: build them on all cores to keep start-up short.
     let mut buckets: Vec<usize> = buckets.to_vec();
     buckets.sort_unstable();
@@ -197,8 +291,16 @@ fn build_plans(
             .collect()
     });
     let buckets = results.into_iter().collect::<Result<Vec<_>, _>>()?;
-    Ok(PlanSet { buckets })
+    let costs = buckets
+        .iter()
+        .map(|(size, plan)| Ok((*size, cost(*size, plan)?)))
+        .collect::<Result<Vec<_>, ModelError>>()?;
+    let chunks = Chunks::new(&costs);
+    Ok(PlanSet { buckets, chunks })
 }
+
+/// Runs of each plan timed at load; the least counts (the first warms the plan up).
+const PLAN_TIMINGS: usize = 4;
 
 impl TractRuntime {
     pub fn load(
@@ -350,7 +452,7 @@ impl Runtime for TractRuntime {
         let column = match &self.column {
             Some(ColumnRunner::Tract(set)) => Some(ColumnWorker::Tract {
                 states: states(set)?,
-                sizes: set.buckets.iter().map(|(s, _)| *s).collect(),
+                chunks: set.chunks.clone(),
             }),
             Some(ColumnRunner::Chain(chain)) => Some(ColumnWorker::Chain(Arc::clone(chain))),
             None => None,
@@ -363,7 +465,7 @@ impl Runtime for TractRuntime {
             scratch: ChainScratch::default(),
             tail_scratch: TailScratch::default(),
             runtime: TractRuntimeRef {
-                frame_sizes: self.frame.buckets.iter().map(|(s, _)| *s).collect(),
+                frame_chunks: self.frame.chunks.clone(),
                 width: self.width,
                 state_size: self.state_size,
                 expression: self.expression,
@@ -377,28 +479,19 @@ impl Runtime for TractRuntime {
 /// A worker's share of its runtime's [`ColumnRunner`].
 enum ColumnWorker {
     Tract {
+        /// One per plan, index for index with `chunks`' sizes.
         states: Vec<TypedSimpleState>,
-        /// The plans' column counts, ascending, index for index with `states`.
-        sizes: Vec<usize>,
+        chunks: Chunks,
     },
     Chain(Arc<ConvChain>),
 }
 
 /// What a backend needs to know of its runtime, without holding it.
 struct TractRuntimeRef {
-    frame_sizes: Vec<usize>,
+    frame_chunks: Chunks,
     width: usize,
     state_size: usize,
     expression: usize,
-}
-
-fn pick(sizes: &[usize], n: usize) -> (usize, usize) {
-    sizes
-        .iter()
-        .enumerate()
-        .find(|(_, s)| **s >= n)
-        .map(|(i, s)| (i, *s))
-        .unwrap_or((sizes.len() - 1, sizes[sizes.len() - 1]))
 }
 
 pub struct TractBackend {
@@ -436,17 +529,17 @@ impl Backend for TractBackend {
             count * FEATURE_CHANNELS,
             bug!("column output size")
         );
-        let (states, sizes) = match &mut self.column {
+        let (states, chunks) = match &mut self.column {
             Some(ColumnWorker::Chain(chain)) => {
                 chain.run(input, count, out, &mut self.scratch);
                 return Ok(());
             }
-            Some(ColumnWorker::Tract { states, sizes }) => (states, sizes),
+            Some(ColumnWorker::Tract { states, chunks }) => (states, chunks),
             None => panic!(bug!("columns asked of a window model")),
         };
         let mut done = 0;
         while done < count {
-            let (ix, bucket) = pick(sizes, count - done);
+            let (ix, bucket) = chunks.next(count - done);
             let n = bucket.min(count - done);
             // [1,1,128,K]: frequency-major, columns side by side; padding columns are zero.
             super::stage_columns(
@@ -499,7 +592,7 @@ impl Backend for TractBackend {
         }
         let mut done = 0;
         while done < batch {
-            let (ix, bucket) = pick(&rt.frame_sizes, batch - done);
+            let (ix, bucket) = rt.frame_chunks.next(batch - done);
             let n = bucket.min(batch - done);
             // Padding rows stay zero; the buffers are reused from call to call.
             let rows = &windows[done * w..(done + n) * w];
@@ -545,7 +638,77 @@ impl Backend for TractBackend {
 #[cfg(test)]
 mod tests {
     use super::super::{Model, PlanOptions};
-    use super::ConvChain;
+    use super::{Chunks, ConvChain};
+
+    /// The sizes of the plans `chunks` runs on `n` rows, in order, and what they cost.
+    fn cut(chunks: &Chunks, plans: &[(usize, f64)], mut n: usize) -> (Vec<usize>, f64) {
+        let (mut sizes, mut cost) = (Vec::new(), 0.0);
+        while n > 0 {
+            let (ix, size) = chunks.next(n);
+            assert_eq!(plans[ix].0, size);
+            sizes.push(size);
+            cost += plans[ix].1;
+            n = n.saturating_sub(size);
+        }
+        (sizes, cost)
+    }
+
+    /// A large plan that costs more than its rows in small ones is not used: the batch is
+    /// cut into the small ones, so no row costs more than it does alone.
+    #[test]
+    fn a_batch_is_cut_into_the_plans_that_cost_least() {
+        let slow_large = [(12, 1.0), (24, 2.2), (96, 20.0)];
+        let chunks = Chunks::new(&slow_large);
+        assert_eq!(cut(&chunks, &slow_large, 96).0, vec![12; 8]);
+        assert_eq!(cut(&chunks, &slow_large, 5).0, vec![12]);
+        let fast_large = [(12, 1.0), (96, 5.0)];
+        let chunks = Chunks::new(&fast_large);
+        assert_eq!(cut(&chunks, &fast_large, 96).0, vec![96]);
+        // Padding counts: 13 rows take two 12s (2.0), not one 96 (5.0).
+        assert_eq!(cut(&chunks, &fast_large, 13).0, vec![12, 12]);
+        // Past the largest plan, the cheapest per row repeats, then the rest is cut.
+        assert_eq!(cut(&chunks, &fast_large, 200).0, vec![96, 96, 12]);
+    }
+
+    /// For any measured costs, every batch costs at most what its rows cost in the
+    /// smallest plan, and exactly the least of every possible cut.
+    #[test]
+    fn no_cut_costs_more_than_the_least_possible() {
+        let mut seed = 12345u64;
+        let mut rand = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as f64 / (1u64 << 31) as f64
+        };
+        for _ in 0..200 {
+            let plans: Vec<(usize, f64)> = [1usize, 2, 4, 8, 16]
+                .iter()
+                .map(|&n| (n, n as f64 * (0.3 + 1.5 * rand())))
+                .collect();
+            let chunks = Chunks::new(&plans);
+            // least[m] by brute force over every sequence of plans (m small).
+            let mut least = vec![0.0f64; 41];
+            for m in 1..=40 {
+                least[m] = plans
+                    .iter()
+                    .map(|&(n, c)| c + least[m.saturating_sub(n)])
+                    .fold(f64::INFINITY, f64::min);
+            }
+            for (m, want) in least.iter().enumerate().take(17).skip(1) {
+                let (_, cost) = cut(&chunks, &plans, m);
+                assert!(
+                    (cost - want).abs() < 1e-9,
+                    "{plans:?}, {m} rows: {cost} against {want}"
+                );
+                assert!(cost <= m as f64 * plans[0].1 + 1e-9);
+            }
+            for m in 17..=40 {
+                let (_, cost) = cut(&chunks, &plans, m);
+                assert!(cost <= m as f64 * plans[0].1 + 1e-9, "{plans:?}, {m} rows");
+            }
+        }
+    }
 
     /// The default model takes the fast path wherever the CPU allows it, and the switch
     /// for comparisons really turns it off: a change to the graphs or to the chain's

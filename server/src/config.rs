@@ -228,8 +228,9 @@ pub struct ModelConfig {
     pub force_window: bool,
 }
 
-/// `--idle-spin-us`'s default (the bench's too).
-pub const DEFAULT_IDLE_SPIN_US: u64 = 100;
+/// `--idle-spin-us`'s default (the bench's too): off, since watching costs sessions per
+/// core under load (BENCHMARKS.md).
+pub const DEFAULT_IDLE_SPIN_US: u64 = 0;
 
 #[derive(Debug, Clone, Args)]
 pub struct EngineConfig {
@@ -244,9 +245,12 @@ pub struct EngineConfig {
     #[arg(long, env = "FACESTREAM_MAX_WAIT_US", default_value_t = 0)]
     pub max_wait_us: u64,
     /// How long an inference thread that finds no frame queued keeps watching for one
-    /// before it sleeps, in microseconds: a frame that arrives meanwhile starts without
-    /// the cost of waking a thread. One thread watches at a time. 0 sleeps at once (for
-    /// hosts where a busy-waiting thread is unwelcome).
+    /// before it sleeps, in microseconds (yielding its core to any other thread): a frame
+    /// that arrives meanwhile starts without the cost of waking a thread, which a client
+    /// that sends its next frame only once it has the last one pays on every frame. One
+    /// thread watches at a time. 0, the default, sleeps at once: under load a watching
+    /// thread takes each frame the moment it comes, batches stay small, and a core holds
+    /// fewer sessions.
     #[arg(long, env = "FACESTREAM_IDLE_SPIN_US", default_value_t = DEFAULT_IDLE_SPIN_US)]
     pub idle_spin_us: u64,
     /// Inference library: tract (pure Rust, always built) or ort (onnxruntime, in builds

@@ -16,6 +16,9 @@ use facestream_server::engine::{BatchPolicy, Engine, EngineOptions};
 use facestream_server::model::kernel::{self, Isa};
 use facestream_server::model::{BackendChoice, Layout, Model, PlanOptions};
 
+/// The watch the 1-session rows are compared with when the engine's default is to sleep.
+const WATCH: Duration = Duration::from_micros(100);
+
 /// Benchmark the inference engine against onnxruntime and the CPU's fp32 peak.
 #[derive(Debug, Parser)]
 struct Args {
@@ -49,7 +52,7 @@ struct Args {
     kernels: Vec<String>,
     /// How long the engine's worker watches an empty queue before it sleeps, in
     /// microseconds, as the server's `--idle-spin-us`; each kernel path's 1-session row
-    /// is also run with 0 beside it.
+    /// is also run beside it with the other choice (0, or 100 when this is 0).
     #[arg(long, default_value_t = facestream_server::config::DEFAULT_IDLE_SPIN_US)]
     idle_spin_us: u64,
 }
@@ -334,16 +337,18 @@ fn main() -> anyhow::Result<()> {
                         sessions(n)
                     ),
                 ));
-                if n == 1 && !spin.is_zero() {
+                if n == 1 {
+                    let (other, how) = if spin.is_zero() {
+                        (WATCH, "worker watches the queue (--idle-spin-us 100)")
+                    } else {
+                        (Duration::ZERO, "worker sleeps at once (--idle-spin-us 0)")
+                    };
                     rows.push(engine_row(
                         &split,
                         1,
                         args.seconds,
-                        Duration::ZERO,
-                        format!(
-                            "facestream split path ({}), 1 session, worker sleeps at once (--idle-spin-us 0)",
-                            isa.name()
-                        ),
+                        other,
+                        format!("facestream split path ({}), 1 session, {how}", isa.name()),
                     ));
                 }
             }

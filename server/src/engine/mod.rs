@@ -249,8 +249,8 @@ pub struct EngineOptions {
     /// How long a worker that finds the queue empty keeps watching it before it sleeps.
     /// Waking a sleeping thread costs a system call and, on a VM, an interrupt to
     /// another vCPU, paid on every frame that finds the workers asleep; a frame that
-    /// arrives while a worker watches starts at once. One worker watches at a time.
-    /// Zero: sleep at once.
+    /// arrives while a worker watches starts at once, but alone: under load, watching
+    /// makes batches smaller. One worker watches at a time. Zero: sleep at once.
     pub idle_spin: std::time::Duration,
 }
 
@@ -545,8 +545,11 @@ impl Worker {
                     let seen = shared.submitted.load(SeqCst);
                     drop(q);
                     let until = Instant::now() + shared.idle_spin;
+                    // Yielding, not spinning: a thread that has work on this core (a
+                    // session's, a client's on a shared host) runs first, so watching
+                    // costs only cycles nobody else wants.
                     while shared.submitted.load(SeqCst) == seen && Instant::now() < until {
-                        std::hint::spin_loop();
+                        std::thread::yield_now();
                     }
                     shared.watching.store(false, SeqCst);
                     q = shared.queue.lock().unwrap_or_else(|p| p.into_inner());

@@ -339,9 +339,16 @@ fn main() -> anyhow::Result<()> {
                 ));
                 if n == 1 {
                     let (other, how) = if spin.is_zero() {
-                        (WATCH, "worker watches the queue (--idle-spin-us 100)")
+                        let us = WATCH.as_micros();
+                        (
+                            WATCH,
+                            format!("worker watches the queue (--idle-spin-us {us})"),
+                        )
                     } else {
-                        (Duration::ZERO, "worker sleeps at once (--idle-spin-us 0)")
+                        (
+                            Duration::ZERO,
+                            "worker sleeps at once (--idle-spin-us 0)".into(),
+                        )
                     };
                     rows.push(engine_row(
                         &split,

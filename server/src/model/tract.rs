@@ -6,9 +6,10 @@
 //! discarded. Which buckets a batch is cut into is decided by what each plan was measured
 //! to cost when it was built ([`Chunks`]): a larger plan is not always cheaper per row than
 //! several smaller ones (it depends on the CPU: BENCHMARKS.md), and batching must never
-//! make a frame dearer than running it alone. Column work is laid out as all sessions' new columns side by side on the
-//! time axis, `[1, 1, 128, K]`: Conv1-5 never mix columns, so one convolution over K
-//! columns equals K separate ones, and it is one large product instead of K small ones.
+//! make a frame dearer than running it alone. Column work is laid out as all sessions'
+//! new columns side by side on the time axis, `[1, 1, 128, K]`: Conv1-5 never mix
+//! columns, so one convolution over K columns equals K separate ones, and it is one large
+//! product instead of K small ones.
 //! Unless `--kernel off`, the convolutions do not reach tract at all: facestream's own
 //! kernel (AVX-512F, AVX2+FMA or portable, the best the CPU has) runs the column graph and the frame graph's Pool5..Conv8 (`conv_chain`), and the
 //! rest of the frame graph (dense layers, GRU, heads: `frame_tail`) where it is made of
@@ -38,7 +39,7 @@ struct PlanSet {
 /// How a batch of `n` rows (columns, or frames) is cut into the plans' fixed sizes: the
 /// cut whose measured cost is least, padding included. A plain value, tested on its own.
 #[derive(Debug, Clone)]
-pub(crate) struct Chunks {
+struct Chunks {
     /// The plans' sizes, ascending.
     sizes: Vec<usize>,
     /// `first[m]`: the index of the plan to run first on `m` rows, for `m` up to the
@@ -51,7 +52,7 @@ pub(crate) struct Chunks {
 
 impl Chunks {
     /// `plans`: each plan's size and its measured cost (any unit), ascending by size.
-    pub(crate) fn new(plans: &[(usize, f64)]) -> Self {
+    fn new(plans: &[(usize, f64)]) -> Self {
         assert!(
             plans
                 .iter()
@@ -92,7 +93,7 @@ impl Chunks {
 
     /// The plan to run next on `remaining` rows (> 0): its index and its size (which may
     /// exceed `remaining`: the rest is padding).
-    pub(crate) fn next(&self, remaining: usize) -> (usize, usize) {
+    fn next(&self, remaining: usize) -> (usize, usize) {
         assert!(
             !self.sizes.is_empty(),
             bug!("a batch cut for a graph without plans")

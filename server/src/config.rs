@@ -228,9 +228,10 @@ pub struct ModelConfig {
     pub force_window: bool,
 }
 
-/// `--idle-spin-us`'s default (the bench's too): off, since watching costs sessions per
-/// core under load (BENCHMARKS.md).
-pub const DEFAULT_IDLE_SPIN_US: u64 = 0;
+/// `--idle-spin-us`'s default (the bench's too).
+pub const DEFAULT_IDLE_SPIN_US: u64 = 100;
+// `--idle-spin-us`'s help names the quiet batches that open the watch.
+const _: () = assert!(crate::engine::policy::QUIET_BATCHES_BEFORE_WATCH == 16);
 
 #[derive(Debug, Clone, Args)]
 pub struct EngineConfig {
@@ -247,10 +248,10 @@ pub struct EngineConfig {
     /// How long an inference thread that finds no frame queued keeps watching for one
     /// before it sleeps, in microseconds (yielding its core to any other thread): a frame
     /// that arrives meanwhile starts without the cost of waking a thread, which a client
-    /// that sends its next frame only once it has the last one pays on every frame. One
-    /// thread watches at a time. 0, the default, sleeps at once: under load a watching
-    /// thread takes each frame the moment it comes, batches stay small, and a core holds
-    /// fewer sessions.
+    /// that sends its next frame only once it has the last one pays on every frame. A
+    /// watching thread takes each frame alone, so it watches only after 16 batches in a
+    /// row during which no frame arrived (when batches could not grow anyway); one thread
+    /// watches at a time. 0 sleeps at once.
     #[arg(long, env = "FACESTREAM_IDLE_SPIN_US", default_value_t = DEFAULT_IDLE_SPIN_US)]
     pub idle_spin_us: u64,
     /// Inference library: tract (pure Rust, always built) or ort (onnxruntime, in builds

@@ -13,6 +13,7 @@ pub const INFERENCE_SECONDS: &str = "facestream_inference_seconds";
 pub const QUEUE_WAIT_SECONDS: &str = "facestream_queue_wait_seconds";
 pub const BATCH_SIZE: &str = "facestream_batch_size";
 pub const COLUMN_BATCH_SIZE: &str = "facestream_column_batch_size";
+pub const IDLE_WATCHES_TOTAL: &str = "facestream_idle_watches_total";
 pub const QUEUE_DEPTH: &str = "facestream_queue_depth";
 pub const ACTIVE_SESSIONS: &str = "facestream_active_sessions";
 pub const SESSIONS_TOTAL: &str = "facestream_sessions_total";
@@ -77,6 +78,10 @@ fn describe() {
     describe_histogram!(BATCH_SIZE, "Frames per frame-graph batch");
     describe_histogram!(COLUMN_BATCH_SIZE, "Columns per column-graph batch");
     describe_gauge!(QUEUE_DEPTH, "Frames waiting in the engine queue");
+    describe_counter!(
+        IDLE_WATCHES_TOTAL,
+        "Times an inference worker watched the empty queue (--idle-spin-us) before sleeping, by outcome (frame: one came and was taken without a wake; timeout: it slept)"
+    );
     describe_gauge!(ACTIVE_SESSIONS, "Sessions open now");
     describe_counter!(
         SESSIONS_TOTAL,

@@ -131,8 +131,12 @@ fn engine_row(
         }
         (all, start.elapsed().as_secs_f64())
     });
+    let caught = handle.frames_caught_watching();
     engine.shutdown();
     let frames = lat.len() as f64;
+    if caught > 0 {
+        eprintln!("{name}: a watching worker caught {caught} of {frames} frames");
+    }
     let col = model.manifest_macs("column_per_column");
     let macs_per_frame = match model.layout {
         Layout::Split => NEW_COLUMNS as f64 * col + model.manifest_macs("frame"),

@@ -25,7 +25,7 @@ use tokio::sync::oneshot;
 use crate::dsp::{clock, BINS, WINDOW_COLUMNS};
 use crate::metrics as m;
 use crate::model::{Backend, Layout, Model, ModelError, ROTATION_PARAMS};
-pub use policy::{BatchPolicy, Decision};
+pub use policy::{BatchPolicy, Decision, WatchPolicy};
 
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum EngineError {
@@ -230,9 +230,14 @@ struct Shared {
     /// Workers running: one that cannot restart after a panic leaves; at 0 the server is
     /// not ready and steps fail at once.
     live_workers: std::sync::atomic::AtomicUsize,
-    /// How long a worker that found the queue empty watches it before it sleeps.
-    idle_spin: std::time::Duration,
-    /// Jobs ever queued: what a watching worker polls, without taking the queue's lock.
+    /// Whether a worker that found the queue empty watches it before it sleeps.
+    watch: WatchPolicy,
+    /// Batches in a row during whose run no frame arrived: what opens the watch.
+    quiet: std::sync::atomic::AtomicU32,
+    /// Frames a watching worker caught, so that tests and the bench see the watch work.
+    caught: std::sync::atomic::AtomicU64,
+    /// Jobs ever queued (incremented under the queue's lock): what a watching worker
+    /// polls without the lock, and how a batch tells whether frames arrived as it ran.
     submitted: std::sync::atomic::AtomicU64,
     /// Whether a worker is watching the queue now (at most one does: the others sleep,
     /// so that idle workers do not take the cores the sessions need).
@@ -246,11 +251,13 @@ pub struct EngineOptions {
     pub policy: BatchPolicy,
     /// Frames that may wait in the queue before new ones are refused.
     pub queue_capacity: usize,
-    /// How long a worker that finds the queue empty keeps watching it before it sleeps.
-    /// Waking a sleeping thread costs a system call and, on a VM, an interrupt to
-    /// another vCPU, paid on every frame that finds the workers asleep; a frame that
-    /// arrives while a worker watches starts at once, but alone: under load, watching
-    /// makes batches smaller. One worker watches at a time. Zero: sleep at once.
+    /// How long a worker that finds the queue empty keeps watching it before it sleeps,
+    /// once [`policy::QUIET_BATCHES_BEFORE_WATCH`] batches in a row saw no frame arrive
+    /// as they ran ([`WatchPolicy`]). Waking a sleeping thread costs a system call and,
+    /// on a VM, an interrupt to another vCPU, paid on every frame that finds the workers
+    /// asleep; a frame that arrives while a worker watches starts at once, but alone,
+    /// which is why the watch waits for batches that could not have grown. One worker
+    /// watches at a time. Zero: sleep at once.
     pub idle_spin: std::time::Duration,
 }
 
@@ -304,7 +311,12 @@ impl Engine {
             spare_columns: Mutex::new(Vec::new()),
             spare_limit: options.policy.max_batch * options.workers,
             live_workers: std::sync::atomic::AtomicUsize::new(options.workers),
-            idle_spin: options.idle_spin,
+            watch: WatchPolicy {
+                spin: options.idle_spin,
+                quiet_batches: policy::QUIET_BATCHES_BEFORE_WATCH,
+            },
+            quiet: std::sync::atomic::AtomicU32::new(0),
+            caught: std::sync::atomic::AtomicU64::new(0),
             submitted: std::sync::atomic::AtomicU64::new(0),
             watching: std::sync::atomic::AtomicBool::new(false),
         });
@@ -458,6 +470,12 @@ impl EngineHandle {
         })?
     }
 
+    /// Frames that a worker watching the queue caught since the engine started (each of
+    /// them skipped a wake).
+    pub fn frames_caught_watching(&self) -> u64 {
+        self.shared.caught.load(SeqCst)
+    }
+
     /// Inference workers running now.
     pub fn live_workers(&self) -> usize {
         self.shared
@@ -525,13 +543,14 @@ impl Worker {
     }
 
     fn run(mut self) {
-        while let Some(batch) = self.next_batch() {
-            self.execute(batch);
+        while let Some((batch, submitted)) = self.next_batch() {
+            self.execute(batch, submitted);
         }
     }
 
-    /// Blocks until the policy says run, then takes that many jobs of the head job's model.
-    fn next_batch(&self) -> Option<Vec<Job>> {
+    /// Blocks until the policy says run, then takes that many jobs of the head job's model;
+    /// with them, the count of jobs ever queued at that moment.
+    fn next_batch(&self) -> Option<(Vec<Job>, u64)> {
         let shared = &self.shared;
         let mut q = shared.queue.lock().unwrap_or_else(|p| p.into_inner());
         let mut watched = false;
@@ -540,11 +559,15 @@ impl Worker {
                 if q.closed {
                     return None;
                 }
-                if !watched && !shared.idle_spin.is_zero() && !shared.watching.swap(true, SeqCst) {
+                let spin = match shared.watch.watch(shared.quiet.load(SeqCst)) {
+                    Some(spin) if !watched && !shared.watching.swap(true, SeqCst) => Some(spin),
+                    _ => None,
+                };
+                if let Some(spin) = spin {
                     watched = true;
                     let seen = shared.submitted.load(SeqCst);
                     drop(q);
-                    let until = Instant::now() + shared.idle_spin;
+                    let until = Instant::now() + spin;
                     // Yielding, not spinning: a thread that has work on this core (a
                     // session's, a client's on a shared host) runs first, so watching
                     // costs only cycles nobody else wants.
@@ -552,6 +575,12 @@ impl Worker {
                         std::thread::yield_now();
                     }
                     shared.watching.store(false, SeqCst);
+                    let caught = shared.submitted.load(SeqCst) != seen;
+                    if caught {
+                        shared.caught.fetch_add(1, SeqCst);
+                    }
+                    ::metrics::counter!(m::IDLE_WATCHES_TOTAL, "outcome" => if caught { "frame" } else { "timeout" })
+                        .increment(1);
                     q = shared.queue.lock().unwrap_or_else(|p| p.into_inner());
                     continue;
                 }
@@ -591,7 +620,7 @@ impl Worker {
                         // Another worker may take the rest while this one computes.
                         shared.available.notify_one();
                     }
-                    return Some(batch);
+                    return Some((batch, shared.submitted.load(SeqCst)));
                 }
                 Decision::Wait(d) => {
                     q.sleeping += 1;
@@ -607,7 +636,8 @@ impl Worker {
         }
     }
 
-    fn execute(&mut self, mut jobs: Vec<Job>) {
+    /// Runs a batch taken when `submitted` jobs had ever been queued, and replies.
+    fn execute(&mut self, mut jobs: Vec<Job>, submitted: u64) {
         #[cfg(feature = "fault-injection")]
         if jobs.iter().any(|j| j.step.panic_in_worker) {
             panic!("fault injection: a panic in an inference worker");
@@ -621,7 +651,14 @@ impl Worker {
         }
         ::metrics::histogram!(m::BATCH_SIZE, "model" => model.name.clone())
             .record(jobs.len() as f64);
-        match self.compute(&model, model_ix, &mut jobs) {
+        let result = self.compute(&model, model_ix, &mut jobs);
+        // Before the replies: a client's next frame, sent once it has this one, did not
+        // arrive while the batch ran.
+        let arrived = self.shared.submitted.load(SeqCst) != submitted;
+        let _ = self.shared.quiet.fetch_update(SeqCst, SeqCst, |quiet| {
+            Some(WatchPolicy::after_batch(quiet, arrived))
+        });
+        match result {
             Ok(()) => {
                 for job in jobs {
                     let _ = job.reply.send(Ok(job.step));
@@ -741,11 +778,12 @@ mod tests {
         .expect("the engine starts")
     }
 
-    /// Three frames of one session (11 new columns each), their expression weights.
-    async fn three_frames(handle: &EngineHandle) -> Vec<Vec<f32>> {
+    /// `n` frames of one session (11 new columns each) sent back to back, each once the
+    /// last is back; their expression weights.
+    async fn frames(handle: &EngineHandle, n: usize) -> Vec<Vec<f32>> {
         let mut step = handle.new_step(0, 30.0);
         let mut out = Vec::new();
-        for frame in 0..3 {
+        for frame in 0..n {
             step.new_columns = (0..11 * BINS)
                 .map(|i| ((i * 7 + frame * 13) % 101) as f32 / 101.0)
                 .collect();
@@ -769,19 +807,32 @@ mod tests {
 
     /// A frame queued while a worker watches the queue, and one queued after every worker
     /// fell asleep (the wake a watching worker makes unnecessary must still come), are
-    /// computed, and give the frames an engine whose workers sleep at once gives.
+    /// computed, and give the frames an engine whose workers sleep at once gives. The
+    /// watch opens only after the quiet batches its policy asks for.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn frames_are_computed_whether_a_worker_watches_or_sleeps() {
+        let quiet = policy::QUIET_BATCHES_BEFORE_WATCH as usize;
+        let n = quiet + 8;
         let sleeper = engine(2, Duration::ZERO);
-        let want = three_frames(&sleeper.handle()).await;
+        let want = frames(&sleeper.handle(), n).await;
+        assert_eq!(sleeper.handle().frames_caught_watching(), 0);
         sleeper.shutdown();
-        let watcher = engine(2, Duration::from_millis(5));
+        let watcher = engine(2, Duration::from_millis(200));
         let handle = watcher.handle();
-        // Back to back: each frame after the first arrives while a worker watches.
-        assert_eq!(three_frames(&handle).await, want);
+        // Back to back, so no frame arrives while a batch runs: the first `quiet` frames
+        // each find the workers asleep; after them the next frames arrive while a worker
+        // watches (each within the watch's 200 ms, being sent at once).
+        assert_eq!(frames(&handle, quiet).await, want[..quiet]);
+        assert_eq!(handle.frames_caught_watching(), 0);
+        let more = frames(&handle, n).await;
+        assert_eq!(more, want);
+        assert!(
+            handle.frames_caught_watching() > 0,
+            "no frame was caught by a watching worker"
+        );
         // Every worker asleep: the next frame must wake one.
         until_sleeping(&handle, 2).await;
-        assert_eq!(three_frames(&handle).await, want);
+        assert_eq!(frames(&handle, 3).await, want[..3]);
         watcher.shutdown();
     }
 

@@ -1,5 +1,6 @@
-//! The batching policy as a plain value: given what is queued, run now or wait. The
-//! worker only carries out the decision, so the policy is tested on its own.
+//! The batching policy as plain values: given what is queued, run now or wait; given how
+//! the last batches went, watch an empty queue or sleep. The worker only carries out the
+//! decisions, so the policies are tested on their own.
 
 use std::time::Duration;
 
@@ -34,6 +35,41 @@ impl BatchPolicy {
             Decision::Run(queued.min(self.max_batch))
         } else {
             Decision::Wait(self.max_wait - oldest_wait)
+        }
+    }
+}
+
+/// Batches in a row during which no frame arrived, before a worker watches an empty queue.
+pub const QUIET_BATCHES_BEFORE_WATCH: u32 = 16;
+
+/// Whether a worker that finds the queue empty watches it before it sleeps. Watching
+/// saves the next frame the wake of a sleeping thread (a system call and, on a VM, an
+/// interrupt to another vCPU), but a watching worker takes each frame the moment it
+/// comes, alone, where a woken one finds the frames that came meanwhile. So a worker
+/// watches only while batches cannot grow anyway: after `quiet_batches` batches in a row
+/// during whose run no frame arrived (a client that sends its next frame once it has
+/// the last, or a load so light that every frame runs alone).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WatchPolicy {
+    /// How long to watch; zero never watches.
+    pub spin: Duration,
+    /// Quiet batches in a row that open the watch.
+    pub quiet_batches: u32,
+}
+
+impl WatchPolicy {
+    /// How long to watch, given the quiet batches in a row so far; `None`: sleep at once.
+    pub fn watch(&self, quiet: u32) -> Option<Duration> {
+        (!self.spin.is_zero() && quiet >= self.quiet_batches).then_some(self.spin)
+    }
+
+    /// The quiet batches in a row after one more batch, during whose run a frame did or
+    /// did not arrive.
+    pub fn after_batch(quiet: u32, arrived: bool) -> u32 {
+        if arrived {
+            0
+        } else {
+            quiet.saturating_add(1)
         }
     }
 }
@@ -87,5 +123,37 @@ mod tests {
         };
         assert_eq!(p.decide(1, Duration::ZERO), Decision::Run(1));
         assert_eq!(p.decide(65, Duration::ZERO), Decision::Run(64));
+    }
+
+    #[test]
+    fn a_worker_watches_only_after_enough_quiet_batches() {
+        let p = WatchPolicy {
+            spin: Duration::from_micros(100),
+            quiet_batches: 3,
+        };
+        let mut quiet = 0;
+        let mut watches = Vec::new();
+        for arrived in [false, false, false, false, true, false, false, false] {
+            watches.push(p.watch(quiet).is_some());
+            quiet = WatchPolicy::after_batch(quiet, arrived);
+        }
+        // Three quiet batches open the watch; one batch that saw a frame arrive closes it
+        // until three more have passed.
+        assert_eq!(
+            watches,
+            [false, false, false, true, true, false, false, false]
+        );
+        assert_eq!(p.watch(quiet), Some(Duration::from_micros(100)));
+        assert_eq!(WatchPolicy::after_batch(u32::MAX, false), u32::MAX);
+    }
+
+    #[test]
+    fn zero_spin_never_watches() {
+        let p = WatchPolicy {
+            spin: Duration::ZERO,
+            quiet_batches: 0,
+        };
+        assert_eq!(p.watch(0), None);
+        assert_eq!(p.watch(u32::MAX), None);
     }
 }

@@ -230,8 +230,6 @@ pub struct ModelConfig {
 
 /// `--idle-spin-us`'s default (the bench's too).
 pub const DEFAULT_IDLE_SPIN_US: u64 = 100;
-// `--idle-spin-us`'s help names the quiet batches that open the watch.
-const _: () = assert!(crate::engine::policy::QUIET_BATCHES_BEFORE_WATCH == 16);
 
 #[derive(Debug, Clone, Args)]
 pub struct EngineConfig {

@@ -608,6 +608,10 @@ const ENDING_GRACE: Duration = Duration::from_secs(5);
 // session's connection ends before the server stops waiting for it.
 const _: () = assert!(api::ws::CLOSE_HANDSHAKE_TIMEOUT.as_millis() < ENDING_GRACE.as_millis());
 
+// `--idle-spin-us`'s help (config, below the engine) names the quiet batches that open
+// the watch.
+const _: () = assert!(engine::policy::QUIET_BATCHES_BEFORE_WATCH == 16);
+
 /// How often gRPC health looks at the session count under `--ready-max-sessions`: a
 /// balancer's health checks come seconds apart.
 const READINESS_POLL: Duration = Duration::from_millis(250);

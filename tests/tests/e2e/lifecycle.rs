@@ -200,15 +200,28 @@ fn animate_writes_every_frame_of_a_file() {
     assert_eq!(ar["channels"][23], "mouthSmileLeft");
     assert_eq!(v["channels"][30], "MouthSmile_L");
     assert_eq!(ar["frames"].as_array().unwrap().len(), expected);
+    // Two processes: tract's plans are chosen by their timing at load, so on the tract
+    // path the same frame may be summed in another order (last bits only).
+    let close = |a: &serde_json::Value, b: &serde_json::Value| {
+        (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-6
+    };
     for t in [0, expected / 2, expected - 1] {
-        assert_eq!(
-            ar["frames"][t]["weights"][23], v["frames"][t]["weights"][30],
+        assert!(
+            close(
+                &ar["frames"][t]["weights"][23],
+                &v["frames"][t]["weights"][30]
+            ),
             "frame {t}"
         );
-        assert_eq!(
-            ar["frames"][t]["head_angles"],
-            v["frames"][t]["head_angles"]
-        );
+        for angle in ["yaw", "pitch", "roll"] {
+            assert!(
+                close(
+                    &ar["frames"][t]["head_angles"][angle],
+                    &v["frames"][t]["head_angles"][angle]
+                ),
+                "frame {t} {angle}"
+            );
+        }
     }
     let csv = dir.join("frames.csv");
     let st = Command::new(binary("facestream-server"))

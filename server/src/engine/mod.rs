@@ -817,11 +817,13 @@ mod tests {
         let want = frames(&sleeper.handle(), n).await;
         assert_eq!(sleeper.handle().frames_caught_watching(), 0);
         sleeper.shutdown();
-        let watcher = engine(2, Duration::from_millis(200));
+        // Long enough that a frame sent at once always arrives within it.
+        let watch = Duration::from_millis(200);
+        let watcher = engine(2, watch);
         let handle = watcher.handle();
         // Back to back, so no frame arrives while a batch runs: the first `quiet` frames
         // each find the workers asleep; after them the next frames arrive while a worker
-        // watches (each within the watch's 200 ms, being sent at once).
+        // watches (each within `watch`, being sent at once).
         assert_eq!(frames(&handle, quiet).await, want[..quiet]);
         assert_eq!(handle.frames_caught_watching(), 0);
         let more = frames(&handle, n).await;

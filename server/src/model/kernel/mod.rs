@@ -407,6 +407,10 @@ mod tests {
         (96, 32, 3, 2, 7, 1),
         (256, 64, 1, 1, 1, 5),
         (7, 32, 4, 4, 2, 11),
+        // A frame graph's layers at batch 1: one, two or three outputs in all.
+        (256, 64, 1, 1, 1, 1),
+        (40, 96, 2, 1, 2, 1),
+        (96, 32, 3, 2, 1, 3),
     ];
 
     /// A layer of random weights for `case`, its input and output layouts (`lead` and
@@ -545,6 +549,27 @@ mod tests {
             .collect();
         for s in &states[1..] {
             assert!(s.iter().zip(&states[0]).all(|(a, b)| (a - b).abs() < 1e-6));
+        }
+    }
+
+    /// A session's frame must not depend on who shares its batch: a layer's first
+    /// sequence gives the same bits alone as among many, on every path (the SIMD paths
+    /// take other tiles for few outputs than for many).
+    #[test]
+    fn a_sequence_is_the_same_alone_or_in_a_batch() {
+        let mut seed = 5u64;
+        for case in [(256, 64, 1, 1, 1, 9), (40, 96, 2, 1, 2, 7)] {
+            let (c, from, to, src) = random_layer(&mut seed, case, true, 1);
+            let count = case.5;
+            for isa in paths_here() {
+                let mut batch = vec![0.0; count * to.column()];
+                let mut alone = vec![0.0; to.column()];
+                with_isa(isa, || {
+                    conv(&c, &src, from, &mut batch, to, count);
+                    conv(&c, &src[..from.column()], from, &mut alone, to, 1);
+                });
+                assert_eq!(alone, batch[..to.column()], "{}", isa.name());
+            }
         }
     }
 

@@ -364,6 +364,11 @@ unsafe fn narrow_conv_pool_avx2(
 #[cfg(target_arch = "x86_64")]
 const WIDE2: usize = 6;
 
+/// Outputs up to which an AVX2 convolution reads whole weight rows ([`rows_avx2`]): three
+/// outputs of 32 channels are 12 of the 16 vector registers, beside the four of the row.
+#[cfg(target_arch = "x86_64")]
+const FEW2: usize = 3;
+
 /// One tile of a convolution's outputs, as offsets: `width` outputs (the last
 /// `width - valid` repeat the last valid one and are not stored) of `lanes` channels of
 /// one 32-channel weight block.
@@ -446,6 +451,31 @@ fn for_each_tile(
 unsafe fn conv_avx2(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Shape, count: usize) {
     let depth = c.kernel * c.inputs;
     let out = dst.as_mut_ptr();
+    if count * to.positions <= FEW2 {
+        // A layer of a frame graph at batch 1: each weight serves one output or a few, so
+        // the weights' stream from memory is the cost. Whole 32-channel rows keep it one
+        // sequential run per block, and no output is computed twice.
+        for_each_tile(c, from, to, count, BLOCK, [FEW2, 2, 1], |t| {
+            // SAFETY: as below, with whole rows: `t.weights` is a block's first row
+            // (depth rows of 32 floats inside `packed`), `t.lane + 32 <= outputs =
+            // bias.len()` (`outputs` is a multiple of 32 and `t.lane` a block's first),
+            // and each `t.dst[i] + 32` is within an output's write.
+            unsafe {
+                let b: [*const f32; WIDE] = std::array::from_fn(|i| src.as_ptr().add(t.src[i]));
+                let (a, bias, d) = (
+                    c.packed.as_ptr().add(t.weights),
+                    c.bias.as_ptr().add(t.lane),
+                    &t.dst[..t.valid],
+                );
+                match t.width {
+                    FEW2 => rows_avx2::<FEW2>(depth, a, first(&b), bias, c.relu, out, d),
+                    2 => rows_avx2::<2>(depth, a, first(&b), bias, c.relu, out, d),
+                    _ => rows_avx2::<1>(depth, a, first(&b), bias, c.relu, out, d),
+                }
+            }
+        });
+        return;
+    }
     // Each 32-channel block is walked as two halves of 16, so the weights keep their
     // one packing.
     for_each_tile(c, from, to, count, 16, [WIDE2, 4, 2], |t| {
@@ -525,6 +555,64 @@ unsafe fn tile_avx2<const T: usize>(
                 out.add(at + 8),
                 _mm256_max_ps(_mm256_add_ps(hi[i], b1), floor),
             );
+        }
+    }
+}
+
+/// A 32xT block of outputs on AVX2, for layers of at most [`FEW2`] outputs: `a` points
+/// at the first of `depth` weight rows of 32 floats, read whole; `b` the T right-hand
+/// columns; output `i` goes to `out + d[i]` (32 channels). Each output sums its products
+/// in the order [`tile_avx2`] does, so a frame is the same alone or in a batch.
+///
+/// # Safety
+///
+/// The CPU has AVX2 and FMA; `a` points at `depth·32` readable floats, each `b[i]` at
+/// `depth`, `bias` at 32, and each `out + d[i]` at 32 writable ones; `d.len() ≤ T`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn rows_avx2<const T: usize>(
+    depth: usize,
+    a: *const f32,
+    b: &[*const f32; T],
+    bias: *const f32,
+    relu: bool,
+    out: *mut f32,
+    d: &[usize],
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm256_setzero_ps(); 4]; T];
+    let mut a = a;
+    let mut b = *b;
+    for _ in 0..depth {
+        // SAFETY: `a` advances one row (32 floats) and each `b[i]` one float per step,
+        // `depth` times, within the extents the caller guarantees.
+        unsafe {
+            let w: [__m256; 4] = std::array::from_fn(|q| _mm256_loadu_ps(a.add(8 * q)));
+            _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add(8 * BLOCK + 16) as *const i8);
+            a = a.add(BLOCK);
+            for i in 0..T {
+                let x = _mm256_broadcast_ss(&*b[i]);
+                b[i] = b[i].add(1);
+                for q in 0..4 {
+                    acc[i][q] = _mm256_fmadd_ps(w[q], x, acc[i][q]);
+                }
+            }
+        }
+    }
+    // SAFETY: `bias` has 32 floats; each `out + d[i]` 32 writable ones.
+    unsafe {
+        let floor = if relu {
+            _mm256_setzero_ps()
+        } else {
+            _mm256_set1_ps(f32::NEG_INFINITY)
+        };
+        for (sums, &at) in acc.iter().zip(d) {
+            for (q, &sum) in sums.iter().enumerate() {
+                let v = _mm256_add_ps(sum, _mm256_loadu_ps(bias.add(8 * q)));
+                _mm256_storeu_ps(out.add(at + 8 * q), _mm256_max_ps(v, floor));
+            }
         }
     }
 }

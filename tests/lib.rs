@@ -234,6 +234,29 @@ impl ChildServer {
         ticks / 100.0
     }
 
+    /// The Linux scheduling policy (0 SCHED_OTHER, 3 SCHED_BATCH...; field 41 of
+    /// /proc/PID/task/TID/stat) of each of the process's threads whose name starts with
+    /// `prefix`.
+    pub fn thread_policies(&self, prefix: &str) -> Vec<u32> {
+        let tasks =
+            std::fs::read_dir(format!("/proc/{}/task", self.child.id())).expect("/proc/PID/task");
+        let mut policies = Vec::new();
+        for task in tasks.map_while(Result::ok) {
+            let (Ok(comm), Ok(stat)) = (
+                std::fs::read_to_string(task.path().join("comm")),
+                std::fs::read_to_string(task.path().join("stat")),
+            ) else {
+                continue; // a thread that ended as it was read
+            };
+            if comm.starts_with(prefix) {
+                let rest = &stat[stat.rfind(')').expect("(comm)") + 2..];
+                let policy = rest.split(' ').nth(38).expect("a policy field");
+                policies.push(policy.parse().expect("a number"));
+            }
+        }
+        policies
+    }
+
     /// File descriptors the process holds now.
     pub fn open_fds(&self) -> usize {
         std::fs::read_dir(format!("/proc/{}/fd", self.child.id()))

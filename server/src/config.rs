@@ -252,6 +252,13 @@ pub struct EngineConfig {
     /// watches at a time. 0 sleeps at once.
     #[arg(long, env = "FACESTREAM_IDLE_SPIN_US", default_value_t = DEFAULT_IDLE_SPIN_US)]
     pub idle_spin_us: u64,
+    /// How the OS schedules the inference threads. `batch` (Linux's SCHED_BATCH: the same
+    /// share of the cores and nice value as the default policy, no privilege needed): a
+    /// woken inference thread does not preempt the network thread that queued its frame,
+    /// which goes on queuing the frames it has ready first; fewer switches and larger
+    /// batches on busy cores. `inherit`: as the process was started.
+    #[arg(long, env = "FACESTREAM_INFERENCE_SCHEDULING", value_enum, default_value_t = InferenceScheduling::Inherit)]
+    pub inference_scheduling: InferenceScheduling,
     /// Inference library: tract (pure Rust, always built) or ort (onnxruntime, in builds
     /// with `--features ort`; needs --ort-dylib).
     #[arg(long, env = "FACESTREAM_BACKEND", value_enum, default_value_t = Backend::Tract)]
@@ -315,6 +322,13 @@ pub enum Kernel {
     Avx2,
     Portable,
     Off,
+}
+
+/// The `--inference-scheduling` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum InferenceScheduling {
+    Inherit,
+    Batch,
 }
 
 /// The `--backend` values.

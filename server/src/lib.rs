@@ -48,8 +48,10 @@ use tokio::net::TcpListener;
 use tokio_util::task::TaskTracker;
 
 use crate::api::listen::{ConnectionLimits, Gate, Tls, TlsFiles};
-use crate::config::{ConnectionConfig, EngineConfig, LimitsConfig, ModelConfig, ServeConfig};
-use crate::engine::{BatchPolicy, Engine, EngineOptions};
+use crate::config::{
+    ConnectionConfig, EngineConfig, InferenceScheduling, LimitsConfig, ModelConfig, ServeConfig,
+};
+use crate::engine::{BatchPolicy, Engine, EngineOptions, Scheduling};
 use crate::model::{BackendChoice, Model, PlanOptions};
 use crate::session::{Limits, Service};
 
@@ -154,7 +156,11 @@ pub fn start_engine(
 ) -> anyhow::Result<(Engine, usize)> {
     let loaded = load_models(models, engine)?;
     let default = default_model_index(&loaded, models.default_model.as_deref())?;
-    Ok((Engine::start(loaded, engine_options(engine)?)?, default))
+    let options = engine_options(engine)?;
+    let (workers, scheduling) = (options.workers, options.scheduling);
+    let started = Engine::start(loaded, options)?;
+    tracing::info!(workers, scheduling = ?scheduling, "inference threads started");
+    Ok((started, default))
 }
 
 /// The models' names, for an error that says what there is.
@@ -196,6 +202,10 @@ pub fn engine_options(e: &EngineConfig) -> anyhow::Result<EngineOptions> {
         },
         queue_capacity: e.queue_capacity,
         idle_spin: Duration::from_micros(e.idle_spin_us),
+        scheduling: match e.inference_scheduling {
+            InferenceScheduling::Inherit => Scheduling::Inherit,
+            InferenceScheduling::Batch => Scheduling::Batch,
+        },
     })
 }
 

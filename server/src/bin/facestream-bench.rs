@@ -12,7 +12,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use facestream_server::engine::{BatchPolicy, Engine, EngineOptions};
+use facestream_server::engine::{BatchPolicy, Engine, EngineOptions, Scheduling};
 use facestream_server::model::kernel::{self, Isa};
 use facestream_server::model::{BackendChoice, Layout, Model, PlanOptions};
 
@@ -94,6 +94,9 @@ fn engine_row(
             },
             queue_capacity: 1 << 16,
             idle_spin,
+            // The rows compare engines and kernels under one policy; what the server's
+            // `--inference-scheduling` changes is read with `capacity` against a server.
+            scheduling: Scheduling::Inherit,
         },
     )
     .expect("engine starts");

@@ -259,6 +259,47 @@ pub struct EngineOptions {
     /// which is why the watch waits for batches that could not have grown. One worker
     /// watches at a time. Zero: sleep at once.
     pub idle_spin: std::time::Duration,
+    /// The OS scheduling policy the workers put themselves under before taking work.
+    pub scheduling: Scheduling,
+}
+
+/// How the inference threads are scheduled by the OS.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scheduling {
+    /// As the process was started (SCHED_OTHER, unless it was started under `chrt`).
+    Inherit,
+    /// Linux's SCHED_BATCH: the same share of the cores and the same nice value as
+    /// SCHED_OTHER, but a woken worker does not preempt the thread that woke it. A
+    /// runtime thread that queued a frame then goes on queuing the others it has ready
+    /// before a worker runs: fewer switches on a busy core, and larger batches.
+    Batch,
+}
+
+impl Scheduling {
+    /// Puts the calling thread under this policy.
+    fn apply(self) -> Result<(), ModelError> {
+        match self {
+            Scheduling::Inherit => Ok(()),
+            #[cfg(target_os = "linux")]
+            Scheduling::Batch => {
+                use preempt_rt::sched::{set_scheduler, Pid, Scheduler, SchedulerParams};
+                set_scheduler(
+                    Pid::current_thread(),
+                    Scheduler::SCHED_BATCH,
+                    SchedulerParams { priority: 0 },
+                )
+                .map_err(|e| {
+                    ModelError::Inference(format!(
+                        "cannot put an inference thread under SCHED_BATCH: {e}"
+                    ))
+                })
+            }
+            #[cfg(not(target_os = "linux"))]
+            Scheduling::Batch => Err(ModelError::Inference(
+                "SCHED_BATCH is a Linux scheduling policy; this is not Linux".into(),
+            )),
+        }
+    }
 }
 
 /// Owns the worker threads; dropping it without [`Engine::shutdown`] leaves them running
@@ -321,6 +362,7 @@ impl Engine {
             watching: std::sync::atomic::AtomicBool::new(false),
         });
         let mut workers: Vec<JoinHandle<()>> = Vec::new();
+        let scheduling = options.scheduling;
         for i in 0..options.workers {
             // tract states stay on the thread that made them: each worker builds its own
             // backends and reports whether it could before taking work.
@@ -329,11 +371,14 @@ impl Engine {
             let worker = std::thread::Builder::new()
                 .name(format!("facestream-infer-{i}"))
                 .spawn(move || {
-                    let backends: Result<Vec<Box<dyn Backend>>, ModelError> = shared_w
-                        .models
-                        .iter()
-                        .map(|m| m.runtime.backend())
-                        .collect();
+                    let backends: Result<Vec<Box<dyn Backend>>, ModelError> =
+                        scheduling.apply().and_then(|()| {
+                            shared_w
+                                .models
+                                .iter()
+                                .map(|m| m.runtime.backend())
+                                .collect()
+                        });
                     match backends {
                         Ok(b) => {
                             let _ = ready_tx.send(Ok(()));
@@ -773,6 +818,7 @@ mod tests {
                 },
                 queue_capacity: 64,
                 idle_spin,
+                scheduling: Scheduling::Inherit,
             },
         )
         .expect("the engine starts")

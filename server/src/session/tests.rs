@@ -223,6 +223,7 @@ mod timeouts {
                 },
                 queue_capacity: 64,
                 idle_spin: Duration::ZERO,
+                scheduling: crate::engine::Scheduling::Inherit,
             },
         )
         .unwrap();

@@ -99,6 +99,41 @@ fn the_binary_logs_its_addresses_and_serves() {
     );
 }
 
+/// `--inference-scheduling batch` puts every inference thread, and no other, under
+/// SCHED_BATCH before the server listens; `inherit` leaves them as the process started.
+#[test]
+fn inference_threads_take_the_scheduling_policy_asked_for() {
+    const SCHED_OTHER: u32 = 0;
+    const SCHED_BATCH: u32 = 3;
+    for (value, expected) in [("batch", SCHED_BATCH), ("inherit", SCHED_OTHER)] {
+        let server =
+            ChildServer::spawn(&["--inference-scheduling", value, "--workers", "2"]).unwrap();
+        // Its addresses are logged once the engine has started, each worker having
+        // applied its policy before it took work.
+        assert_eq!(
+            server.thread_policies("facestream-infe"),
+            vec![expected; 2],
+            "--inference-scheduling {value}"
+        );
+        let others = server.thread_policies("");
+        assert_eq!(
+            others.iter().filter(|&&p| p == SCHED_BATCH).count(),
+            if value == "batch" { 2 } else { 0 },
+            "only the inference threads change: {others:?}"
+        );
+        let logged = if value == "batch" { "Batch" } else { "Inherit" };
+        let lines = server.log.lock().unwrap().clone();
+        assert_eq!(
+            lines
+                .iter()
+                .filter(|l| l.contains("inference threads started") && l.contains(logged))
+                .count(),
+            1,
+            "the start-up log says which policy the inference threads run under"
+        );
+    }
+}
+
 /// `kill -9` leaves sessions that asked for no snapshots nothing to resume: no snapshot
 /// was made and the token's session died with the process. Each session tries its token
 /// again (the client cannot tell a dead server from a dropped connection), then fails

@@ -226,11 +226,9 @@ impl ChildServer {
     pub fn cpu_seconds(&self) -> f64 {
         let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id()))
             .expect("/proc/PID/stat");
-        // Fields after the parenthesised command name; utime and stime are the 14th and
-        // 15th fields of the line.
-        let rest = &stat[stat.rfind(')').expect("(comm)") + 2..];
-        let f: Vec<&str> = rest.split(' ').collect();
-        let ticks: f64 = f[11].parse::<f64>().unwrap() + f[12].parse::<f64>().unwrap();
+        // utime and stime are the 14th and 15th fields of the line.
+        let ticks: f64 = stat_field(&stat, 14).parse::<f64>().unwrap()
+            + stat_field(&stat, 15).parse::<f64>().unwrap();
         ticks / 100.0
     }
 
@@ -249,9 +247,7 @@ impl ChildServer {
                 continue; // a thread that ended as it was read
             };
             if comm.starts_with(prefix) {
-                let rest = &stat[stat.rfind(')').expect("(comm)") + 2..];
-                let policy = rest.split(' ').nth(38).expect("a policy field");
-                policies.push(policy.parse().expect("a number"));
+                policies.push(stat_field(&stat, 41).parse().expect("a number"));
             }
         }
         policies
@@ -270,6 +266,13 @@ impl Drop for ChildServer {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// Field `n` (counted from 1, as proc(5) does) of a /proc stat line. The command name
+/// (field 2) is parenthesised and may hold spaces, so fields are counted after its `)`.
+fn stat_field(stat: &str, n: usize) -> &str {
+    let rest = &stat[stat.rfind(')').expect("(comm)") + 2..];
+    rest.split(' ').nth(n - 3).expect("a field of /proc stat")
 }
 
 /// A binary of this workspace, from the same target directory as the test.

@@ -452,8 +452,9 @@ unsafe fn conv_avx2(c: &Conv, src: &[f32], from: Shape, dst: &mut [f32], to: Sha
     let depth = c.kernel * c.inputs;
     let out = dst.as_mut_ptr();
     if count * to.positions <= FEW2 {
-        // A layer of a frame graph at batch 1: each weight serves one output or a few, so
-        // the weights' stream from memory is the cost. Whole 32-channel rows keep it one
+        // At most three outputs in all (a frame graph's layers at batch 1, its narrowest
+        // in small batches): each weight serves one output or a few, so the weights'
+        // stream from memory is the cost. Whole 32-channel rows keep it one
         // sequential run per block, and no output is computed twice.
         for_each_tile(c, from, to, count, BLOCK, [FEW2, 2, 1], |t| {
             // SAFETY: as below, with whole rows: `t.weights` is a block's first row

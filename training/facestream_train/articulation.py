@@ -253,25 +253,6 @@ def quiet_jaw(predict: Predictor) -> float:
     return worst
 
 
-def pink_noise(n: int, rng: np.random.Generator) -> np.ndarray:
-    """Noise whose power falls 3 dB an octave (1/f), unit RMS: an FFT-shaped white noise."""
-    spectrum = np.fft.rfft(rng.standard_normal(n))
-    f = np.arange(len(spectrum), dtype=np.float64)
-    f[0] = 1.0
-    x = np.fft.irfft(spectrum / np.sqrt(f), n)
-    return x / (x.std() + 1e-12)
-
-
-def _active_rms(x: np.ndarray) -> float:
-    """RMS over the loudest half of 20 ms blocks: speech's level, not its pauses'."""
-    block = features.SAMPLE_RATE // 50
-    n = len(x) // block
-    if n == 0:
-        return float(np.sqrt(np.mean(x**2) + 1e-20))
-    power = np.sort((x[: n * block].reshape(n, block) ** 2).mean(axis=1))
-    return float(np.sqrt(power[n // 2:].mean() + 1e-20))
-
-
 def noisy_sets(sets: dict[str, list[dict]], snr_db: float = 10.0, seed: int = 11) -> dict[str, list[dict]]:
     """The held-out real speakers as a call hears them: each utterance mixed with pink
     noise, and with babble (three other held-out speakers' utterances at once), at
@@ -283,15 +264,15 @@ def noisy_sets(sets: dict[str, list[dict]], snr_db: float = 10.0, seed: int = 11
     pink, babble = [], []
     for k, it in enumerate(items):
         x = it["audio"].astype(np.float64)
-        gain = _active_rms(x) * 10 ** (-snr_db / 20)
-        pink.append({**it, "audio": (x + gain * pink_noise(len(x), rng)).astype(np.float32)})
+        gain = corpus_mod.active_rms(x) * 10 ** (-snr_db / 20)
+        pink.append({**it, "audio": (x + gain * corpus_mod.pink_noise(len(x), rng)).astype(np.float32)})
         others = [o for o in items if o.get("speaker") != it.get("speaker")] or [o for j, o in enumerate(items) if j != k]
         mix = np.zeros(len(x))
         for o in rng.choice(len(others), size=min(3, len(others)), replace=False):
             y = others[o]["audio"].astype(np.float64)
-            y = np.resize(y, len(x)) / (_active_rms(y) + 1e-12)
+            y = np.resize(y, len(x)) / (corpus_mod.active_rms(y) + 1e-12)
             mix += y
-        mix /= _active_rms(mix) + 1e-12
+        mix /= corpus_mod.active_rms(mix) + 1e-12
         babble.append({**it, "audio": (x + gain * mix).astype(np.float32)})
     return {f"pink {snr_db:g} dB": pink, f"babble {snr_db:g} dB": babble}
 

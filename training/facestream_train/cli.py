@@ -104,7 +104,7 @@ def pipeline(args) -> int:
         actors, per_emotion, silences, real_limit = None, args.sentences_per_emotion, 24, None
     cdir = ensure_corpus(work, args.seed, per_emotion, actors, silences, args.regenerate, args.real_copies > 0,
                          args.real_copies, real_limit, librispeech_dir(args, work), args.librispeech_copies,
-                         args.voice_augment)
+                         args.voice_augment, args.call_noise)
     index, records = corpus.load(cdir)
     sets = articulation.corpus_sets(cdir)
     epochs = {"gru": args.epochs, "static": args.epochs_other, "lstm": args.epochs_other}
@@ -218,11 +218,16 @@ def librispeech_dir(args, work: Path) -> Path | None:
 def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int, regenerate: bool,
                   real: bool, real_copies: int, real_limit: int | None = None,
                   librispeech: Path | None = None, librispeech_copies: int = 1,
-                  voice_augment: bool = False) -> Path:
+                  voice_augment: bool = False, call_noise: float = 0.0) -> Path:
     """The corpus under `work`: synthetic speech, then (with `real`) the aligned real
     prompts, each made once and kept. The real part is made again when it was made with
-    or without the LibriSpeech clips, or with or without voice augmentation, and is now
+    or without the LibriSpeech clips, or with or without voice augmentation or call noise, and is now
     asked for the other way."""
+    if not 0.0 <= call_noise <= 1.0:
+        raise SystemExit(f"--call-noise is the share of real training copies that get a call's background, "
+                         f"0 to 1: got {call_noise}")
+    if call_noise and not voice_augment:
+        raise SystemExit("--call-noise is part of the voice augmentation: give --voice-augment too")
     cdir = work / "corpus"
     if not (cdir / "index.json").exists() or regenerate:
         t = time.time()
@@ -232,13 +237,15 @@ def ensure_corpus(work: Path, seed: int, per_emotion: int, actors, silences: int
     index, _ = corpus.load(cdir)
     if real and ("real" not in index or index["real"].get("librispeech", False) != (librispeech is not None)
                  or index["real"].get("voice_augment", False) != voice_augment
+                 or index["real"].get("call_noise", 0.0) != call_noise
                  or index["real"].get("copies_by_source", {}).get("librispeech", 1) != librispeech_copies):
         prompts, skipped = realspeech.aligned(work / "align", work / "download", progress=log, limit=real_limit,
                                               librispeech=librispeech)
         log(f"align: {len(prompts)} prompts aligned, skipped {sum(skipped.values())}: "
             + ", ".join(f"{v} {k}" for k, v in sorted(skipped.items())))
         corpus.add_real_speech(cdir, prompts, copies=real_copies, seed=seed, progress=log,
-                               copies_by_source={"librispeech": librispeech_copies}, voice_augment=voice_augment)
+                               copies_by_source={"librispeech": librispeech_copies}, voice_augment=voice_augment,
+                               call_noise=call_noise)
         index, _ = corpus.load(cdir)
         index["real"]["librispeech"] = librispeech is not None
         index["real"]["aligned_prompts"] = len(prompts)
@@ -260,7 +267,7 @@ def articulation_cmd(args) -> int:
         sets = articulation.audio_sets(Path(args.audio), work / "align", progress=log)
     else:
         cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
-                             None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment)
+                             None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment, args.call_noise)
         sets = articulation.corpus_sets(cdir, trained=args.trained_readers)
     if args.check_bf16:
         return check_bf16(args, sets)
@@ -378,7 +385,7 @@ def train_cmd(args) -> int:
     torch.set_num_threads(args.threads)
     work = Path(args.work)
     cdir = ensure_corpus(work, args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
-                         None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment)
+                         None, librispeech_dir(args, work), args.librispeech_copies, args.voice_augment, args.call_noise)
     look = features.check_look_ahead(args.look_ahead_samples)
     sets = articulation.corpus_sets(cdir)
 
@@ -608,6 +615,9 @@ def main(argv=None) -> int:
         q.add_argument("--voice-augment", action="store_true",
                        help="also perturb each real training copy: speed 0.9-1.1x (tempo, pitch and vocal-tract "
                             "length), reverberation, babble of other training speakers, a mu-law telephone codec")
+        q.add_argument("--call-noise", type=float, default=0.0, metavar="P",
+                       help="with --voice-augment, mix this share of the real training copies with a call's "
+                            "background: pink noise or babble of other training speakers, 0-20 dB SNR")
     for q in (pa, pt, pf):
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--threads", type=int, default=2)
@@ -624,7 +634,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
         cdir = ensure_corpus(Path(args.work), args.seed, args.sentences_per_emotion, None, 24, False, True, args.real_copies,
                              None, librispeech_dir(args, Path(args.work)), args.librispeech_copies,
-                             args.voice_augment)
+                             args.voice_augment, args.call_noise)
         r = fit_probe(cdir, args.utterances, args.steps, seed=args.seed, progress=log)
         print(f"fit on {r['utterances']} training utterances after {args.steps} steps: closure {r['closure_fraction']:.2f}, "
               f"jaw {r['jaw_fraction']:.2f}, rounding {r['rounding_fraction']:.2f} of the teacher's")

@@ -215,6 +215,25 @@ def augment(audio: np.ndarray, emotion: str, rng: np.random.Generator, band: int
     return audio, lead, band, snr
 
 
+def pink_noise(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Noise whose power falls 3 dB an octave (1/f), unit RMS: an FFT-shaped white noise."""
+    spectrum = np.fft.rfft(rng.standard_normal(n))
+    f = np.arange(len(spectrum), dtype=np.float64)
+    f[0] = 1.0
+    x = np.fft.irfft(spectrum / np.sqrt(f), n)
+    return x / (x.std() + 1e-12)
+
+
+def active_rms(x: np.ndarray) -> float:
+    """RMS over the loudest half of 20 ms blocks: speech's level, not its pauses'."""
+    block = features.SAMPLE_RATE // 50
+    n = len(x) // block
+    if n == 0:
+        return float(np.sqrt(np.mean(x**2) + 1e-20))
+    power = np.sort((x[: n * block].reshape(n, block) ** 2).mean(axis=1))
+    return float(np.sqrt(power[n // 2:].mean() + 1e-20))
+
+
 SPEEDS = ((9, 10), (19, 20), (1, 1), (21, 20), (11, 10))
 """Speed perturbation as Kaldi's recipes do it, as resampling ratios (new length over
 old): 0.9x to 1.1x tempo, and with it pitch and formants shifted by the same ratio, which
@@ -242,11 +261,27 @@ def mu_law(audio: np.ndarray, mu: float = 255.0) -> np.ndarray:
     return np.sign(y) * ((1 + mu) ** np.abs(y) - 1) / mu * peak
 
 
-def perturb_voice(clean: np.ndarray, rng: np.random.Generator, babble: list[np.ndarray]):
+def babble_of(n: int, rng: np.random.Generator, babble: list[np.ndarray]) -> np.ndarray:
+    """`n` samples of three of the `babble` recordings at once, each from a random start
+    and at unit RMS."""
+    mix = np.zeros(n)
+    for k in rng.choice(len(babble), size=min(3, len(babble)), replace=False):
+        other = babble[int(k)]
+        start = int(rng.integers(0, max(1, len(other) - n)))
+        piece = other[start:start + n]
+        mix[: len(piece)] += piece / (np.sqrt(np.mean(piece**2)) + 1e-12)
+    return mix
+
+
+def perturb_voice(clean: np.ndarray, rng: np.random.Generator, babble: list[np.ndarray],
+                  call_noise: float = 0.0):
     """What a new voice and a real call change, on a real training recording before the
     corpus's usual augmentation: speed (tempo, pitch and vocal-tract length together),
-    reverberation, a telephone codec, babble of other speakers. Returns (audio, time
-    scale of the phone times, what was done)."""
+    reverberation, a telephone codec, babble of other speakers. With `call_noise` > 0 that
+    share of the recordings also gets a call's background at 0-20 dB SNR against the
+    speech's active level, pink noise or babble of three other speakers by turns (the
+    conditions `articulation` scores at 10 dB). Returns (audio, time scale of the phone
+    times, what was done)."""
     sr = features.SAMPLE_RATE
     done = []
     up, down = SPEEDS[int(rng.integers(len(SPEEDS)))]
@@ -260,15 +295,20 @@ def perturb_voice(clean: np.ndarray, rng: np.random.Generator, babble: list[np.n
         done.append(f"reverb {rt60:.2f} s")
     if babble and rng.random() < 0.25:
         snr = float(rng.uniform(5, 20))
-        mix = np.zeros(len(audio))
-        for k in rng.choice(len(babble), size=min(3, len(babble)), replace=False):
-            other = babble[int(k)]
-            start = int(rng.integers(0, max(1, len(other) - len(audio))))
-            piece = other[start:start + len(audio)]
-            mix[: len(piece)] += piece / (np.sqrt(np.mean(piece**2)) + 1e-12)
+        mix = babble_of(len(audio), rng, babble)
         rms = np.sqrt(np.mean(audio**2)) + 1e-12
         audio = audio + mix * rms * 10 ** (-snr / 20) / (np.sqrt(np.mean(mix**2)) + 1e-12)
         done.append(f"babble {snr:.0f} dB")
+    if call_noise > 0 and rng.random() < call_noise:
+        snr = float(rng.uniform(0, 20))
+        if babble and rng.random() < 0.5:
+            mix = babble_of(len(audio), rng, babble)
+            kind = "babble"
+        else:
+            mix = pink_noise(len(audio), rng)
+            kind = "pink noise"
+        audio = audio + mix * active_rms(audio) * 10 ** (-snr / 20) / (active_rms(mix) + 1e-12)
+        done.append(f"call {kind} {snr:.0f} dB")
     if rng.random() < 0.15:
         audio = mu_law(band_limit(audio, 8000))
         done.append("mu-law 8 kHz")
@@ -341,7 +381,7 @@ def _save(out: Path, uid: str, audio: np.ndarray, targets: np.ndarray, phones=No
 
 def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, progress=print,
                     copies_by_source: dict[str, int] | None = None,
-                    voice_augment: bool = False) -> list[Utterance]:
+                    voice_augment: bool = False, call_noise: float = 0.0) -> list[Utterance]:
     """Real recordings with aligned phones (realspeech.aligned) into the corpus at `out`.
 
     Training prompts go in `copies` times, each copy with its own augmentation (level,
@@ -352,7 +392,8 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
     Each real speaker is an actor of its own (100 Allison, 101 ARCTIC slt, 1000 + the
     LibriSpeech speaker id), so figures can be given per speaker. With `voice_augment`
     every training copy also goes through `perturb_voice` first (speed, reverberation,
-    codec, babble of other training speakers), its phone times scaled with its speed.
+    codec, babble of other training speakers), its phone times scaled with its speed, and
+    `call_noise` of them a call's background (`perturb_voice`).
     """
     from . import realspeech
     rng = np.random.default_rng(seed + 1)
@@ -367,6 +408,8 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
         return actor_of[prompt.source]
 
     babble: list[np.ndarray] = []
+    if call_noise and not voice_augment:
+        raise ValueError("call noise is part of the voice augmentation: ask for both")
     if voice_augment:  # other training speakers, the babble of a call's background
         pool = [p for p, _ in prompts if not p.held_out and p.source == "librispeech"]
         for k in rng.choice(len(pool), size=min(24, len(pool)), replace=False) if pool else []:
@@ -385,7 +428,7 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
             else:
                 source = clean
                 if voice_augment:
-                    source, scale, done = perturb_voice(clean, rng, babble)
+                    source, scale, done = perturb_voice(clean, rng, babble, call_noise)
                     perturbed += bool(done)
                 bands = [b for b in (16000, 11025, 8000) if b < rate] + [features.SAMPLE_RATE]
                 audio, lead, band, snr = augment(source, "neutral", rng, band=int(rng.choice(bands)))
@@ -410,7 +453,7 @@ def add_real_speech(out: Path, prompts: list, copies: int = 2, seed: int = 0, pr
     speakers = sorted({r.voice for r in train})
     held = sorted({r.voice for r in added if r.split != "train"})
     index["real"] = {"copies": copies, "copies_by_source": copies_by_source or {}, "voice_augment": voice_augment,
-                     "perturbed_copies": perturbed, "train_utterances": len(train),
+                     "call_noise": call_noise, "perturbed_copies": perturbed, "train_utterances": len(train),
                      "train_speakers": len(speakers), "held_out_speakers": held,
                      "train_minutes": round(sum(r.seconds for r in train) / 60, 2),
                      "held_out_utterances": len(added) - len(train),

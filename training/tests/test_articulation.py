@@ -217,7 +217,7 @@ def test_noise_is_mixed_at_the_snr_asked():
     for name in ("pink 10 dB", "babble 10 dB"):
         added = noisy[name][0]["audio"].astype(np.float64) - speech
         # Against the speech's active level (its tone), not its silent half.
-        snr = 20 * np.log10(articulation._active_rms(speech) / np.sqrt(np.mean(added**2)))
+        snr = 20 * np.log10(corpus.active_rms(speech) / np.sqrt(np.mean(added**2)))
         assert abs(snr - 10) < 0.5, (name, snr)
 
 
@@ -239,6 +239,33 @@ def test_voice_perturbation_moves_the_phones_with_the_speed_and_keeps_the_level(
         assert 0.5 < rms(audio) / rms(x) < 2.5, (seed, done)
         seen.update(d.split()[0] for d in done)
     assert {"speed", "reverb", "babble", "mu-law"} <= seen, seen
+
+
+def test_call_noise_mixes_a_calls_background_at_the_snr_it_says():
+    from facestream_train import corpus
+    sr = corpus.features.SAMPLE_RATE
+    rng0 = np.random.default_rng(3)
+    x = np.sin(np.arange(2 * sr) * 0.07) * 0.2 * (1 + 0.5 * np.sin(np.arange(2 * sr) * 1e-3))
+    others = [rng0.standard_normal(3 * sr) * 0.1 for _ in range(4)]
+    # Off, the voice augmentation draws exactly what it drew before the option existed.
+    for seed in range(10):
+        a, _, done_a = corpus.perturb_voice(x, np.random.default_rng(seed), others)
+        b, _, done_b = corpus.perturb_voice(x, np.random.default_rng(seed), others, 0.0)
+        assert done_a == done_b and np.array_equal(a, b)
+    kinds, checked = set(), 0
+    for seed in range(60):
+        rng = np.random.default_rng(seed)
+        audio, scale, done = corpus.perturb_voice(x, rng, others, call_noise=1.0)
+        calls = [d for d in done if d.startswith("call ")]
+        assert len(calls) == 1, done
+        kinds.add(calls[0].split()[1])
+        if done == calls:  # nothing but the call's background: its level is the one named
+            snr = float(calls[0].split()[-2])
+            added = audio - x
+            measured = 20 * np.log10(corpus.active_rms(x) / corpus.active_rms(added))
+            assert 0 <= snr <= 20 and abs(measured - snr) < 0.75, (done, measured)
+            checked += 1
+    assert kinds == {"pink", "babble"} and checked >= 2, (kinds, checked)
 
 
 def test_mu_law_keeps_speech_within_its_quantisation():
